@@ -1,0 +1,260 @@
+"""The ``shapeminer`` command line (typer).
+
+Exit codes: 0 success, 2 bad usage (click's usage errors), 1 failure with a one-line ``error:`` message
+that names the input at fault. ``SHAPEMINER_DEBUG=1`` shows the traceback of unexpected errors.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from miner_core import __version__
+from miner_core.errors import ShapeMinerError
+
+app = typer.Typer(
+    name="shapeminer",
+    help="Shape Miner: mine 3D shapes from unannotated image collections (3DMiner).",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+console = Console()
+err_console = Console(stderr=True)
+
+
+@contextmanager
+def _progress() -> Iterator[Callable[[str, int, int], None]]:
+    """A rich progress bar (to stderr) driven by ``update(stage, done, total)``."""
+    with Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=err_console,
+        transient=False,
+        disable=not err_console.is_terminal,
+    ) as prog:
+        tasks: dict[str, TaskID] = {}
+
+        def update(stage: str, done: int, total: int) -> None:
+            if stage not in tasks:
+                tasks[stage] = prog.add_task(stage, total=total)
+            prog.update(tasks[stage], completed=done, total=total)
+
+        yield update
+
+
+@app.command()
+def version() -> None:
+    """Print the Shape Miner version."""
+    console.print(__version__)
+
+
+@app.command()
+def synth(
+    out: Annotated[Path, typer.Option("--out", help="Output folder of the world.")],
+    shapes: Annotated[int, typer.Option(min=1, max=1000, help="Number of object instances N.")] = 6,
+    views: Annotated[int, typer.Option(min=1, max=1000, help="Images per instance K.")] = 5,
+    size: Annotated[int, typer.Option(min=16, max=4096, help="Square image side in pixels.")] = 128,
+    seed: Annotated[int, typer.Option(help="Seed; the same seed gives identical bytes.")] = 0,
+    families: Annotated[str, typer.Option(help="Comma-separated family names (default: all).")] = "",
+    texture_mode: Annotated[str, typer.Option(help="per-image | per-instance | mixed.")] = "per-image",
+    junk: Annotated[float, typer.Option(min=0.0, max=10.0, help="Junk images as a fraction of N x K.")] = 0.0,
+    occluders: Annotated[float, typer.Option(min=0.0, max=1.0, help="Probability of an occluder.")] = 0.0,
+    watermarks: Annotated[float, typer.Option(min=0.0, max=1.0, help="Probability of a watermark.")] = 0.0,
+    check: Annotated[bool, typer.Option(help="Verify cameras re-project meshes onto masks (ray casting).")] = False,
+) -> None:
+    """Write a synthetic image collection with full ground truth (images, masks, parts, meshes, truth.json)."""
+    from miner_core.synthetic.world import SynthConfig, generate_world
+
+    cfg = SynthConfig(
+        shapes=shapes,
+        views=views,
+        size=size,
+        seed=seed,
+        families=[f.strip() for f in families.split(",") if f.strip()],
+        texture_mode=texture_mode,
+        junk=junk,
+        occluders=occluders,
+        watermarks=watermarks,
+    )
+    with _progress() as update:
+        summary = generate_world(cfg, out, progress=lambda d, t: update("synth", d, t))
+    console.print(
+        f"wrote {summary.n_images} images ({summary.n_object_images} of {len(summary.instances)} "
+        f"instances, {summary.n_junk} junk) to {out}"
+    )
+    if check:
+        from miner_core.scene import load_scene
+        from miner_core.synthetic.checks import reprojection_check
+
+        rc = reprojection_check(load_scene(out))
+        console.print(
+            f"reprojection IoU over {len(rc.ious)} unoccluded images: median {rc.median:.4f}, min {rc.minimum:.4f}"
+        )
+
+
+@app.command()
+def evaluate(
+    pred: Annotated[Path, typer.Option("--pred", help="Predicted mesh (PLY, OBJ, GLB, ...).")],
+    gt: Annotated[Path, typer.Option("--gt", help="Ground-truth mesh.")],
+    no_align: Annotated[bool, typer.Option("--no-align", help="Skip the CPD similarity alignment.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+    points: Annotated[int, typer.Option(min=100, max=1_000_000, help="Points sampled per surface.")] = 10_000,
+    seed: Annotated[int, typer.Option(help="Sampling seed.")] = 0,
+) -> None:
+    """Chamfer distance and F-score of a mesh against the truth (GT-normalised, CPD-aligned)."""
+    from miner_core.mesh_io import load_mesh
+    from miner_core.metrics.shape import evaluate_shape
+
+    m = evaluate_shape(load_mesh(pred), load_mesh(gt), align=not no_align, n_points=points, seed=seed)
+    if as_json:
+        print(json.dumps(m.to_json(), indent=1))
+        return
+    t = Table("metric", "value")
+    t.add_row("CD (mean of directed means)", f"{m.cd:.5f}")
+    t.add_row("CD (Pix3D sum)", f"{m.cd_sum:.5f}")
+    for tau, f in m.f1_at.items():
+        t.add_row(f"F1@{tau:g}", f"{f:.4f}")
+    t.add_row("aligned", str(m.aligned))
+    console.print(t)
+
+
+@app.command()
+def oracle(
+    scene: Annotated[Path, typer.Option("--scene", help="A world folder written by `shapeminer synth`.")],
+    resolution: Annotated[int, typer.Option(min=16, max=512, help="Voxels per side.")] = 96,
+    out: Annotated[Path | None, typer.Option(help="Folder to write the hull meshes to.")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+) -> None:
+    """Visual hull of each instance from the true cameras and masks, scored against its mesh (the ceiling)."""
+    from miner_core.mesh_io import save_mesh
+    from miner_core.oracle import oracle_scene
+    from miner_core.scene import load_scene
+
+    sc = load_scene(scene)
+    with _progress() as update:
+        results = oracle_scene(sc, resolution=resolution, progress=lambda d, t: update("visual hull", d, t))
+    rows = []
+    for r in results:
+        row = {"instance": r.instance, "family": r.family, "views": r.n_views, **r.metrics.to_json()}
+        row.pop("transform")
+        if out is not None:
+            row["mesh"] = str(save_mesh(r.mesh, out / f"hull_{r.instance:02d}.ply"))
+        rows.append(row)
+    if as_json:
+        print(json.dumps({"instances": rows}, indent=1))
+        return
+    t = Table("instance", "family", "views", "CD", "F1@0.02", "F1@0.05", "F1@0.1", title="visual hull oracle")
+    for row in rows:
+        f = row["f1_at"]
+        t.add_row(
+            str(row["instance"]),
+            row["family"],
+            str(row["views"]),
+            f"{row['cd']:.4f}",
+            f"{f['0.02']:.3f}",
+            f"{f['0.05']:.3f}",
+            f"{f['0.1']:.3f}",
+        )
+    console.print(t)
+
+
+@app.command()
+def doctor() -> None:
+    """Print the resolved settings (secrets masked) and check each one; exit 1 if any check fails."""
+    from miner_core.doctor import FAIL, run_checks, settings_source
+    from miner_core.settings import Settings
+
+    s = Settings()
+    t = Table("setting", "value", "from", title="settings (env prefix SHAPEMINER_)")
+    for k, v in s.masked().items():
+        t.add_row(k, str(v), settings_source(k))
+    console.print(t)
+    checks = run_checks(s)
+    for c in checks:
+        mark = {"ok": "[green]ok  [/]", "warn": "[yellow]warn[/]", "fail": "[red]FAIL[/]"}[c.status]
+        console.print(f"{mark} {c.name}: {c.detail}", highlight=False, soft_wrap=True)
+    if any(c.status == FAIL for c in checks):
+        raise typer.Exit(1)
+
+
+@app.command()
+def demo(
+    out: Annotated[Path | None, typer.Option(help="Output folder (default: <data_dir>/demo).")] = None,
+    shapes: Annotated[int, typer.Option(min=1, max=50)] = 4,
+    views: Annotated[int, typer.Option(min=2, max=100)] = 8,
+    size: Annotated[int, typer.Option(min=32, max=1024)] = 128,
+    seed: Annotated[int, typer.Option()] = 0,
+) -> None:
+    """Run what exists end to end on the embedded defaults and print a summary table."""
+    from miner_core.demo import run_demo
+    from miner_core.settings import Settings
+
+    target = out or Settings().data_dir / "demo"
+    with _progress() as update:
+        res = run_demo(target, shapes=shapes, views=views, size=size, seed=seed, progress=update)
+    t = Table(
+        "instance",
+        "family",
+        "views",
+        "CD",
+        "F1@0.05",
+        "F1 after random similarity + CPD",
+        title="visual hull from ground-truth cameras vs the true mesh",
+    )
+    for r in res.rows:
+        t.add_row(
+            str(r["instance"]),
+            r["family"],
+            str(r["views"]),
+            f"{r['cd']:.4f}",
+            f"{r['f1']:.3f}",
+            f"{r['f1_after_random_similarity_and_cpd']:.3f}",
+        )
+    console.print(t)
+    console.print(
+        f"world:   {res.world_dir}\nmeshes:  {res.mesh_dir}\npicture: {res.picture}\nsummary: {res.summary_json}"
+    )
+
+
+@app.command()
+def bench(
+    suite: Annotated[str, typer.Option(help="Benchmark suite: synth | metrics.")],
+    json_file: Annotated[Path | None, typer.Option("--json", help="Also write the JSON here.")] = None,
+    out: Annotated[Path, typer.Option(help="Folder for <suite>.json and <suite>.md.")] = Path("benchmarks"),
+) -> None:
+    """Run a benchmark suite and write its figures (JSON + Markdown, with the machine) to benchmarks/."""
+    from miner_core.bench import run_suite
+
+    res = run_suite(suite, out_dir=out, json_path=json_file)
+    console.print_json(json.dumps(res["summary"]))
+
+
+def main() -> None:
+    """Console-script entry point: runs the app and turns errors into one line and exit code 1."""
+    try:
+        app()
+    except ShapeMinerError as e:
+        err_console.print(f"error: {e}", highlight=False, markup=False, soft_wrap=True)
+        sys.exit(1)
+    except Exception as e:  # unexpected: still one line unless debugging
+        if os.environ.get("SHAPEMINER_DEBUG"):
+            raise
+        err_console.print(f"error: {type(e).__name__}: {e}", highlight=False, markup=False, soft_wrap=True)
+        sys.exit(1)
+
+
+if __name__ == "__main__":
+    main()

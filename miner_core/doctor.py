@@ -1,0 +1,118 @@
+"""``shapeminer doctor``: the resolved settings and a check of each one that can be checked."""
+
+from __future__ import annotations
+
+import os
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+
+from miner_core.errors import UnknownNameError
+from miner_core.settings import Settings, mask_url_password
+from miner_core.weights import find_weights, missing_weights_message
+
+OK, WARN, FAIL = "ok", "warn", "fail"
+
+
+@dataclass(frozen=True)
+class Check:
+    """One line of the doctor's report: what was checked, its status (ok / warn / fail) and detail."""
+
+    name: str
+    status: str
+    detail: str
+
+
+def check_database(url: str) -> Check:
+    """Connect and run ``SELECT 1``; a SQLite file's folder is created first."""
+    from sqlalchemy import create_engine, text
+    from sqlalchemy.engine import make_url
+
+    shown = mask_url_password(url)
+    try:
+        u = make_url(url)
+    except Exception as e:
+        return Check("database", FAIL, f"{shown}: not a database URL ({e})")
+    if u.get_backend_name() == "sqlite" and u.database and u.database != ":memory:":
+        Path(u.database).parent.mkdir(parents=True, exist_ok=True)
+    try:
+        engine = create_engine(u, connect_args={"connect_timeout": 5} if u.get_backend_name() == "postgresql" else {})
+        with engine.connect() as conn:
+            conn.execute(text("SELECT 1"))
+        engine.dispose()
+    except Exception as e:
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        return Check("database", FAIL, f"{shown}: cannot connect ({msg})")
+    return Check("database", OK, f"{shown}: reachable")
+
+
+def check_store(s: Settings) -> Check:
+    """Write, read back and delete a small object in the configured store."""
+    url = s.store_url
+    probe = f".doctor-{uuid.uuid4().hex}"
+    if url.startswith("file://"):
+        root = Path(url[len("file://") :])
+        try:
+            root.mkdir(parents=True, exist_ok=True)
+            p = root / probe
+            p.write_bytes(b"ok")
+            good = p.read_bytes() == b"ok"
+            p.unlink()
+        except OSError as e:
+            return Check("store", FAIL, f"{url}: not writable ({e.strerror or e})")
+        return Check("store", OK if good else FAIL, f"{url}: writable" if good else f"{url}: read-back differs")
+    bucket, _, prefix = url[len("s3://") :].partition("/")
+    try:
+        import boto3
+        from botocore.config import Config
+    except ImportError:
+        return Check("store", FAIL, f"{url}: boto3 is not installed")
+    try:
+        client = boto3.client(
+            "s3",
+            endpoint_url=s.s3_endpoint_url,
+            region_name=s.s3_region,
+            aws_access_key_id=s.s3_access_key_id,
+            aws_secret_access_key=s.s3_secret_access_key.get_secret_value() if s.s3_secret_access_key else None,
+            config=Config(connect_timeout=5, read_timeout=5, retries={"max_attempts": 1}),
+        )
+        key = f"{prefix.rstrip('/')}/{probe}" if prefix else probe
+        client.put_object(Bucket=bucket, Key=key, Body=b"ok")
+        client.delete_object(Bucket=bucket, Key=key)
+    except Exception as e:
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        return Check("store", FAIL, f"{url} at {s.s3_endpoint_url or 'AWS'}: not writable ({msg})")
+    return Check("store", OK, f"{url}: writable")
+
+
+def check_device(s: Settings) -> Check:
+    """Whether the configured torch device can be used."""
+    import torch
+
+    cuda = torch.cuda.is_available()
+    if s.device.startswith("cuda") and not cuda:
+        return Check("device", FAIL, f"device {s.device!r} configured but CUDA is not available")
+    if cuda:
+        return Check("device", OK, f"CUDA available ({torch.cuda.get_device_name(0)}); using {s.resolved_device()}")
+    return Check("device", OK, f"no CUDA; using cpu (torch {torch.__version__})")
+
+
+def check_weights(s: Settings) -> Check:
+    """Whether the backbone is known and its weights are on disk (missing weights are a warning)."""
+    try:
+        path = find_weights(s.backbone, s.weights_dir)
+    except UnknownNameError as e:
+        return Check("backbone", FAIL, str(e))
+    if path is None:
+        return Check("backbone", WARN, missing_weights_message(s.backbone, s.weights_dir))
+    return Check("backbone", OK, f"{s.backbone}: weights found at {path}")
+
+
+def run_checks(s: Settings) -> list[Check]:
+    """All checks, in report order."""
+    return [check_database(s.database_url), check_store(s), check_device(s), check_weights(s)]
+
+
+def settings_source(name: str) -> str:
+    """'env' when ``SHAPEMINER_<NAME>`` is set, else 'default'."""
+    return "env" if f"SHAPEMINER_{name.upper()}" in {k.upper() for k in os.environ} else "default"

@@ -1,0 +1,64 @@
+"""Pictures people would rather see than read: contact sheets of worlds and reconstructions."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import trimesh
+from numpy.typing import NDArray
+from PIL import Image
+
+from miner_core.cameras import Camera, intrinsics, look_at
+from miner_core.render.shading import render_gray
+
+
+def showcase_camera(size: int, azimuth_deg: float = 35.0, elevation_deg: float = 25.0) -> Camera:
+    """A fixed camera looking at the origin, framing a unit-size object (OpenCV, world y up)."""
+    az, el = np.radians(azimuth_deg), np.radians(elevation_deg)
+    eye = 2.4 * np.array([np.cos(el) * np.sin(az), np.sin(el), np.cos(el) * np.cos(az)])
+    R, t = look_at(eye, np.zeros(3))
+    return Camera(R=R, t=t, K=intrinsics(size * 1.2, size, size), width=size, height=size)
+
+
+def render_mesh_views(mesh: trimesh.Trimesh, size: int, azimuths: tuple[float, ...] = (35.0,)) -> NDArray[np.uint8]:
+    """(size, size * len(azimuths), 3) grey renders of ``mesh`` from the showcase cameras."""
+    V, F = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
+    return np.concatenate([render_gray(V, F, showcase_camera(size, az)) for az in azimuths], axis=1)
+
+
+def label(tile: NDArray[np.uint8], text: str) -> NDArray[np.uint8]:
+    """A copy of ``tile`` with ``text`` in its top-left corner on a dark band."""
+    out = np.ascontiguousarray(tile.copy())
+    h = max(12, tile.shape[0] // 9)
+    out[:h] = (out[:h] * 0.35).astype(np.uint8)
+    cv2.putText(out, text, (3, h - 3), cv2.FONT_HERSHEY_SIMPLEX, h / 30, (255, 255, 255), 1, cv2.LINE_AA)
+    return out
+
+
+def part_colors(parts: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    """(H, W, 3) false colours of a part-id image (0 = black)."""
+    p = parts.astype(np.int64)
+    rgb = np.stack([(p * 53) % 256, (p * 97) % 256, (p * 151) % 256], axis=-1)
+    rgb[p == 0] = 0
+    return rgb.astype(np.uint8)
+
+
+def save_grid(rows: list[list[NDArray[np.uint8]]], path: str | Path, pad: int = 2) -> Path:
+    """Write rows of equal-height RGB tiles as one PNG (rows padded to the widest)."""
+    strips = []
+    for row in rows:
+        h = max(t.shape[0] for t in row)
+        tiles = []
+        for t in row:
+            if t.ndim == 2:
+                t = np.repeat(t[..., None], 3, axis=2)
+            tiles.append(np.pad(t, ((0, h - t.shape[0]), (pad, pad), (0, 0)), constant_values=255))
+        strips.append(np.concatenate(tiles, axis=1))
+    w = max(s.shape[1] for s in strips)
+    strips = [np.pad(s, ((pad, pad), (0, w - s.shape[1]), (0, 0)), constant_values=255) for s in strips]
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(np.concatenate(strips, axis=0)).save(p)
+    return p
