@@ -112,6 +112,7 @@ def look_at(eye: FloatArray, target: FloatArray, up: FloatArray | None = None) -
 
 
 def rotation_angle_deg(R1: FloatArray, R2: FloatArray) -> float:
-    """Geodesic angle in degrees between two rotations: ``arccos((tr(R1^T R2) - 1) / 2)``."""
-    c = (np.trace(np.asarray(R1).T @ np.asarray(R2)) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+    """Geodesic angle in degrees between two rotations, ``arccos((tr(R1^T R2) - 1) / 2)``, computed as
+    ``2 arcsin(|R1 - R2|_F / (2 sqrt 2))`` which is accurate for small angles too."""
+    d = float(np.linalg.norm(np.asarray(R1, dtype=np.float64) - np.asarray(R2, dtype=np.float64)))
+    return float(np.degrees(2.0 * np.arcsin(min(d / (2.0 * np.sqrt(2.0)), 1.0))))

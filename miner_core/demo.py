@@ -75,6 +75,7 @@ def run_demo(
                 "cd": o.metrics.cd,
                 "f1": o.metrics.f1,
                 "f1_at": o.metrics.to_json()["f1_at"],
+                "recall_at": o.metrics.to_json()["recall_at"],
                 "f1_after_random_similarity_and_cpd": aligned.f1,
                 "mesh": str(hull_path),
             }

@@ -22,6 +22,7 @@ class PartTruth(BaseModel):
     id: int
     name: str
     anchor: list[float]
+    faces: list[int] = []
 
 
 class InstanceTruth(BaseModel):
@@ -31,6 +32,7 @@ class InstanceTruth(BaseModel):
     family: str
     mesh: str
     parts: list[PartTruth]
+    parts_mesh: str | None = None
     variant: dict[str, object] = {}
     texture_mode: str | None = None
 
@@ -113,8 +115,9 @@ def load_scene(root: str | Path) -> Scene:
             if not (root / rel).is_file():
                 raise InputError(root / rel, "missing (named in truth.json)")
     for inst in truth.instances:
-        if not (root / inst.mesh).is_file():
-            raise InputError(root / inst.mesh, "missing (named in truth.json)")
+        for mesh_rel in (inst.mesh, inst.parts_mesh):
+            if mesh_rel is not None and not (root / mesh_rel).is_file():
+                raise InputError(root / mesh_rel, "missing (named in truth.json)")
     size = int(truth.config.get("size", 0) or 0)  # type: ignore[call-overload]
     if size <= 0:
         from PIL import Image

@@ -5,16 +5,21 @@
     out_dir/images/img_NNNN.jpg    RGB photos (shuffled: names carry no instance information)
     out_dir/masks/img_NNNN.png     object silhouette, 255 = object (visible pixels, after occluders)
     out_dir/parts/img_NNNN.png     part id per pixel, 0 = background (ids as in truth.json)
-    out_dir/meshes/inst_NN.ply     ground-truth mesh per instance (bbox centre at origin, longest side 1)
+    out_dir/meshes/inst_NN.ply     ground-truth shape per instance: the watertight union of its parts
+                                   (bbox centre at origin, longest side 1); metrics use this one
+    out_dir/meshes/inst_NN_parts.ply  the same object as its parts concatenated, part by part
     out_dir/truth.json             cameras, instance per image, parts and anchors (see below)
 
 ``truth.json``: ``{"images": [{"file", "mask", "part_mask", "instance" (null for junk), "R", "t", "K",
 "keypoints": [[u, v, visible], ...] (one per part of the instance, in part order), "occluded_fraction",
-"watermark"}], "instances": [{"id", "family", "mesh", "variant", "parts": [{"id", "name", "anchor"}]}],
+"watermark"}], "instances": [{"id", "family", "mesh", "parts_mesh", "variant",
+"parts": [{"id", "name", "anchor", "faces"}]}],
 "config": {...}}``. Cameras are OpenCV world-to-camera (``x_cam = R x + t``, pixel ``K x_cam / z``) in the
 image's pixel frame with pixel centres at integers (:mod:`miner_core.cameras`). World frame: y up.
-Part anchors are the centres of the parts' bounding boxes (object frame); an anchor's keypoint is
-visible when its projection falls on its own part's pixels (within one pixel).
+Part anchors are the centres of the parts' bounding boxes (object frame), or for a non-convex part (a
+ring, a slatted back) the surface point nearest to that centre; an anchor's keypoint is
+visible when its projection falls on its own part's pixels (within one pixel). Each part also records
+``"faces": [start, end)``, its range of faces in ``parts_mesh`` (faces are stored part by part).
 """
 
 from __future__ import annotations
@@ -98,11 +103,18 @@ class Instance:
 
     id: int
     family: str
-    mesh: trimesh.Trimesh
+    mesh: trimesh.Trimesh  # the parts concatenated, faces part by part (rendering, part labels)
+    solid: trimesh.Trimesh  # the watertight union of the parts: the shape's ground truth for metrics
     face_part: NDArray[np.int64]
     part_names: list[str]
     anchors: NDArray[np.float64]  # (P, 3), row k belongs to part id k + 1
     variant: dict[str, Any]
+
+    def face_ranges(self) -> list[tuple[int, int]]:
+        """``[start, end)`` face index range of each part in the mesh (parts are stored in id order)."""
+        ends = np.cumsum(np.bincount(self.face_part, minlength=len(self.part_names) + 1)[1:])
+        starts = np.concatenate([[0], ends[:-1]])
+        return [(int(a), int(b)) for a, b in zip(starts, ends, strict=True)]
 
 
 @dataclass
@@ -116,6 +128,17 @@ class WorldSummary:
     instances: list[dict[str, Any]]
 
 
+def part_anchor(mesh: trimesh.Trimesh) -> NDArray[np.float64]:
+    """The 3D keypoint of a part: its bounding-box centre when the part is (nearly) convex, else the
+    point of its surface nearest to that centre (a ring's centre lies in its hole, not on the part)."""
+    c = (mesh.bounds[0] + mesh.bounds[1]) / 2.0
+    hull = mesh.convex_hull
+    if hull.volume > 0 and mesh.volume / hull.volume > 0.9 and hull.contains(c[None])[0]:
+        return np.asarray(c)
+    closest, _, _ = trimesh.proximity.closest_point(mesh, c[None])
+    return np.asarray(closest[0])
+
+
 def build_instance(spec: ObjectSpec, instance_id: int) -> Instance:
     """Concatenate an object's parts and normalise it: bbox centre at the origin, longest side 1."""
     meshes = [p.mesh for p in spec.parts]
@@ -126,8 +149,14 @@ def build_instance(spec: ObjectSpec, instance_id: int) -> Instance:
     mesh.apply_translation(-center)
     mesh.apply_scale(scale)
     face_part = np.concatenate([np.full(len(m.faces), k + 1, dtype=np.int64) for k, m in enumerate(meshes)])
-    anchors = np.stack([((m.bounds[0] + m.bounds[1]) / 2.0 - center) * scale for m in meshes])
-    return Instance(instance_id, spec.family, mesh, face_part, [p.name for p in spec.parts], anchors, spec.variant)
+    pieces = [piece for m in meshes for piece in m.split(only_watertight=False)]
+    solid = trimesh.boolean.union(pieces, engine="manifold")
+    solid.apply_translation(-center)
+    solid.apply_scale(scale)
+    anchors = np.stack([(part_anchor(m) - center) * scale for m in meshes])
+    return Instance(
+        instance_id, spec.family, mesh, solid, face_part, [p.name for p in spec.parts], anchors, spec.variant
+    )
 
 
 def sample_camera(rng: np.random.Generator, cfg: SynthConfig, radius: float) -> Camera:
@@ -224,8 +253,8 @@ def generate_world(
             mode = str(shape_rng.choice(["per-image", "per-instance"]))
         inst_tex_mode.append(mode)
         inst_textures.append([appearance.random_texture(shape_rng) for _ in inst.part_names])
-        path = out / "meshes" / f"inst_{i:02d}.ply"
-        inst.mesh.export(path, file_type="ply")
+        inst.solid.export(out / "meshes" / f"inst_{i:02d}.ply", file_type="ply")
+        inst.mesh.export(out / "meshes" / f"inst_{i:02d}_parts.ply", file_type="ply")
 
     n_obj = cfg.shapes * cfg.views
     n_junk = len(image_seqs) - n_obj
@@ -282,10 +311,12 @@ def generate_world(
             "id": inst.id,
             "family": inst.family,
             "mesh": f"meshes/inst_{inst.id:02d}.ply",
+            "parts_mesh": f"meshes/inst_{inst.id:02d}_parts.ply",
             "variant": inst.variant,
             "texture_mode": inst_tex_mode[inst.id],
             "parts": [
-                {"id": p + 1, "name": n, "anchor": inst.anchors[p].tolist()} for p, n in enumerate(inst.part_names)
+                {"id": p + 1, "name": n, "anchor": inst.anchors[p].tolist(), "faces": list(inst.face_ranges()[p])}
+                for p, n in enumerate(inst.part_names)
             ],
         }
         for inst in instances

@@ -1,0 +1,91 @@
+"""The command line as a user runs it: exit codes 0 / 1 / 2, one-line errors, JSON outputs."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from miner_core.mesh_io import save_mesh
+
+COMMANDS = ["synth", "evaluate", "oracle", "doctor", "demo", "bench", "version"]
+
+
+def run(*args: str, cwd: Path | None = None, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+    e = {**os.environ, **(env or {})}
+    e.pop("SHAPEMINER_DEBUG", None)
+    return subprocess.run(
+        [sys.executable, "-m", "miner_core.cli", *args], capture_output=True, text=True, cwd=cwd, env=e, timeout=300
+    )
+
+
+@pytest.mark.parametrize("cmd", COMMANDS)
+def test_help_on_every_command(cmd: str) -> None:
+    r = run(cmd, "--help")
+    assert r.returncode == 0 and "Usage" in r.stdout
+
+
+def test_bad_usage_exits_2() -> None:
+    assert run("nonsense").returncode == 2
+    assert run("synth").returncode == 2  # --out missing
+    r = run("synth", "--out", "x", "--shapes", "0")
+    assert r.returncode == 2 and "shapes" in r.stderr
+
+
+def test_failure_exits_1_with_one_line(tmp_path: Path) -> None:
+    r = run("evaluate", "--pred", str(tmp_path / "a.ply"), "--gt", str(tmp_path / "b.ply"))
+    assert r.returncode == 1
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error:") and "a.ply: missing mesh file" in lines[0]
+    r = run("oracle", "--scene", str(tmp_path))
+    assert r.returncode == 1 and "truth.json: missing" in r.stderr
+    r = run("synth", "--out", str(tmp_path / "w"), "--families", "chair,rocket")
+    assert r.returncode == 1 and "unknown shape family 'rocket'" in r.stderr
+
+
+def test_evaluate_json(tmp_path: Path) -> None:
+    gt = trimesh.creation.box(extents=(1.0, 0.5, 0.3))
+    pred = gt.copy()
+    pred.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 3, [1, 1, 0]))
+    pred.apply_scale(1.7)
+    save_mesh(gt, tmp_path / "gt.ply")
+    save_mesh(pred, tmp_path / "pred.obj")
+    r = run("evaluate", "--pred", str(tmp_path / "pred.obj"), "--gt", str(tmp_path / "gt.ply"), "--json")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert set(out["f1_at"]) == {"0.02", "0.05", "0.1"}
+    assert out["f1"] == out["f1_at"]["0.05"] >= 0.99 and out["cd"] < 0.02
+    r = run("evaluate", "--pred", str(tmp_path / "pred.obj"), "--gt", str(tmp_path / "gt.ply"), "--json", "--no-align")
+    assert json.loads(r.stdout)["f1"] < 0.9
+
+
+def test_synth_then_oracle(tmp_path: Path) -> None:
+    w = tmp_path / "w"
+    r = run("synth", "--out", str(w), "--shapes", "2", "--views", "4", "--size", "64", "--seed", "1", "--check")
+    assert r.returncode == 0, r.stderr
+    assert "wrote 8 images" in r.stdout and "median 1.0000" in r.stdout
+    r = run("oracle", "--scene", str(w), "--resolution", "48", "--json", "--out", str(tmp_path / "hulls"))
+    assert r.returncode == 0, r.stderr
+    rows = json.loads(r.stdout)["instances"]
+    assert len(rows) == 2 and all(Path(x["mesh"]).is_file() for x in rows)
+
+
+def test_doctor(tmp_path: Path) -> None:
+    env = {
+        "SHAPEMINER_DATABASE_URL": f"sqlite:///{tmp_path}/c.db",
+        "SHAPEMINER_STORE_URL": f"file://{tmp_path}/s",
+        "SHAPEMINER_S3_SECRET_ACCESS_KEY": "sekrit",
+        "SHAPEMINER_WEIGHTS_DIR": str(tmp_path),
+    }
+    r = run("doctor", env=env)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "sekrit" not in r.stdout and "database" in r.stdout and "reachable" in r.stdout
+    assert "dino_deitsmall8_pretrain.pth" in r.stdout  # says which file to put where
+    r = run("doctor", env={**env, "SHAPEMINER_DATABASE_URL": "postgresql+psycopg://postgres@127.0.0.1:1/test"})
+    assert r.returncode == 1 and "FAIL database" in r.stdout

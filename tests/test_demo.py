@@ -1,0 +1,32 @@
+"""The demo end to end on a small world, as `make demo` runs it."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from PIL import Image
+
+from miner_core.demo import run_demo
+from miner_core.mesh_io import load_mesh
+from miner_core.metrics.shape import evaluate_shape
+from miner_core.scene import load_scene
+
+
+def test_demo_small(tmp_path: Path) -> None:
+    res = run_demo(tmp_path, shapes=2, views=6, size=64, seed=1)
+    assert len(res.rows) == 2
+    scene = load_scene(res.world_dir)
+    for r in res.rows:
+        hull = load_mesh(r["mesh"])
+        gt = load_mesh(scene.path(scene.truth.instances[r["instance"]].mesh))
+        # the hull from true silhouettes contains the object (up to the voxel size)
+        assert hull.volume >= 0.95 * gt.volume
+        # the reported score is the score of the mesh written to disk
+        assert evaluate_shape(hull, gt, align=False).f1 == r["f1"]
+        # CPD undoes the random similarity: at least as good as the hull in place, up to sampling
+        assert r["f1_after_random_similarity_and_cpd"] >= r["f1"] - 0.05
+    img = Image.open(res.picture)
+    assert img.format == "PNG" and img.height >= 2 * 64
+    summary = json.loads(res.summary_json.read_text())
+    assert len(summary["instances"]) == 2

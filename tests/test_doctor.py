@@ -1,0 +1,75 @@
+"""Doctor checks against real components: SQLite, the local PostgreSQL, folders, a closed S3 port."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+from miner_core.doctor import FAIL, OK, WARN, check_database, check_store, check_weights, run_checks
+from miner_core.settings import Settings
+
+PG_URL = os.environ.get("SHAPEMINER_TEST_PG_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
+
+
+def test_sqlite_default_is_reachable(tmp_path: Path) -> None:
+    c = check_database(f"sqlite:///{tmp_path}/sub/catalogue.db")
+    assert c.status == OK, c.detail
+
+
+def test_postgres_reachable() -> None:
+    c = check_database(PG_URL)
+    assert c.status == OK, c.detail
+
+
+def test_postgres_wrong_port_fails_with_masked_password() -> None:
+    c = check_database("postgresql+psycopg://postgres:hunter2@127.0.0.1:1/test")
+    assert c.status == FAIL and "cannot connect" in c.detail
+    assert "hunter2" not in c.detail and "***" in c.detail
+
+
+def test_bad_url() -> None:
+    c = check_database("not a url")
+    assert c.status == FAIL and "not a database URL" in c.detail
+
+
+def test_store_writable_and_not(tmp_path: Path) -> None:
+    ok = check_store(Settings(store_url=f"file://{tmp_path}/store"))
+    assert ok.status == OK and not any((tmp_path / "store").iterdir())  # probe removed
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    bad = check_store(Settings(store_url=f"file://{blocker}/store"))
+    assert bad.status == FAIL and "not writable" in bad.detail
+
+
+def test_s3_endpoint_down() -> None:
+    s = Settings(
+        store_url="s3://bucket/p",
+        s3_endpoint_url="http://127.0.0.1:1",
+        s3_access_key_id="k",
+        s3_secret_access_key="s",
+        s3_region="us-east-1",
+    )
+    c = check_store(s)
+    assert c.status == FAIL and "127.0.0.1:1" in c.detail
+
+
+def test_weights(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch"))
+    missing = check_weights(Settings(weights_dir=tmp_path))
+    assert missing.status == WARN
+    assert "dino_deitsmall8_pretrain.pth" in missing.detail and str(tmp_path) in missing.detail
+    (tmp_path / "dino_deitsmall8_pretrain.pth").write_bytes(b"x")
+    assert check_weights(Settings(weights_dir=tmp_path)).status == OK
+    hub = tmp_path / "torch" / "hub" / "checkpoints"
+    hub.mkdir(parents=True)
+    (hub / "dinov2_vits14_pretrain.pth").write_bytes(b"x")
+    assert check_weights(Settings(weights_dir=tmp_path / "none", backbone="dinov2_vits14")).status == OK
+    unknown = check_weights(Settings(backbone="resnet"))
+    assert unknown.status == FAIL and "valid names" in unknown.detail
+
+
+def test_run_checks_order(tmp_path: Path) -> None:
+    s = Settings(database_url=f"sqlite:///{tmp_path}/c.db", store_url=f"file://{tmp_path}/s", device="cpu")
+    assert [c.name for c in run_checks(s)] == ["database", "store", "device", "backbone"]
