@@ -22,11 +22,12 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from miner_core import __version__
+from miner_core.errors import ShapeMinerError
 from miner_core.mesh_io import load_mesh
 from miner_core.metrics.shape import evaluate_shape
 from miner_core.oracle import oracle_scene
 from miner_core.registry import Registry
-from miner_core.scene import load_scene
+from miner_core.scene import Scene, load_scene
 from miner_core.synthetic.checks import reprojection_check
 from miner_core.synthetic.world import SynthConfig, generate_world
 
@@ -161,7 +162,10 @@ def _markdown(suite: str, result: dict[str, Any]) -> str:
     ]
     targets = result.get("targets", {})
     for k, v in result["summary"].items():
-        val = f"{v:.4g}" if isinstance(v, float) else str(v)
+        if isinstance(v, dict):
+            val = ", ".join(f"{a}: {b:.4g}" if isinstance(b, float) else f"{a}: {b}" for a, b in v.items())
+        else:
+            val = f"{v:.4g}" if isinstance(v, float) else str(v)
         lines.append(f"| {k} | {val} | {targets.get(k, '')} |")
     if result.get("instances"):
         keys = [k for k in result["instances"][0] if not isinstance(result["instances"][0][k], dict | list)]
@@ -190,3 +194,119 @@ def run_suite(suite: str, out_dir: Path = Path("benchmarks"), json_path: Path | 
     jp.write_text(json.dumps(result, indent=1))
     (out_dir / f"{suite}.md").write_text(_markdown(suite, result))
     return result
+
+
+def _geometry_world(tmp: Path) -> Scene:
+    generate_world(
+        SynthConfig(shapes=10, views=12, size=128, seed=101, families=["chair", "sofa", "stool", "table", "shelf"]),
+        tmp / "geo",
+    )
+    return load_scene(tmp / "geo")
+
+
+@SUITES.register("geometry")
+def bench_geometry(n_instances: int = 6) -> dict[str, Any]:
+    """The geometry core on a fixed world (12 views, 128 px): oracle hull F1; F1 with the true cameras;
+    cameras factorized from corrupted oracle keypoints (2 px noise, 20 % drops on top of occlusion, 5 %
+    outliers), then bundle adjusted (ablation: none / motion + translation / all); rotation errors;
+    seconds per cluster (grid; mlp on the first instance); peak memory."""
+    from miner_core.geometry.factorization import measurement_matrix, rigid_factorization
+    from miner_core.geometry.init import initialise_cameras
+    from miner_core.metrics.cameras import rotation_errors
+    from miner_core.oracle import visual_hull
+    from miner_core.recon.mesh import extract_mesh
+    from miner_core.recon.optimize import ReconConfig, reconstruct
+    from miner_core.synthetic.oracle_keypoints import corrupt_keypoints
+    from miner_core.synthetic.world import mask_from_png
+
+    rows: list[dict[str, Any]] = []
+    mlp_seconds = None
+    with tempfile.TemporaryDirectory() as tmp:
+        scene = _geometry_world(Path(tmp))
+        chosen = [i for i in scene.truth.instances if len(i.parts) >= 5][:n_instances]
+        for inst in chosen:
+            ims = scene.images_of(inst.id)
+            gt = load_mesh(scene.path(inst.mesh))
+            masks = [mask_from_png(scene.path(i.mask)) for i in ims]
+            cams = [scene.camera(i) for i in ims]
+            R_gt = np.stack([c.R for c in cams])
+
+            def f1_of(field_res: Any, ms: list[Any], align: bool, gt: trimesh.Trimesh = gt) -> float:
+                fm = extract_mesh(field_res.field, ms, field_res.cameras)
+                return float(evaluate_shape(fm.mesh, gt, align=align).f1)
+
+            row: dict[str, Any] = {"instance": inst.id, "family": inst.family, "parts": len(inst.parts)}
+            row["oracle_f1"] = float(evaluate_shape(visual_hull(masks, cams).to_mesh(), gt, align=False).f1)
+            frozen = ReconConfig(optimize_rotation=False, optimize_translation=False, optimize_focal=False)
+            row["f1_gt_cameras"] = f1_of(reconstruct(masks, cams, frozen), masks, False)
+            kp = corrupt_keypoints(scene, ims, np.random.default_rng(inst.id))
+            keep = [k for k in range(len(ims)) if kp.visible[k].sum() >= 3]
+            pts = kp.points[keep]
+            good_pts = np.isfinite(pts).all(2).sum(0) >= 2
+            W, vis = measurement_matrix(pts[:, good_pts])
+            row.update({"views_factorized": len(keep), "points": int(good_pts.sum()), "visibility": float(vis.mean())})
+            try:
+                fact = rigid_factorization(W, vis)
+            except ShapeMinerError as e:
+                row["error"] = str(e)
+                rows.append(row)
+                continue
+            init = initialise_cameras(fact, W, 128, 128)
+            row["rotation_error_factorization_deg"] = rotation_errors(fact.rotations(), R_gt[keep]).median_deg
+            refined = initialise_cameras(fact, W, 128, 128, refine=True)
+            row["rotation_error_keypoint_refined_deg"] = rotation_errors(
+                np.stack([c.R for c in refined.cameras]), R_gt[keep]
+            ).median_deg
+            row["rejected_entries"] = int(fact.rejected.sum())
+            row["outliers_injected"] = int(kp.outlier[keep][:, good_pts].sum())
+            ms = [masks[k] for k in keep]
+            row["f1_none"] = f1_of(reconstruct(ms, init.cameras, frozen), ms, True)
+            row["f1_motion_translation"] = f1_of(
+                reconstruct(ms, init.cameras, ReconConfig(optimize_focal=False)), ms, True
+            )
+            t0 = time.perf_counter()
+            full = reconstruct(ms, init.cameras, ReconConfig())
+            row["seconds_grid"] = round(time.perf_counter() - t0, 1)
+            row["f1_all"] = f1_of(full, ms, True)
+            row["rotation_error_ba_deg"] = rotation_errors(np.stack([c.R for c in full.cameras]), R_gt[keep]).median_deg
+            if mlp_seconds is None:
+                t0 = time.perf_counter()
+                mres = reconstruct(ms, init.cameras, ReconConfig(backend="mlp"))
+                mlp_seconds = round(time.perf_counter() - t0, 1)
+                row["f1_all_mlp"] = f1_of(mres, ms, True)
+            rows.append(row)
+    ok = [r for r in rows if "f1_all" in r]
+
+    def mean(key: str) -> float | None:
+        vals = [r[key] for r in ok if key in r]
+        return float(np.mean(vals)) if vals else None
+
+    oracle = mean("oracle_f1") or 0.0
+    summary = {
+        "oracle_f1": mean("oracle_f1"),
+        "f1_gt_cameras": mean("f1_gt_cameras"),
+        "f1_estimated": mean("f1_all"),
+        "ratio_estimated_to_oracle": (mean("f1_all") or 0.0) / oracle if oracle else None,
+        "rotation_error_factorization_median_deg": float(np.median([r["rotation_error_factorization_deg"] for r in ok]))
+        if ok
+        else None,
+        "rotation_error_ba_median_deg": float(np.median([r["rotation_error_ba_deg"] for r in ok])) if ok else None,
+        "rotation_error_keypoint_refined_median_deg": float(
+            np.median([r["rotation_error_keypoint_refined_deg"] for r in ok])
+        )
+        if ok
+        else None,
+        "ablation_f1": {
+            "none": mean("f1_none"),
+            "motion_translation": mean("f1_motion_translation"),
+            "all": mean("f1_all"),
+        },
+        "seconds_per_cluster": {"grid": mean("seconds_grid"), "mlp": mlp_seconds},
+        "clusters_failed": len(rows) - len(ok),
+        "peak_rss_mib": round(_peak_rss_mib(), 1),
+    }
+    return {
+        "summary": summary,
+        "instances": rows,
+        "targets": {"rotation_error_factorization_median_deg": "<= 15", "ratio_estimated_to_oracle": ">= 0.9"},
+    }

@@ -230,8 +230,52 @@ def demo(
 
 
 @app.command()
+def reconstruct(
+    folder: Annotated[Path, typer.Option("--folder", help="Folder with the cluster's images.")],
+    out: Annotated[Path, typer.Option("--out", help="Output folder (mesh.ply, mesh.glb, cameras.json, report.json).")],
+    masks: Annotated[Path | None, typer.Option(help="Folder of masks matched by file stem (default ../masks).")] = None,
+    cameras: Annotated[Path | None, typer.Option(help="Initial cameras JSON (OpenCV, world-to-camera).")] = None,
+    keypoints: Annotated[Path | None, typer.Option(help="Keypoints JSON: initial cameras by factorization.")] = None,
+    backend: Annotated[str, typer.Option(help="Field backend: grid | mlp.")] = "grid",
+    iters: Annotated[int, typer.Option(min=1, max=100_000, help="Optimisation steps.")] = 800,
+    freeze_focal: Annotated[bool, typer.Option(help="Do not adjust focal lengths.")] = False,
+    freeze_cameras: Annotated[bool, typer.Option(help="Do not adjust any camera parameter.")] = False,
+    seed: Annotated[int, typer.Option(help="Seed.")] = 0,
+    device: Annotated[str, typer.Option(help="auto | cpu | cuda.")] = "auto",
+) -> None:
+    """Reconstruct one cluster: bundle-adjusting occupancy field from silhouettes, mesh and reprojection error."""
+    from miner_core.recon.cluster import reconstruct_cluster
+    from miner_core.recon.optimize import ReconConfig
+
+    cfg = ReconConfig(
+        backend=backend,
+        iters=iters,
+        seed=seed,
+        device=device,
+        optimize_rotation=not freeze_cameras,
+        optimize_translation=not freeze_cameras,
+        optimize_focal=not (freeze_cameras or freeze_focal),
+    )
+    with _progress() as update:
+        res = reconstruct_cluster(
+            folder,
+            out,
+            cfg,
+            masks_dir=masks,
+            cameras_file=cameras,
+            keypoints_file=keypoints,
+            progress=lambda d, t, loss: update("bundle adjustment", d, t),
+        )
+    c = res.report["cluster"]
+    console.print(
+        f"mesh: {res.mesh_ply} ({c['faces']} faces); reprojection loss {c['reprojection_loss']:.4f}, "
+        f"1 - IoU {c['one_minus_iou']:.4f}; report: {res.report_json}"
+    )
+
+
+@app.command()
 def bench(
-    suite: Annotated[str, typer.Option(help="Benchmark suite: synth | metrics.")],
+    suite: Annotated[str, typer.Option(help="Benchmark suite: synth | metrics | geometry.")],
     json_file: Annotated[Path | None, typer.Option("--json", help="Also write the JSON here.")] = None,
     out: Annotated[Path, typer.Option(help="Folder for <suite>.json and <suite>.md.")] = Path("benchmarks"),
 ) -> None:

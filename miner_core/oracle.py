@@ -48,6 +48,8 @@ class VoxelGrid:
         vol = np.pad(self.occupancy.astype(np.float64), 2)
         if smooth > 0:
             vol = gaussian_filter(vol, smooth)
+        if vol.max() <= 0.5:
+            raise ValueError("occupancy too thin to mesh")
         verts, faces, _, _ = marching_cubes(vol, level=0.5, spacing=(self.voxel,) * 3)
         verts = verts + self.origin - 2 * self.voxel
         return trimesh.Trimesh(vertices=verts, faces=faces[:, ::-1], process=True)

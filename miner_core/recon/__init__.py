@@ -1,0 +1,1 @@
+"""Bundle-adjusting occupancy reconstruction from silhouettes (paper Sec. 3.3)."""

@@ -1,0 +1,209 @@
+"""One cluster end to end, as ``shapeminer reconstruct`` runs it: images and masks from folders, initial
+cameras from a cameras file or from keypoints (rigid factorization + Eq. 4), bundle-adjusting occupancy
+reconstruction, meshing, reprojection error, and the outputs ``mesh.ply``, ``mesh.glb``, ``cameras.json``
+and ``report.json``.
+
+File formats (cameras in the OpenCV convention, world-to-camera, each image's pixel frame):
+
+* cameras: ``{"images": [{"file", "R": 3x3, "t": 3, "K": 3x3}]}``
+* keypoints: ``{"images": [{"file", "points": [[u, v] or null, ...]}]}`` (the same point order in every image)
+
+The images of the cluster are those the file lists; masks match images by file stem.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from PIL import Image
+
+from miner_core.cameras import Camera
+from miner_core.errors import InputError
+from miner_core.geometry.factorization import measurement_matrix, rigid_factorization
+from miner_core.geometry.init import initialise_cameras
+from miner_core.mesh_io import save_mesh
+from miner_core.recon.mesh import extract_mesh
+from miner_core.recon.optimize import ReconConfig, reconstruct
+from miner_core.recon.score import reprojection_error
+from miner_core.synthetic.world import mask_from_png
+
+IMAGE_EXTS = (".jpg", ".jpeg", ".png", ".webp", ".bmp")
+
+
+@dataclass
+class ClusterOutputs:
+    """Paths written by :func:`reconstruct_cluster` and the report it wrote."""
+
+    mesh_ply: Path
+    mesh_glb: Path
+    cameras_json: Path
+    report_json: Path
+    report: dict[str, Any]
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise InputError(path, "missing")
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise InputError(path, f"not valid JSON ({e.msg} at line {e.lineno})") from None
+    if not isinstance(data, dict) or not isinstance(data.get("images"), list) or not data["images"]:
+        raise InputError(path, 'expected {"images": [...]} with at least one image')
+    return data
+
+
+def _find(folder: Path, stem: str, exts: tuple[str, ...], what: str) -> Path:
+    for ext in exts:
+        p = folder / f"{stem}{ext}"
+        if p.is_file():
+            return p
+    raise InputError(folder / stem, f"no {what} with this name in {folder}")
+
+
+def _matrix(entry: dict[str, Any], key: str, shape: tuple[int, ...], src: Path) -> NDArray[np.float64]:
+    try:
+        arr = np.asarray(entry[key], dtype=np.float64)
+    except (KeyError, TypeError, ValueError):
+        raise InputError(src, f"{entry.get('file')}: missing or malformed {key!r}") from None
+    if arr.shape != shape or not np.all(np.isfinite(arr)):
+        raise InputError(src, f"{entry.get('file')}: {key!r} must be a finite {shape} array")
+    return arr
+
+
+def load_cluster(
+    folder: Path, masks_dir: Path, listing: dict[str, Any], src: Path
+) -> tuple[list[str], list[NDArray[np.bool_]], int, int]:
+    """Names (file stems), masks (H, W) and the common image size of the images a file lists."""
+    if not folder.is_dir():
+        raise InputError(folder, "not a folder")
+    if not masks_dir.is_dir():
+        raise InputError(masks_dir, "not a folder (pass --masks)")
+    stems, masks = [], []
+    size: tuple[int, int] | None = None
+    for entry in listing["images"]:
+        if not isinstance(entry, dict) or "file" not in entry:
+            raise InputError(src, 'every image entry needs a "file"')
+        stem = Path(str(entry["file"])).stem
+        img_path = _find(folder, stem, IMAGE_EXTS, "image")
+        with Image.open(img_path) as im:
+            wh = im.size
+        if size is None:
+            size = wh
+        elif wh != size:
+            raise InputError(img_path, f"is {wh[0]}x{wh[1]} but the cluster's images are {size[0]}x{size[1]}")
+        m = mask_from_png(_find(masks_dir, stem, (".png",), "mask"))
+        if m.shape != (wh[1], wh[0]):
+            raise InputError(
+                masks_dir / f"{stem}.png", f"mask is {m.shape[1]}x{m.shape[0]} but its image is {wh[0]}x{wh[1]}"
+            )
+        stems.append(stem)
+        masks.append(m)
+    assert size is not None
+    return stems, masks, size[0], size[1]
+
+
+def reconstruct_cluster(
+    folder: Path,
+    out: Path,
+    cfg: ReconConfig,
+    masks_dir: Path | None = None,
+    cameras_file: Path | None = None,
+    keypoints_file: Path | None = None,
+    z: float = 5.0,
+    progress: Callable[[int, int, float], None] | None = None,
+) -> ClusterOutputs:
+    """Reconstruct one cluster and write its outputs to ``out`` (see the module docstring)."""
+    if (cameras_file is None) == (keypoints_file is None):
+        raise InputError("--cameras/--keypoints", "give exactly one of them")
+    src = cameras_file or keypoints_file
+    assert src is not None
+    listing = _read_json(src)
+    masks_dir = masks_dir or folder.parent / "masks"
+    stems, masks, width, height = load_cluster(folder, masks_dir, listing, src)
+    t0 = time.perf_counter()
+    init_info: dict[str, Any] = {}
+    if cameras_file is not None:
+        cams = [
+            Camera(
+                R=_matrix(e, "R", (3, 3), src),
+                t=_matrix(e, "t", (3,), src),
+                K=_matrix(e, "K", (3, 3), src),
+                width=width,
+                height=height,
+            )
+            for e in listing["images"]
+        ]
+        init_info["source"] = "cameras"
+    else:
+        rows = []
+        for e in listing["images"]:
+            pts = e.get("points")
+            if not isinstance(pts, list):
+                raise InputError(src, f"{e['file']}: missing 'points'")
+            row = [[np.nan, np.nan] if p is None else p for p in pts]
+            try:
+                arr_row = np.asarray(row, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise InputError(src, f"{e['file']}: points must be [u, v] pairs or null") from None
+            given = np.array([p is not None for p in pts], dtype=bool)
+            if arr_row.ndim != 2 or arr_row.shape[1:] != (2,):
+                raise InputError(src, f"{e['file']}: points must be [u, v] pairs or null")
+            if not np.all(np.isfinite(arr_row[given])):
+                raise InputError(src, f"{e['file']}: NaN or infinite keypoint (use null for a missing point)")
+            rows.append(row)
+        if len({len(r) for r in rows}) != 1:
+            raise InputError(src, "every image must list the same number of points")
+        arr = np.asarray(rows, dtype=np.float64)
+        if arr.ndim != 3 or arr.shape[2] != 2:
+            raise InputError(src, "points must be [u, v] pairs or null")
+        W, vis = measurement_matrix(arr)
+        fact = rigid_factorization(W, vis, names=stems, seed=cfg.seed)
+        init = initialise_cameras(fact, W, width, height, z=z)
+        cams = init.cameras
+        init_info = {
+            "source": "keypoints",
+            "rejected_entries": int(fact.rejected.sum()),
+            "factorization_residual_px": fact.residuals.tolist(),
+            "reflected": init.reflected,
+            "perspective_residual_px": init.residuals.tolist(),
+        }
+    t_init = time.perf_counter() - t0
+    res = reconstruct(masks, cams, cfg, names=stems, progress=progress)
+    t1 = time.perf_counter()
+    fm = extract_mesh(res.field, masks, res.cameras)
+    err = reprojection_error(res.field, masks, res.cameras, fm.ious)
+    t_mesh = time.perf_counter() - t1
+    out.mkdir(parents=True, exist_ok=True)
+    ply = save_mesh(fm.mesh, out / "mesh.ply")
+    glb = save_mesh(fm.mesh, out / "mesh.glb")
+    cams_json = out / "cameras.json"
+    cams_json.write_text(
+        json.dumps({"images": [{"file": s, **c.to_json()} for s, c in zip(stems, res.cameras, strict=True)]}, indent=1)
+    )
+    report = {
+        "images": [
+            {"file": s, "reprojection_loss": float(lo), "one_minus_iou": float(oi)}
+            for s, lo, oi in zip(stems, err.loss, err.one_minus_iou, strict=True)
+        ],
+        "cluster": {
+            "reprojection_loss": err.cluster_loss,
+            "one_minus_iou": err.cluster_one_minus_iou,
+            "mesh_level": fm.level,
+            "faces": len(fm.mesh.faces),
+        },
+        "init": init_info,
+        "timings_s": {"init": t_init, "optimise": res.seconds, "mesh_and_score": t_mesh},
+        "device": res.device,
+        "settings": asdict(cfg),
+    }
+    rep = out / "report.json"
+    rep.write_text(json.dumps(report, indent=1))
+    return ClusterOutputs(ply, glb, cams_json, rep, report)

@@ -1,0 +1,115 @@
+"""Occupancy fields over a cube ``[-B, B]^3`` (registry :data:`FIELDS`): non-negative density per unit length.
+
+* ``grid``: dense voxel logits sampled trilinearly, density ``softplus(logit) * scale``; coarse-to-fine by
+  upsampling the grid at milestones (the fast backend for CPUs).
+* ``mlp``: BARF-style progressive positional encoding (L frequencies, weights
+  ``w_k(alpha) = (1 - cos(pi * clamp(alpha - k, 0, 1))) / 2``), raw coordinates always passed,
+  softplus output.
+
+Outside the cube the density is zero.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Callable
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from miner_core.registry import Registry
+
+
+class OccupancyField(nn.Module):
+    """Base class: ``forward(x (..., 3)) -> density (...)``; ``set_progress(p in [0, 1])`` drives the
+    coarse-to-fine schedule."""
+
+    def __init__(self, bound: float) -> None:
+        super().__init__()
+        self.bound = float(bound)
+
+    def set_progress(self, progress: float) -> bool:
+        """Advance the schedule; returns True when the parameters were replaced (reset the optimiser)."""
+        return False
+
+    def inside(self, x: Tensor) -> Tensor:
+        return (x.abs() <= self.bound).all(dim=-1)
+
+
+FieldFactory = Callable[[float], OccupancyField]
+FIELDS: Registry[FieldFactory] = Registry("field backend")
+
+
+class GridField(OccupancyField):
+    """Dense grid of logits with resolution schedule ``resolutions`` (switching at equal progress steps)."""
+
+    def __init__(self, bound: float, resolutions: tuple[int, ...] = (16, 32, 64), init_logit: float = -1.0) -> None:
+        super().__init__(bound)
+        self.resolutions = resolutions
+        self.level = 0
+        r = resolutions[0]
+        self.logits = nn.Parameter(torch.full((1, 1, r, r, r), init_logit))
+        self.scale = 8.0 / bound  # density of softplus(logit) = 1 per 1/8 of the half-side
+
+    def set_progress(self, progress: float) -> bool:
+        level = min(int(progress * len(self.resolutions) * 1.5), len(self.resolutions) - 1)
+        if level == self.level:
+            return False
+        self.level = level
+        r = self.resolutions[level]
+        with torch.no_grad():
+            up = F.interpolate(self.logits.data, size=(r, r, r), mode="trilinear", align_corners=True)
+        self.logits = nn.Parameter(up)
+        return True
+
+    def forward(self, x: Tensor) -> Tensor:
+        shape = x.shape[:-1]
+        g = (x / self.bound).reshape(1, -1, 1, 1, 3)  # grid_sample: last dim (x, y, z) -> (W, H, D)
+        v = F.grid_sample(self.logits, g, mode="bilinear", padding_mode="border", align_corners=True)
+        dens = F.softplus(v.reshape(shape)) * self.scale
+        return dens * self.inside(x)
+
+
+class MLPField(OccupancyField):
+    """BARF-style MLP: input ``[x, w_k(alpha) sin(2^k pi x), w_k(alpha) cos(2^k pi x)]``, x scaled to [-1, 1]."""
+
+    def __init__(self, bound: float, frequencies: int = 10, hidden: int = 128, layers: int = 4) -> None:
+        super().__init__(bound)
+        self.L = frequencies
+        self.alpha = 1.0
+        dims = [3 + 6 * frequencies] + [hidden] * layers
+        mods: list[nn.Module] = []
+        for a, b in itertools.pairwise(dims):
+            mods += [nn.Linear(a, b), nn.ReLU()]
+        mods.append(nn.Linear(hidden, 1))
+        self.net = nn.Sequential(*mods)
+        self.scale = 8.0 / bound
+
+    def set_progress(self, progress: float) -> bool:
+        # alpha rises linearly from 1 to L over the first 60 % (paper: +1 every 20 of 300 epochs)
+        self.alpha = 1.0 + (self.L - 1.0) * min(progress / 0.6, 1.0)
+        return False
+
+    def encoding_weights(self) -> Tensor:
+        """(L,) BARF weights w_k(alpha)."""
+        k = torch.arange(self.L, dtype=torch.float32)
+        return (1 - torch.cos(math.pi * torch.clamp(self.alpha - k, 0.0, 1.0))) / 2
+
+    def encode(self, x: Tensor) -> Tensor:
+        """(..., 3) -> (..., 3 + 6L) progressive positional encoding of ``x / bound``."""
+        xs = x / self.bound
+        freq = (2.0 ** torch.arange(self.L, dtype=x.dtype, device=x.device)) * math.pi
+        ang = xs[..., None, :] * freq[:, None]  # (..., L, 3)
+        w = self.encoding_weights().to(x)[:, None]
+        enc = torch.cat([w * torch.sin(ang), w * torch.cos(ang)], dim=-1).flatten(-2)
+        return torch.cat([xs, enc], dim=-1)
+
+    def forward(self, x: Tensor) -> Tensor:
+        out = self.net(self.encode(x))[..., 0]
+        return F.softplus(out - 2.0) * self.scale * self.inside(x)
+
+
+FIELDS.register("grid")(GridField)
+FIELDS.register("mlp")(MLPField)

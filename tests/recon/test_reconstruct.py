@@ -1,0 +1,108 @@
+"""Meshing and reconstruction from known cameras, and bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from miner_core.cameras import Camera, intrinsics, look_at
+from miner_core.errors import InputError
+from miner_core.metrics.cameras import silhouette_iou
+from miner_core.recon.fields import OccupancyField
+from miner_core.recon.mesh import extract_mesh, lattice_mesh
+from miner_core.recon.optimize import ReconConfig, reconstruct
+from miner_core.recon.score import reprojection_error
+from miner_core.render import silhouette
+
+
+def ring(n: int, size: int = 64, elevations: tuple[float, ...] = (15.0, 30.0, 45.0)) -> list[Camera]:
+    out = []
+    for k in range(n):
+        az, el = 2 * np.pi * k / n + 0.3, np.radians(elevations[k % len(elevations)])
+        eye = 2.6 * np.array([np.cos(el) * np.sin(az), np.sin(el), np.cos(el) * np.cos(az)])
+        R, t = look_at(eye, np.zeros(3))
+        out.append(Camera(R, t, intrinsics(70.0, size, size), size, size))
+    return out
+
+
+def face_views(size: int = 64) -> list[Camera]:
+    """Cameras looking at the origin along each of the six axes (a cube's hull from these is the cube)."""
+    out = []
+    for axis in np.vstack([np.eye(3), -np.eye(3)]):
+        up = np.array([0.0, 0.0, 1.0]) if abs(axis[1]) > 0.5 else None
+        R, t = look_at(3.0 * axis, np.zeros(3), up)
+        out.append(Camera(R, t, intrinsics(70.0, size, size), size, size))
+    return out
+
+
+def test_marching_cubes_sphere_area() -> None:
+    res, B, r = 96, 1.0, 0.6
+    voxel = 2 * B / res
+    ax = np.linspace(-B + voxel / 2, B - voxel / 2, res)
+    x, y, z = np.meshgrid(ax, ax, ax, indexing="ij")
+    occ = np.clip(0.5 + (r - np.sqrt(x**2 + y**2 + z**2)) / voxel, 0, 1)  # smooth analytic occupancy
+    m = lattice_mesh(occ, 0.5, B, voxel)
+    assert m is not None
+    assert abs(m.area - 4 * np.pi * r**2) / (4 * np.pi * r**2) < 0.02
+    np.testing.assert_allclose(m.centroid, 0, atol=voxel / 4)
+
+
+def test_cube_from_true_cameras() -> None:
+    cube = trimesh.creation.box(extents=(0.7, 0.7, 0.7))
+    cams = face_views() + ring(6, elevations=(-35.0, 35.0))  # the six face views and six oblique ones
+    masks = [silhouette(cube.vertices, cube.faces, c) for c in cams]
+    cfg = ReconConfig(
+        iters=400,
+        rays=512,
+        samples=32,
+        optimize_rotation=False,
+        optimize_translation=False,
+        optimize_focal=False,
+        seed=0,
+    )
+    res = reconstruct(masks, cams, cfg)
+    fm = extract_mesh(res.field, masks, res.cameras, resolution=48)
+    # volumetric IoU with the cube by point sampling of the solid that was meshed
+    pts = np.random.default_rng(0).uniform(-0.6, 0.6, (20000, 3))
+    g = fm.grid
+    idx = np.clip(np.round((pts - g.origin) / g.voxel).astype(int), 0, g.occupancy.shape[0] - 1)
+    inside_pred = g.occupancy[idx[:, 0], idx[:, 1], idx[:, 2]]
+    inside_gt = np.all(np.abs(pts) <= 0.35, axis=1)
+    iou = (inside_pred & inside_gt).sum() / (inside_pred | inside_gt).sum()
+    assert iou >= 0.9
+    assert fm.ious.mean() > 0.9
+    err = reprojection_error(res.field, masks, res.cameras, fm.ious)
+    assert err.cluster_loss < 0.1 and err.cluster_one_minus_iou < 0.1
+    for c0, c1 in zip(cams, res.cameras, strict=True):  # frozen cameras come back unchanged
+        np.testing.assert_allclose(c1.R, c0.R, atol=1e-6)
+
+
+class TestBadInput:
+    def test_errors_name_the_image(self) -> None:
+        cams = ring(3)
+        good = np.zeros((64, 64), bool)
+        good[20:40, 20:40] = True
+        with pytest.raises(InputError, match=r"b\.png: mask is 32x32 but its image is 64x64"):
+            reconstruct([good, np.zeros((32, 32), bool), good], cams, ReconConfig(iters=1), names=["a", "b.png", "c"])
+        with pytest.raises(InputError, match="c: mask is empty"):
+            reconstruct([good, good, np.zeros((64, 64), bool)], cams, ReconConfig(iters=1), names=["a", "b", "c"])
+        with pytest.raises(InputError, match="a: mask is full"):
+            reconstruct([np.ones((64, 64), bool), good, good], cams, ReconConfig(iters=1), names=["a", "b", "c"])
+        with pytest.raises(InputError, match="at least 3 views"):
+            reconstruct([good, good], cams[:2], ReconConfig(iters=1))
+
+    def test_unknown_backend(self) -> None:
+        with pytest.raises(Exception, match="valid names: grid, mlp"):
+            ReconConfig(backend="nerf")
+
+
+def test_empty_field_has_no_mesh() -> None:
+    class Empty(OccupancyField):
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            return torch.zeros(x.shape[:-1])
+
+    with pytest.raises(ValueError, match="empty"):
+        extract_mesh(Empty(1.0), [np.zeros((64, 64), bool)], ring(1), resolution=16)
+    assert silhouette_iou(np.zeros((2, 2), bool), np.zeros((2, 2), bool)) == 1.0
