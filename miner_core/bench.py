@@ -161,19 +161,20 @@ def _markdown(suite: str, result: dict[str, Any]) -> str:
         "| --- | --- | --- |",
     ]
     targets = result.get("targets", {})
-    for k, v in result["summary"].items():
+    for k, v in result["summary"].items():  # nested dicts print as "a: x, b: y"
         if isinstance(v, dict):
             val = ", ".join(f"{a}: {b:.4g}" if isinstance(b, float) else f"{a}: {b}" for a, b in v.items())
         else:
             val = f"{v:.4g}" if isinstance(v, float) else str(v)
         lines.append(f"| {k} | {val} | {targets.get(k, '')} |")
     if result.get("instances"):
-        keys = [k for k in result["instances"][0] if not isinstance(result["instances"][0][k], dict | list)]
+        keys: list[str] = []  # the union of the rows' scalar fields, in first-seen order
+        for r in result["instances"]:
+            keys += [k for k, v in r.items() if k not in keys and not isinstance(v, dict | list)]
         lines += ["", "| " + " | ".join(keys) + " |", "|" + " --- |" * len(keys)]
         for r in result["instances"]:
-            lines.append(
-                "| " + " | ".join(f"{r[k]:.4g}" if isinstance(r[k], float) else str(r[k]) for k in keys) + " |"
-            )
+            cells = (f"{r[k]:.4g}" if isinstance(r.get(k), float) else str(r.get(k, "")) for k in keys)
+            lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 

@@ -209,10 +209,11 @@ def demo(
         "instance",
         "family",
         "views",
-        "CD",
-        "F1@0.05",
-        "F1 after random similarity + CPD",
-        title="visual hull from ground-truth cameras vs the true mesh",
+        "hull CD",
+        "hull F1",
+        "F1 no BA",
+        "F1 with BA",
+        title="visual hull from true cameras; occupancy field from cameras 10 deg / 15 % off (F1@0.05)",
     )
     for r in res.rows:
         t.add_row(
@@ -221,7 +222,8 @@ def demo(
             str(r["views"]),
             f"{r['cd']:.4f}",
             f"{r['f1']:.3f}",
-            f"{r['f1_after_random_similarity_and_cpd']:.3f}",
+            f"{r['f1_perturbed_no_ba']:.3f}",
+            f"{r['f1_perturbed_ba']:.3f}",
         )
     console.print(t)
     console.print(

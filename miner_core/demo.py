@@ -1,9 +1,10 @@
 """``shapeminer demo``: what the pipeline can do today, end to end on the embedded defaults.
 
-Today (foundation): generate a synthetic world, carve each instance's visual hull from its ground-truth
-cameras and masks (the silhouette-only ceiling), score it against the true mesh, check that the CPD
-alignment undoes a random similarity applied to the hull, and draw a picture. Later stages (clustering,
-keypoints, factorization, bundle adjustment, the catalogue) replace the oracle steps as they land.
+Today: generate a synthetic world, carve each instance's visual hull from its ground-truth cameras and
+masks (the silhouette-only ceiling) and score it against the true mesh; then perturb the cameras by 10
+degrees and 15 % in focal length and reconstruct with the occupancy field, once with the cameras frozen
+and once bundle-adjusted (the supplementary's ablation), scored after CPD alignment; draw a picture.
+Later stages (clustering, keypoints, the catalogue, the flows) replace the oracle steps as they land.
 """
 
 from __future__ import annotations
@@ -15,15 +16,44 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import trimesh
 from PIL import Image
 from scipy.spatial.transform import Rotation
 
+from miner_core.cameras import Camera
 from miner_core.mesh_io import load_mesh, save_mesh
-from miner_core.metrics.shape import evaluate_shape
+from miner_core.metrics.alignment import SimilarityTransform
+from miner_core.metrics.shape import evaluate_shape, gt_normalisation
 from miner_core.oracle import oracle_scene
+from miner_core.recon.mesh import extract_mesh
+from miner_core.recon.optimize import ReconConfig, reconstruct
 from miner_core.scene import load_scene
-from miner_core.synthetic.world import SynthConfig, generate_world
+from miner_core.synthetic.world import SynthConfig, generate_world, mask_from_png
 from miner_core.viz import label, part_colors, render_mesh_views, save_grid
+
+
+def perturb_cameras(cameras: list[Camera], rng: np.random.Generator, rotation_deg: float, focal: float) -> list[Camera]:
+    """Cameras with a random rotation of about ``rotation_deg`` (R' = dR R, t kept, so the world origin
+    stays where it projects) and focal lengths scaled by a factor in [1 - focal, 1 + focal]."""
+    out = []
+    for c in cameras:
+        axis = rng.normal(size=3)
+        dR = Rotation.from_rotvec(axis / np.linalg.norm(axis) * np.radians(rotation_deg)).as_matrix()
+        K = c.K.copy()
+        k = 1.0 + rng.uniform(-focal, focal)
+        K[0, 0] *= k
+        K[1, 1] *= k
+        out.append(Camera(R=dR @ c.R, t=c.t.copy(), K=K, width=c.width, height=c.height))
+    return out
+
+
+def aligned_to_truth(mesh: trimesh.Trimesh, gt: trimesh.Trimesh, T: SimilarityTransform) -> trimesh.Trimesh:
+    """``mesh`` moved by the CPD similarity ``T`` found in ``gt``'s normalised frame, back in ``gt``'s frame
+    (so that pictures and files show it where the truth is)."""
+    center, scale = gt_normalisation(gt)
+    out = mesh.copy()
+    out.vertices = T.apply((np.asarray(mesh.vertices) - center) * scale) / scale + center
+    return out
 
 
 @dataclass
@@ -61,12 +91,22 @@ def run_demo(
         inst = scene.truth.instances[n]
         gt = load_mesh(scene.path(inst.mesh))
         hull_path = save_mesh(o.mesh, mesh_dir / f"inst_{o.instance:02d}.ply")
-        moved = o.mesh.copy()
-        T = np.eye(4)
-        T[:3, :3] = Rotation.random(random_state=int(rng.integers(1 << 31))).as_matrix() * rng.uniform(0.5, 2.0)
-        T[:3, 3] = rng.uniform(-1, 1, 3)
-        moved.apply_transform(T)
-        aligned = evaluate_shape(moved, gt, align=True)
+        ims_all = scene.images_of(o.instance)
+        masks = [mask_from_png(scene.path(im.mask)) for im in ims_all]
+        off = perturb_cameras([scene.camera(im) for im in ims_all], rng, rotation_deg=10.0, focal=0.15)
+        f1_ba: dict[str, float] = {}
+        ba_mesh = o.mesh
+        for mode, free in (("none", False), ("all", True)):
+            cfg = ReconConfig(
+                iters=400, optimize_rotation=free, optimize_translation=free, optimize_focal=free, seed=seed
+            )
+            res = reconstruct(masks, off, cfg)
+            fm = extract_mesh(res.field, masks, res.cameras)
+            score = evaluate_shape(fm.mesh, gt, align=True)
+            f1_ba[mode] = score.f1
+            if free:
+                ba_mesh = aligned_to_truth(fm.mesh, gt, score.transform)
+                ba_path = save_mesh(ba_mesh, mesh_dir / f"ba_{o.instance:02d}.ply")
         rows.append(
             {
                 "instance": o.instance,
@@ -75,16 +115,18 @@ def run_demo(
                 "cd": o.metrics.cd,
                 "f1": o.metrics.f1,
                 "f1_at": o.metrics.to_json()["f1_at"],
-                "recall_at": o.metrics.to_json()["recall_at"],
-                "f1_after_random_similarity_and_cpd": aligned.f1,
+                "f1_perturbed_no_ba": f1_ba["none"],
+                "f1_perturbed_ba": f1_ba["all"],
                 "mesh": str(hull_path),
+                "ba_mesh": str(ba_path),
             }
         )
-        ims = scene.images_of(o.instance)[:3]
+        ims = ims_all[:3]
         tiles = [label(np.asarray(Image.open(scene.path(im.file)).convert("RGB")), f"#{o.instance}") for im in ims]
         tiles.append(part_colors(np.asarray(Image.open(scene.path(ims[0].part_mask)))))
         tiles.append(label(render_mesh_views(gt, size), "truth"))
         tiles.append(label(render_mesh_views(o.mesh, size), f"hull F1 {o.metrics.f1:.2f}"))
+        tiles.append(label(render_mesh_views(ba_mesh, size), f"BA F1 {f1_ba['all']:.2f}"))
         grid.append(tiles)
         if progress:
             progress("score", n + 1, len(oracle))

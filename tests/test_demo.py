@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 from PIL import Image
 
 from miner_core.demo import run_demo
@@ -24,8 +25,9 @@ def test_demo_small(tmp_path: Path) -> None:
         assert hull.volume >= 0.95 * gt.volume
         # the reported score is the score of the mesh written to disk
         assert evaluate_shape(hull, gt, align=False).f1 == r["f1"]
-        # CPD undoes the random similarity: at least as good as the hull in place, up to sampling
-        assert r["f1_after_random_similarity_and_cpd"] >= r["f1"] - 0.05
+        assert Path(r["ba_mesh"]).is_file()
+    # bundle adjustment recovers from the perturbed cameras (the supplementary's ablation)
+    assert np.mean([r["f1_perturbed_ba"] for r in res.rows]) > np.mean([r["f1_perturbed_no_ba"] for r in res.rows])
     img = Image.open(res.picture)
     assert img.format == "PNG" and img.height >= 2 * 64
     summary = json.loads(res.summary_json.read_text())
