@@ -29,6 +29,8 @@ lint: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/shapeminer bench --suite synth
 	$(BIN)/shapeminer bench --suite metrics
+	$(BIN)/shapeminer bench --suite perturbed
+	$(BIN)/shapeminer bench --suite geometry
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

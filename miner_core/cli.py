@@ -277,7 +277,7 @@ def reconstruct(
 
 @app.command()
 def bench(
-    suite: Annotated[str, typer.Option(help="Benchmark suite: synth | metrics | geometry.")],
+    suite: Annotated[str, typer.Option(help="Benchmark suite: synth | metrics | geometry | perturbed.")],
     json_file: Annotated[Path | None, typer.Option("--json", help="Also write the JSON here.")] = None,
     out: Annotated[Path, typer.Option(help="Folder for <suite>.json and <suite>.md.")] = Path("benchmarks"),
 ) -> None:
