@@ -213,12 +213,12 @@ def bench_geometry(n_instances: int = 6) -> dict[str, Any]:
     seconds per cluster (grid; mlp on the first instance); peak memory."""
     from miner_core.geometry.factorization import measurement_matrix, rigid_factorization
     from miner_core.geometry.init import initialise_cameras
+    from miner_core.image_io import read_mask
     from miner_core.metrics.cameras import rotation_errors
     from miner_core.oracle import visual_hull
     from miner_core.recon.mesh import extract_mesh
     from miner_core.recon.optimize import ReconConfig, reconstruct
     from miner_core.synthetic.oracle_keypoints import corrupt_keypoints
-    from miner_core.synthetic.world import mask_from_png
 
     rows: list[dict[str, Any]] = []
     mlp_seconds = None
@@ -228,7 +228,7 @@ def bench_geometry(n_instances: int = 6) -> dict[str, Any]:
         for inst in chosen:
             ims = scene.images_of(inst.id)
             gt = load_mesh(scene.path(inst.mesh))
-            masks = [mask_from_png(scene.path(i.mask)) for i in ims]
+            masks = [read_mask(scene.path(i.mask)) for i in ims]
             cams = [scene.camera(i) for i in ims]
             R_gt = np.stack([c.R for c in cams])
 
@@ -319,10 +319,10 @@ def bench_perturbed(n_instances: int = 6, rotation_deg: float = 15.0, focal: flo
     scaled within +-``focal``, on the geometry world (12 views, 128 px): F1 after CPD against the visual
     hull from the true cameras."""
     from miner_core.demo import perturb_cameras
+    from miner_core.image_io import read_mask
     from miner_core.oracle import visual_hull
     from miner_core.recon.mesh import extract_mesh
     from miner_core.recon.optimize import ReconConfig, reconstruct
-    from miner_core.synthetic.world import mask_from_png
 
     rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -330,7 +330,7 @@ def bench_perturbed(n_instances: int = 6, rotation_deg: float = 15.0, focal: flo
         for inst in scene.truth.instances[:n_instances]:
             ims = scene.images_of(inst.id)
             gt = load_mesh(scene.path(inst.mesh))
-            masks = [mask_from_png(scene.path(i.mask)) for i in ims]
+            masks = [read_mask(scene.path(i.mask)) for i in ims]
             cams = [scene.camera(i) for i in ims]
             oracle = float(evaluate_shape(visual_hull(masks, cams).to_mesh(), gt, align=False).f1)
             off = perturb_cameras(cams, np.random.default_rng(inst.id), rotation_deg=rotation_deg, focal=focal)

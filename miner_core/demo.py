@@ -21,6 +21,7 @@ from PIL import Image
 from scipy.spatial.transform import Rotation
 
 from miner_core.cameras import Camera
+from miner_core.image_io import read_mask
 from miner_core.mesh_io import load_mesh, save_mesh
 from miner_core.metrics.alignment import SimilarityTransform
 from miner_core.metrics.shape import evaluate_shape, gt_normalisation
@@ -28,7 +29,7 @@ from miner_core.oracle import oracle_scene
 from miner_core.recon.mesh import extract_mesh
 from miner_core.recon.optimize import ReconConfig, reconstruct
 from miner_core.scene import load_scene
-from miner_core.synthetic.world import SynthConfig, generate_world, mask_from_png
+from miner_core.synthetic.world import SynthConfig, generate_world
 from miner_core.viz import label, part_colors, render_mesh_views, save_grid
 
 
@@ -92,7 +93,7 @@ def run_demo(
         gt = load_mesh(scene.path(inst.mesh))
         hull_path = save_mesh(o.mesh, mesh_dir / f"inst_{o.instance:02d}.ply")
         ims_all = scene.images_of(o.instance)
-        masks = [mask_from_png(scene.path(im.mask)) for im in ims_all]
+        masks = [read_mask(scene.path(im.mask)) for im in ims_all]
         off = perturb_cameras([scene.camera(im) for im in ims_all], rng, rotation_deg=10.0, focal=0.15)
         f1_ba: dict[str, float] = {}
         ba_mesh = o.mesh

@@ -20,10 +20,10 @@ from skimage.measure import marching_cubes
 
 from miner_core.cameras import Camera
 from miner_core.errors import InputError
+from miner_core.image_io import read_mask
 from miner_core.mesh_io import load_mesh
 from miner_core.metrics.shape import ShapeMetrics, evaluate_shape
 from miner_core.scene import Scene
-from miner_core.synthetic.world import mask_from_png
 
 
 @dataclass(frozen=True)
@@ -108,7 +108,7 @@ def oracle_scene(
         ims = scene.images_of(inst.id)
         if not ims:
             raise InputError(scene.root / "truth.json", f"instance {inst.id} has no images")
-        masks = [mask_from_png(scene.path(im.mask)) for im in ims]
+        masks = [read_mask(scene.path(im.mask)) for im in ims]
         hull = visual_hull(masks, [scene.camera(im) for im in ims], resolution=resolution)
         gt = load_mesh(scene.path(inst.mesh))
         mesh = hull.to_mesh()

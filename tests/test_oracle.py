@@ -39,11 +39,11 @@ def test_hull_of_a_sphere_is_tight() -> None:
 
 def test_hull_contains_the_object(world_oracle: Scene) -> None:
     sc = world_oracle
-    from miner_core.synthetic.world import mask_from_png
+    from miner_core.image_io import read_mask
 
     for inst in sc.truth.instances:
         ims = sc.images_of(inst.id)
-        grid = visual_hull([mask_from_png(sc.path(i.mask)) for i in ims], [sc.camera(i) for i in ims], resolution=64)
+        grid = visual_hull([read_mask(sc.path(i.mask)) for i in ims], [sc.camera(i) for i in ims], resolution=64)
         pts = sample_surface(load_mesh(sc.path(inst.mesh)), 2000, seed=0)
         idx = np.round((pts - grid.origin) / grid.voxel).astype(int)
         occ = np.pad(grid.occupancy, 1)

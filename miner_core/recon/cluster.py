@@ -28,11 +28,11 @@ from miner_core.cameras import Camera
 from miner_core.errors import InputError
 from miner_core.geometry.factorization import measurement_matrix, rigid_factorization
 from miner_core.geometry.init import initialise_cameras
+from miner_core.image_io import read_mask
 from miner_core.mesh_io import save_mesh
 from miner_core.recon.mesh import extract_mesh
 from miner_core.recon.optimize import ReconConfig, reconstruct
 from miner_core.recon.score import reprojection_error
-from miner_core.synthetic.world import mask_from_png
 
 IMAGE_EXTS = (".jpg", ".jpeg", ".png", ".webp", ".bmp")
 
@@ -99,7 +99,7 @@ def load_cluster(
             size = wh
         elif wh != size:
             raise InputError(img_path, f"is {wh[0]}x{wh[1]} but the cluster's images are {size[0]}x{size[1]}")
-        m = mask_from_png(_find(masks_dir, stem, (".png",), "mask"))
+        m = read_mask(_find(masks_dir, stem, (".png",), "mask"))
         if m.shape != (wh[1], wh[0]):
             raise InputError(
                 masks_dir / f"{stem}.png", f"mask is {m.shape[1]}x{m.shape[0]} but its image is {wh[0]}x{wh[1]}"

@@ -43,7 +43,9 @@ FIELDS: Registry[FieldFactory] = Registry("field backend")
 
 
 class GridField(OccupancyField):
-    """Dense grid of logits with resolution schedule ``resolutions`` (switching at equal progress steps)."""
+    """Dense grid of logits with resolution schedule ``resolutions``: level k from progress k / (1.5 n) on
+    (with three levels: 16 until 22 % of the run, 32 until 44 %, 64 for the rest), each new level the
+    trilinear upsampling of the last."""
 
     def __init__(self, bound: float, resolutions: tuple[int, ...] = (16, 32, 64), init_logit: float = -1.0) -> None:
         super().__init__(bound)

@@ -38,7 +38,8 @@ class ReconConfig:
         iters: optimisation steps.
         rays: rays per step (half foreground, half background).
         samples: samples per ray.
-        lr_field: Adam learning rate of the field.
+        lr_field: Adam learning rate of the ``grid`` field's logits.
+        lr_mlp: Adam learning rate of the ``mlp`` field's weights.
         lr_rotation / lr_translation / lr_focal: Adam learning rates of the camera groups (rotation rows,
             translation in units of the field's half-side, so that the world's scale does not matter, and
             log focal).
@@ -57,6 +58,7 @@ class ReconConfig:
     rays: int = 1024
     samples: int = 48
     lr_field: float = 0.05
+    lr_mlp: float = 5e-3
     lr_rotation: float = 2e-3
     lr_translation: float = 2e-3
     lr_focal: float = 2e-3
@@ -79,7 +81,8 @@ class ReconConfig:
 
     @property
     def field_lr(self) -> float:
-        return self.lr_field if self.backend == "grid" else min(self.lr_field, 1e-3) * 5
+        """The learning rate of the chosen backend's parameters."""
+        return self.lr_mlp if self.backend == "mlp" else self.lr_field
 
 
 @dataclass

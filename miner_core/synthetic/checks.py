@@ -14,10 +14,10 @@ import trimesh
 from numpy.typing import NDArray
 
 from miner_core.cameras import Camera
+from miner_core.image_io import read_mask
 from miner_core.mesh_io import load_mesh
 from miner_core.metrics.cameras import silhouette_iou
 from miner_core.scene import Scene
-from miner_core.synthetic.world import mask_from_png
 
 
 def raycast_silhouette(mesh: trimesh.Trimesh, cam: Camera) -> NDArray[np.bool_]:
@@ -67,5 +67,5 @@ def reprojection_check(scene: Scene, max_occlusion: float = 0.0) -> Reprojection
         m = meshes[im.instance]
         sil = raycast_silhouette(m, scene.camera(im))
         files.append(im.file)
-        ious.append(silhouette_iou(sil, mask_from_png(scene.path(im.mask))))
+        ious.append(silhouette_iou(sil, read_mask(scene.path(im.mask))))
     return ReprojectionCheck(files, np.asarray(ious))

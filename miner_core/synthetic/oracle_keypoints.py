@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from miner_core.image_io import read_mask
 from miner_core.scene import ImageTruth, Scene
-from miner_core.synthetic.world import mask_from_png
 
 
 @dataclass(frozen=True)
@@ -43,7 +43,7 @@ def corrupt_keypoints(
     vis = (kp[..., 2] > 0.5) & (rng.random(kp.shape[:2]) >= drop)
     out = vis & (rng.random(kp.shape[:2]) < outliers)
     for f, im in enumerate(images):
-        ys, xs = np.nonzero(mask_from_png(scene.path(im.mask)))
+        ys, xs = np.nonzero(read_mask(scene.path(im.mask)))
         for p in np.nonzero(out[f])[0]:
             pts[f, p] = [rng.uniform(xs.min(), xs.max()), rng.uniform(ys.min(), ys.max())]
     pts[~vis] = np.nan

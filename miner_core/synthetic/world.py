@@ -30,7 +30,6 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 import trimesh
 from numpy.typing import NDArray
@@ -327,11 +326,3 @@ def generate_world(
     tmp.write_text(json.dumps(truth, indent=1))
     tmp.replace(out / "truth.json")
     return WorldSummary(out, total, n_obj, n_junk, inst_json)
-
-
-def mask_from_png(path: Path) -> NDArray[np.bool_]:
-    """Read a mask PNG (object = nonzero) as (H, W) bool; raises InputError naming the file."""
-    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if img is None:
-        raise InputError(path, "missing or not a readable image")
-    return np.asarray(img > 127)
