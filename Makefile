@@ -31,6 +31,7 @@ bench: $(STAMP)
 	$(BIN)/shapeminer bench --suite metrics
 	$(BIN)/shapeminer bench --suite perturbed
 	$(BIN)/shapeminer bench --suite geometry
+	$(BIN)/shapeminer bench --suite features
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -19,9 +19,11 @@ from typing import Any
 
 import numpy as np
 import trimesh
+from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from miner_core import __version__
+from miner_core.cameras import Camera
 from miner_core.errors import ShapeMinerError
 from miner_core.mesh_io import load_mesh
 from miner_core.metrics.shape import evaluate_shape
@@ -180,6 +182,8 @@ def _markdown(suite: str, result: dict[str, Any]) -> str:
 
 def run_suite(suite: str, out_dir: Path = Path("benchmarks"), json_path: Path | None = None) -> dict[str, Any]:
     """Run a suite and write ``<out_dir>/<suite>.json`` (or ``json_path``) and ``<out_dir>/<suite>.md``."""
+    import miner_core.bench_features  # noqa: F401  (registers the features suite)
+
     fn = SUITES.get(suite)
     t0 = time.perf_counter()
     result = fn()
@@ -205,6 +209,16 @@ def _geometry_world(tmp: Path) -> Scene:
     return load_scene(tmp / "geo")
 
 
+def _with_focal(cam: Camera, K: NDArray[np.float64]) -> Camera:
+    """``cam`` with intrinsics ``K``, moved along its axis so that the object keeps its image size."""
+    s = float(K[0, 0] / cam.K[0, 0])
+    return Camera(R=cam.R, t=cam.t * s, K=K, width=cam.width, height=cam.height)
+
+
+def _anchors(inst: Any) -> NDArray[np.float64]:
+    return np.array([p.anchor for p in inst.parts], dtype=np.float64)
+
+
 @SUITES.register("geometry")
 def bench_geometry(n_instances: int = 6) -> dict[str, Any]:
     """The geometry core on a fixed world (12 views, 128 px): oracle hull F1; F1 with the true cameras;
@@ -212,7 +226,7 @@ def bench_geometry(n_instances: int = 6) -> dict[str, Any]:
     outliers), then bundle adjusted (ablation: none / motion + translation / all); rotation errors;
     seconds per cluster (grid; mlp on the first instance); peak memory."""
     from miner_core.geometry.factorization import measurement_matrix, rigid_factorization
-    from miner_core.geometry.init import initialise_cameras
+    from miner_core.geometry.init import PerspectiveInit, initialise_cameras, refine_keypoints
     from miner_core.image_io import read_mask
     from miner_core.metrics.cameras import rotation_errors
     from miner_core.oracle import visual_hull
@@ -258,6 +272,15 @@ def bench_geometry(n_instances: int = 6) -> dict[str, Any]:
             row["rotation_error_keypoint_refined_deg"] = rotation_errors(
                 np.stack([c.R for c in refined.cameras]), R_gt[keep]
             ).median_deg
+            # diagnostic: the keypoints' own optimum, refined from the true poses (assumed focal, depth
+            # rescaled to keep each image's scale, no prior): how well these keypoints can fix rotations at all
+            truth_init = PerspectiveInit(
+                [_with_focal(cams[k], init.cameras[0].K) for k in keep], _anchors(inst)[good_pts], np.zeros(len(keep))
+            )
+            from_truth = refine_keypoints(truth_init, W, fact.inliers, prior=0.0)
+            row["rotation_error_keypoint_optimum_from_truth_deg"] = rotation_errors(
+                np.stack([c.R for c in from_truth.cameras]), R_gt[keep]
+            ).median_deg
             row["rejected_entries"] = int(fact.rejected.sum())
             row["outliers_injected"] = int(kp.outlier[keep][:, good_pts].sum())
             ms = [masks[k] for k in keep]
@@ -292,6 +315,11 @@ def bench_geometry(n_instances: int = 6) -> dict[str, Any]:
         if ok
         else None,
         "rotation_error_ba_median_deg": float(np.median([r["rotation_error_ba_deg"] for r in ok])) if ok else None,
+        "rotation_error_keypoint_optimum_from_truth_median_deg": float(
+            np.median([r["rotation_error_keypoint_optimum_from_truth_deg"] for r in ok])
+        )
+        if ok
+        else None,
         "rotation_error_keypoint_refined_median_deg": float(
             np.median([r["rotation_error_keypoint_refined_deg"] for r in ok])
         )

@@ -98,19 +98,36 @@ def check_device(s: Settings) -> Check:
 
 
 def check_weights(s: Settings) -> Check:
-    """Whether the backbone is known and its weights are on disk (missing weights are a warning)."""
-    try:
-        path = find_weights(s.backbone, s.weights_dir)
-    except UnknownNameError as e:
-        return Check("backbone", FAIL, str(e))
+    """Whether the backbone is known and its weights are on disk (missing weights are a warning: the run
+    falls back to the weights-free stand-in, or fails when ``strict``)."""
+    from miner_core.features.backbones import BACKBONES
+
+    if s.backbone not in BACKBONES:
+        return Check("backbone", FAIL, str(UnknownNameError("backbone", s.backbone, BACKBONES.names())))
+    if s.backbone == "silhouette":
+        return Check("backbone", OK, "silhouette: the weights-free stand-in (no pretrained features)")
+    path = find_weights(s.backbone, s.weights_dir)
     if path is None:
-        return Check("backbone", WARN, missing_weights_message(s.backbone, s.weights_dir))
+        then = "runs will fail (strict)" if s.strict else "runs fall back to the silhouette stand-in"
+        return Check("backbone", WARN, f"{missing_weights_message(s.backbone, s.weights_dir)}; {then}")
     return Check("backbone", OK, f"{s.backbone}: weights found at {path}")
+
+
+def check_masks(s: Settings) -> Check:
+    """Whether the mask method is known and, for IS-Net, its ONNX model is on disk."""
+    from miner_core.features.masks import MASKERS
+
+    if s.mask_method not in MASKERS:
+        return Check("masks", FAIL, str(UnknownNameError("mask method", s.mask_method, MASKERS.names())))
+    if s.mask_method == "isnet" and not s.isnet_model.is_file():
+        then = "runs will fail (strict)" if s.strict else "runs fall back to grabcut"
+        return Check("masks", WARN, f"IS-Net model not found at {s.isnet_model} (set SHAPEMINER_ISNET_MODEL); {then}")
+    return Check("masks", OK, f"{s.mask_method}" + (f": {s.isnet_model}" if s.mask_method == "isnet" else ""))
 
 
 def run_checks(s: Settings) -> list[Check]:
     """All checks, in report order."""
-    return [check_database(s.database_url), check_store(s), check_device(s), check_weights(s)]
+    return [check_database(s.database_url), check_store(s), check_device(s), check_weights(s), check_masks(s)]
 
 
 def settings_source(name: str) -> str:

@@ -37,3 +37,7 @@ class UnknownNameError(ShapeMinerError, KeyError):
 
     def __str__(self) -> str:  # KeyError would quote the message
         return str(self.args[0])
+
+
+class WeightsMissingError(ShapeMinerError):
+    """A backbone's weights file could not be found or fetched; the message says which file to put where."""

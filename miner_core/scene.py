@@ -17,11 +17,13 @@ from miner_core.errors import InputError
 
 
 class PartTruth(BaseModel):
-    """A part of an instance: id (1-based, as in the part masks), name, anchor (object frame)."""
+    """A part of an instance: id (1-based, as in the part masks), name, anchor and bounding-box centre
+    (object frame; they differ for a non-convex part, whose anchor is the surface point nearest the centre)."""
 
     id: int
     name: str
     anchor: list[float]
+    center: list[float] | None = None
     faces: list[int] = []
 
 

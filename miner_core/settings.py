@@ -41,6 +41,11 @@ class Settings(BaseSettings):
     weights_dir: Path = Field(DEFAULT_DATA_DIR / "weights", description="Local folder searched for weights.")
     device: str = Field("auto", description="Torch device: auto, cpu, cuda or cuda:N.")
     seed: int = Field(0, description="Seed of every random choice in a run.")
+    mask_method: str = Field("isnet", description="Foreground masks: provided | isnet | saliency | grabcut.")
+    isnet_model: Path = Field(
+        DEFAULT_DATA_DIR / "weights" / "isnet-general-use.onnx", description="IS-Net ONNX model file."
+    )
+    strict: bool = Field(False, description="Fail instead of falling back (backbone weights or IS-Net model missing).")
 
     @field_validator("device")
     @classmethod

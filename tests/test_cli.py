@@ -14,7 +14,7 @@ import trimesh
 
 from miner_core.mesh_io import save_mesh
 
-COMMANDS = ["synth", "evaluate", "oracle", "doctor", "demo", "bench", "version", "reconstruct"]
+COMMANDS = ["synth", "evaluate", "oracle", "doctor", "demo", "bench", "version", "reconstruct", "embed", "cluster"]
 
 
 def run(*args: str, cwd: Path | None = None, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from miner_core.doctor import FAIL, OK, WARN, check_database, check_store, check_weights, run_checks
+from miner_core.doctor import FAIL, OK, WARN, check_database, check_masks, check_store, check_weights, run_checks
 from miner_core.settings import Settings
 
 PG_URL = os.environ.get("SHAPEMINER_TEST_PG_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
@@ -67,9 +67,22 @@ def test_weights(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     (hub / "dinov2_vits14_pretrain.pth").write_bytes(b"x")
     assert check_weights(Settings(weights_dir=tmp_path / "none", backbone="dinov2_vits14")).status == OK
     unknown = check_weights(Settings(backbone="resnet"))
-    assert unknown.status == FAIL and "valid names" in unknown.detail
+    assert unknown.status == FAIL and "valid names" in unknown.detail and "silhouette" in unknown.detail
+    assert check_weights(Settings(backbone="silhouette")).status == OK
+    strict = check_weights(Settings(weights_dir=tmp_path / "none", backbone="dino_vitb16", strict=True))
+    assert strict.status == WARN and "fail" in strict.detail
+
+
+def test_masks(tmp_path: Path) -> None:
+    missing = check_masks(Settings(isnet_model=tmp_path / "isnet.onnx"))
+    assert missing.status == WARN and "isnet.onnx" in missing.detail and "grabcut" in missing.detail
+    (tmp_path / "isnet.onnx").write_bytes(b"x")
+    assert check_masks(Settings(isnet_model=tmp_path / "isnet.onnx")).status == OK
+    assert check_masks(Settings(mask_method="grabcut")).status == OK
+    unknown = check_masks(Settings(mask_method="u2net"))
+    assert unknown.status == FAIL and "provided" in unknown.detail
 
 
 def test_run_checks_order(tmp_path: Path) -> None:
     s = Settings(database_url=f"sqlite:///{tmp_path}/c.db", store_url=f"file://{tmp_path}/s", device="cpu")
-    assert [c.name for c in run_checks(s)] == ["database", "store", "device", "backbone"]
+    assert [c.name for c in run_checks(s)] == ["database", "store", "device", "backbone", "masks"]

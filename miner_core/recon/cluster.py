@@ -8,7 +8,11 @@ File formats (cameras in the OpenCV convention, world-to-camera, each image's pi
 * cameras: ``{"images": [{"file", "R": 3x3, "t": 3, "K": 3x3}]}``
 * keypoints: ``{"images": [{"file", "points": [[u, v] or null, ...]}]}`` (the same point order in every image)
 
-The images of the cluster are those the file lists; masks match images by file stem.
+The images of the cluster are those the file lists; masks match images by file stem. With neither file,
+every image of the folder is in the cluster and the keypoints come from the co-part stage
+(:mod:`miner_core.features.copart`) on the configured backbone (the weights-free stand-in when its
+weights are missing, recorded in the report); images with fewer than 3 keypoints are left out (listed in
+the report with the reason) and points seen in fewer than 2 images are dropped.
 """
 
 from __future__ import annotations
@@ -110,6 +114,25 @@ def load_cluster(
     return stems, masks, size[0], size[1]
 
 
+def copart_keypoints_listing(
+    folder: Path, stems: list[str], masks: list[NDArray[np.bool_]], backbone: Any
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Keypoints of the cluster's images from the co-part stage, as a keypoints listing, and what to report."""
+    from miner_core.features.copart import keypoints_from_backbone
+    from miner_core.image_io import read_rgb
+
+    imgs = [read_rgb(_find(folder, st, IMAGE_EXTS, "image")) for st in stems]
+    kp = keypoints_from_backbone(imgs, backbone, masks)
+    listing = {
+        "images": [
+            {"file": st, "points": [None if not np.isfinite(p).all() else [float(p[0]), float(p[1])] for p in row]}
+            for st, row in zip(stems, kp.points, strict=True)
+        ]
+    }
+    info = {"segments": kp.copart.n_segments, "kept_segments": kp.copart.kept.tolist(), "backbone": backbone.name}
+    return listing, info
+
+
 def reconstruct_cluster(
     folder: Path,
     out: Path,
@@ -119,16 +142,49 @@ def reconstruct_cluster(
     keypoints_file: Path | None = None,
     z: float = 5.0,
     progress: Callable[[int, int, float], None] | None = None,
+    backbone: Any = None,
+    fallbacks: list[dict[str, Any]] | None = None,
 ) -> ClusterOutputs:
-    """Reconstruct one cluster and write its outputs to ``out`` (see the module docstring)."""
-    if (cameras_file is None) == (keypoints_file is None):
-        raise InputError("--cameras/--keypoints", "give exactly one of them")
+    """Reconstruct one cluster and write its outputs to ``out`` (see the module docstring). ``backbone``
+    (a :class:`~miner_core.features.backbones.Backbone`) is needed when neither file is given."""
+    if cameras_file is not None and keypoints_file is not None:
+        raise InputError("--cameras/--keypoints", "give at most one of them")
     src = cameras_file or keypoints_file
-    assert src is not None
-    listing = _read_json(src)
     masks_dir = masks_dir or folder.parent / "masks"
-    stems, masks, width, height = load_cluster(folder, masks_dir, listing, src)
+    left_out: list[dict[str, str]] = []
+    copart_info: dict[str, Any] = {}
     t0 = time.perf_counter()
+    if src is None:
+        if backbone is None:
+            raise InputError("--backbone", "co-part keypoints need a backbone")
+        from miner_core.image_io import list_images
+
+        src = folder
+        all_listing = {"images": [{"file": p.name} for p in list_images(folder)]}
+        if not all_listing["images"]:
+            raise InputError(folder, "no images in this folder")
+        stems, masks, width, height = load_cluster(folder, masks_dir, all_listing, folder)
+        listing, copart_info = copart_keypoints_listing(folder, stems, masks, backbone)
+        arr = np.array([[[np.nan, np.nan] if p is None else p for p in e["points"]] for e in listing["images"]])
+        seen = np.isfinite(arr).all(2)
+        good_pts = seen.sum(0) >= 2
+        keep = [i for i in range(len(stems)) if seen[i, good_pts].sum() >= 3]
+        for i in sorted(set(range(len(stems))) - set(keep)):
+            left_out.append({"file": stems[i], "reason": f"{int(seen[i, good_pts].sum())} co-part keypoints (need 3)"})
+        if len(keep) < 3:
+            raise InputError(folder, f"only {len(keep)} images have 3 or more co-part keypoints; need 3")
+        listing = {
+            "images": [
+                {"file": stems[i], "points": [listing["images"][i]["points"][p] for p in np.nonzero(good_pts)[0]]}
+                for i in keep
+            ]
+        }
+        stems, masks = [stems[i] for i in keep], [masks[i] for i in keep]
+        keypoints_listing: dict[str, Any] | None = listing
+    else:
+        listing = _read_json(src)
+        stems, masks, width, height = load_cluster(folder, masks_dir, listing, src)
+        keypoints_listing = listing if keypoints_file is not None else None
     init_info: dict[str, Any] = {}
     if cameras_file is not None:
         cams = [
@@ -143,8 +199,9 @@ def reconstruct_cluster(
         ]
         init_info["source"] = "cameras"
     else:
+        assert keypoints_listing is not None
         rows = []
-        for e in listing["images"]:
+        for e in keypoints_listing["images"]:
             pts = e.get("points")
             if not isinstance(pts, list):
                 raise InputError(src, f"{e['file']}: missing 'points'")
@@ -169,7 +226,10 @@ def reconstruct_cluster(
         init = initialise_cameras(fact, W, width, height, z=z)
         cams = init.cameras
         init_info = {
-            "source": "keypoints",
+            "source": "keypoints" if keypoints_file is not None else "copart",
+            **copart_info,
+            "left_out": left_out,
+            "fallbacks": fallbacks or [],
             "rejected_entries": int(fact.rejected.sum()),
             "factorization_residual_px": fact.residuals.tolist(),
             "reflected": init.reflected,

@@ -13,7 +13,7 @@
 ``truth.json``: ``{"images": [{"file", "mask", "part_mask", "instance" (null for junk), "R", "t", "K",
 "keypoints": [[u, v, visible], ...] (one per part of the instance, in part order), "occluded_fraction",
 "watermark"}], "instances": [{"id", "family", "mesh", "parts_mesh", "variant",
-"parts": [{"id", "name", "anchor", "faces"}]}],
+"parts": [{"id", "name", "anchor", "center", "faces"}]}],
 "config": {...}}``. Cameras are OpenCV world-to-camera (``x_cam = R x + t``, pixel ``K x_cam / z``) in the
 image's pixel frame with pixel centres at integers (:mod:`miner_core.cameras`). World frame: y up.
 Part anchors are the centres of the parts' bounding boxes (object frame), or for a non-convex part (a
@@ -136,6 +136,13 @@ def part_anchor(mesh: trimesh.Trimesh) -> NDArray[np.float64]:
         return np.asarray(c)
     closest, _, _ = trimesh.proximity.closest_point(mesh, c[None])
     return np.asarray(closest[0])
+
+
+def part_center(inst: Instance, p: int) -> NDArray[np.float64]:
+    """(3,) the centre of part ``p``'s (0-based) bounding box in the normalised object frame."""
+    a, b = inst.face_ranges()[p]
+    v = np.asarray(inst.mesh.vertices)[np.asarray(inst.mesh.faces)[a:b].ravel()]
+    return np.asarray((v.min(0) + v.max(0)) / 2.0)
 
 
 def build_instance(spec: ObjectSpec, instance_id: int) -> Instance:
@@ -314,7 +321,13 @@ def generate_world(
             "variant": inst.variant,
             "texture_mode": inst_tex_mode[inst.id],
             "parts": [
-                {"id": p + 1, "name": n, "anchor": inst.anchors[p].tolist(), "faces": list(inst.face_ranges()[p])}
+                {
+                    "id": p + 1,
+                    "name": n,
+                    "anchor": inst.anchors[p].tolist(),
+                    "center": part_center(inst, p).tolist(),
+                    "faces": list(inst.face_ranges()[p]),
+                }
                 for p, n in enumerate(inst.part_names)
             ],
         }

@@ -78,7 +78,9 @@ def test_keypoints_path(tmp_path: Path) -> None:
 def test_bad_inputs(small_world: Scene, tmp_path: Path) -> None:
     folder = small_world.root / "images"
     cams = cameras_file(small_world, tmp_path / "c.json")
-    with pytest.raises(InputError, match="exactly one"):
+    with pytest.raises(InputError, match="at most one"):
+        reconstruct_cluster(folder, tmp_path / "o", ReconConfig(iters=1), cameras_file=cams, keypoints_file=cams)
+    with pytest.raises(InputError, match="need a backbone"):
         reconstruct_cluster(folder, tmp_path / "o", ReconConfig(iters=1))
     bad = tmp_path / "nan.json"
     ims = small_world.images_of(0)
@@ -99,3 +101,27 @@ def test_bad_inputs(small_world: Scene, tmp_path: Path) -> None:
         "reconstruct", "--folder", str(folder), "--cameras", str(tmp_path / "absent.json"), "--out", str(tmp_path / "o")
     )
     assert r.returncode == 1 and "absent.json: missing" in r.stderr
+
+
+def test_copart_keypoints_path(tmp_path: Path) -> None:
+    """Neither file: co-part keypoints of the folder's images (the stand-in backbone here) -> factorization
+    -> bundle adjustment; the report says where the keypoints came from."""
+    generate_world(SynthConfig(shapes=1, views=8, size=96, seed=5, families=["chair"]), tmp_path / "w")
+    out = tmp_path / "o"
+    r = run(
+        "reconstruct",
+        "--folder",
+        str(tmp_path / "w" / "images"),
+        "--backbone",
+        "silhouette",
+        "--out",
+        str(out),
+        "--iters",
+        "120",
+    )
+    assert r.returncode == 0, r.stderr
+    init = json.loads((out / "report.json").read_text())["init"]
+    assert init["source"] == "copart" and init["backbone"] == "silhouette" and init["fallbacks"] == []
+    assert len(init["perspective_residual_px"]) + len(init["left_out"]) == 8
+    assert all("co-part keypoints" in x["reason"] for x in init["left_out"])
+    assert (out / "mesh.ply").is_file()

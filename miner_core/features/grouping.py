@@ -1,0 +1,110 @@
+"""Group a folder of images by shape: masks -> embeddings -> clustering (the front of the mining flow).
+
+:func:`group_folder` is what ``shapeminer cluster`` runs; its :class:`Grouping` is written as
+``{"images": [{"file", "cluster"}], "clusters": [{"id", "size", "files"}], "threshold", "sweep",
+"backbone", "fallbacks", "skipped"}`` (cluster ids by decreasing size; null for an image in no usable
+cluster or skipped).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from miner_core.errors import InputError
+from miner_core.features.backbones import Fallback, resolve_backbone
+from miner_core.features.cluster import ClusterConfig, ClusteringResult, cluster_embeddings
+from miner_core.features.collection import load_collection
+from miner_core.features.embed import Embeddings, embed_collection
+from miner_core.features.masks import resolve_masker
+
+Progress = Callable[[str, int, int], None]
+
+
+@dataclass
+class Grouping:
+    """Clusters of a folder with everything needed to audit them."""
+
+    names: list[str]
+    clustering: ClusteringResult
+    backbone: str
+    fallbacks: list[Fallback] = field(default_factory=list)
+    skipped: list[tuple[str, str]] = field(default_factory=list)
+
+    def cluster_of(self) -> dict[str, int | None]:
+        """File name -> cluster id (None: no usable cluster)."""
+        return {n: (int(c) if c >= 0 else None) for n, c in zip(self.names, self.clustering.labels, strict=True)}
+
+    def to_json(self) -> dict[str, Any]:
+        of = self.cluster_of()
+        images = [{"file": n, "cluster": of[n]} for n in self.names]
+        images += [{"file": n, "cluster": None, "skipped": r} for n, r in self.skipped]
+        clusters = [
+            {"id": k, "size": len(files), "files": files}
+            for k in range(self.clustering.n_clusters)
+            for files in [[n for n in self.names if of[n] == k]]
+        ]
+        return {
+            "images": images,
+            "clusters": clusters,
+            "threshold": self.clustering.threshold,
+            "method": self.clustering.method,
+            "sweep": [asdict(s) for s in self.clustering.sweep],
+            "backbone": self.backbone,
+            "fallbacks": [asdict(f) for f in self.fallbacks],
+            "skipped": [{"file": n, "reason": r} for n, r in self.skipped],
+        }
+
+
+def group_folder(
+    folder: Path,
+    mask_dir: Path | None = None,
+    embeddings: Path | None = None,
+    backbone: str = "dino_vits8",
+    weights: Path | None = None,
+    weights_dir: Path = Path("shapeminer-data/weights"),
+    device: str = "cpu",
+    augmentations: int = 10,
+    mask_method: str | None = None,
+    mask_options: dict[str, Any] | None = None,
+    strict: bool = False,
+    cluster: ClusterConfig | None = None,
+    seed: int = 0,
+    progress: Progress | None = None,
+) -> Grouping:
+    """Cluster the images of ``folder`` (see the module docstring).
+
+    With ``embeddings`` (an .npz of :class:`~miner_core.features.embed.Embeddings`), nothing is embedded.
+    Otherwise the backbone is resolved (falling back to the stand-in, recorded, unless ``strict``); masks
+    come from ``mask_dir``, else from ``mask_method`` when given, else -- for the stand-in, which needs
+    silhouettes -- from the mask method ``isnet`` (falling back to ``grabcut``, recorded).
+    """
+    cfg = cluster or ClusterConfig()
+    fallbacks: list[Fallback] = []
+    if embeddings is not None:
+        emb = Embeddings.load(embeddings)
+        name = f"embeddings file {embeddings}"
+    else:
+        rb = resolve_backbone(backbone, weights, weights_dir, device, strict=strict)
+        if rb.fallback is not None:
+            fallbacks.append(rb.fallback)
+        name = rb.backbone.name
+        masker = None
+        if mask_dir is None and (mask_method is not None or name == "silhouette"):
+            opts = {"backbone": rb.backbone, "device": device, **(mask_options or {})}
+            rm = resolve_masker(mask_method or "isnet", strict=strict, **opts)
+            masker = rm.masker
+            if rm.fallback is not None:
+                fallbacks.append(rm.fallback)
+        col = load_collection(
+            folder, mask_dir, masker, progress=(lambda d, t: progress("masks", d, t)) if progress else None
+        )
+        emb = embed_collection(
+            col, rb.backbone, augmentations, seed, progress=(lambda d, t: progress("embed", d, t)) if progress else None
+        )
+    if len(emb.names) == 0:
+        raise InputError(folder, "nothing to cluster")
+    res = cluster_embeddings(emb.embeddings, cfg)
+    return Grouping(emb.names, res, name, fallbacks, emb.skipped)

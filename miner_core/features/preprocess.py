@@ -1,0 +1,87 @@
+"""Backbone input preprocessing: resize the shorter side and centre-crop to the model size, optional
+masking, ImageNet normalisation.
+
+Frames: images are (H, W, 3) uint8 RGB arrays, row = y (down), column = x (right); tensors are
+(B, 3, S, S) float32. An image already S x S is not resampled. Masking sets background pixels to the
+ImageNet mean colour, i.e. exactly 0 after normalisation (the stand-in backbone reads the silhouette back
+from that).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+from miner_core.errors import InputError
+
+IMAGENET_MEAN = np.array([0.485, 0.456, 0.406])
+IMAGENET_STD = np.array([0.229, 0.224, 0.225])
+MEAN_RGB_U8 = tuple(round(255 * float(v)) for v in IMAGENET_MEAN)
+
+
+def resize_crop(img: NDArray, size: int, nearest: bool = False) -> NDArray:
+    """(H, W[, C]) -> (size, size[, C]): shorter side to ``size`` (area / bilinear, or nearest for masks),
+    then the centre crop. Returned unchanged when already ``size`` x ``size``."""
+    h, w = img.shape[:2]
+    if (h, w) == (size, size):
+        return img
+    if min(h, w) < 1:
+        raise InputError("image", f"empty image of shape {img.shape}")
+    scale = size / min(h, w)
+    nh, nw = max(size, round(h * scale)), max(size, round(w * scale))
+    interp = cv2.INTER_NEAREST if nearest else (cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
+    src = img.astype(np.uint8) if img.dtype == bool else img
+    r = cv2.resize(src, (nw, nh), interpolation=interp)
+    y0, x0 = (nh - size) // 2, (nw - size) // 2
+    out = r[y0 : y0 + size, x0 : x0 + size]
+    return out.astype(bool) if img.dtype == bool else out
+
+
+def apply_mask(img: NDArray[np.uint8], mask: NDArray[np.bool_]) -> NDArray[np.uint8]:
+    """Background pixels (mask False) set to the (rounded) ImageNet mean colour, for pictures; the
+    backbone input is masked exactly by :func:`to_tensor`."""
+    if img.shape[:2] != mask.shape:
+        raise InputError("mask", f"mask of shape {mask.shape} does not match image of shape {img.shape[:2]}")
+    out = img.copy()
+    out[~mask] = MEAN_RGB_U8
+    return out
+
+
+def to_tensor(images: list[NDArray[np.uint8]], masks: list[NDArray[np.bool_] | None] | None = None) -> torch.Tensor:
+    """List of (S, S, 3) uint8 RGB -> (B, 3, S, S) float32, ``(x / 255 - mean) / std`` (ImageNet). Where a
+    mask is given, its background is set to exactly 0 (the mean colour); no uint8 pixel maps to exactly 0
+    in every channel, so the silhouette can be read back as ``x != 0``."""
+    arr = np.stack(images).astype(np.float64) / 255.0
+    norm = (arr - IMAGENET_MEAN) / IMAGENET_STD
+    if masks is not None:
+        if len(masks) != len(images):
+            raise InputError("masks", f"{len(masks)} masks for {len(images)} images")
+        for i, m in enumerate(masks):
+            if m is None:
+                continue
+            if m.shape != arr.shape[1:3]:
+                raise InputError("mask", f"mask of shape {m.shape} does not match image of shape {arr.shape[1:3]}")
+            norm[i][~m] = 0.0
+    return torch.from_numpy(norm.transpose(0, 3, 1, 2).astype(np.float32))
+
+
+def crop_frame(height: int, width: int, size: int) -> tuple[float, float, float, float]:
+    """The axis-aligned map of :func:`resize_crop`: ``(sx, sy, x0, y0)`` such that a model-input pixel
+    (u, v) is the original pixel ``((u + x0 + 0.5) / sx - 0.5, (v + y0 + 0.5) / sy - 0.5)`` (pixel centres
+    at integers in both frames)."""
+    if (height, width) == (size, size):
+        return 1.0, 1.0, 0.0, 0.0
+    scale = size / min(height, width)
+    nh, nw = max(size, round(height * scale)), max(size, round(width * scale))
+    return nw / width, nh / height, float((nw - size) // 2), float((nh - size) // 2)
+
+
+def to_original(uv: NDArray[np.float64], height: int, width: int, size: int) -> NDArray[np.float64]:
+    """(N, 2) model-input pixel coordinates -> (N, 2) coordinates in the original ``height`` x ``width`` image."""
+    sx, sy, x0, y0 = crop_frame(height, width, size)
+    out = np.asarray(uv, dtype=np.float64).copy()
+    out[:, 0] = (out[:, 0] + x0 + 0.5) / sx - 0.5
+    out[:, 1] = (out[:, 1] + y0 + 0.5) / sy - 0.5
+    return out
