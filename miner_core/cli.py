@@ -204,8 +204,9 @@ def demo(
     from miner_core.settings import Settings
 
     target = out or Settings().data_dir / "demo"
+    st = _settings()
     with _progress() as update:
-        res = run_demo(target, shapes=shapes, views=views, size=size, seed=seed, progress=update)
+        res = run_demo(target, shapes=shapes, views=views, size=size, seed=seed, progress=update, backbone=st.backbone)
     t = Table(
         "instance",
         "family",
@@ -226,9 +227,16 @@ def demo(
             f"{r['f1_perturbed_no_ba']:.3f}",
             f"{r['f1_perturbed_ba']:.3f}",
         )
+    c = res.clustering
+    used = c["backbone"] + (f" (fallback from {c['fallbacks'][0]['requested']})" if c["fallbacks"] else "")
+    console.print(
+        f"clustering ({used}): {c['clusters']} clusters holding {c['clustered']} of {c['images']} images at "
+        f"threshold {c['threshold']:g}; NMI {c['nmi']:.3f}, ARI {c['ari']:.3f} against the instances"
+    )
     console.print(t)
     console.print(
-        f"world:   {res.world_dir}\nmeshes:  {res.mesh_dir}\npicture: {res.picture}\nsummary: {res.summary_json}"
+        f"world:   {res.world_dir}\nmeshes:  {res.mesh_dir}\npicture: {res.picture}\nclusters: {res.clusters_picture}\n"
+        f"summary: {res.summary_json}"
     )
 
 
@@ -317,16 +325,20 @@ def embed(
 ) -> None:
     """Embed a folder: z = [max, mean, min] of the CLS features of N augmentations of each image (paper Eq. 1)."""
     from miner_core.features.backbones import resolve_backbone
-    from miner_core.features.collection import load_collection
     from miner_core.features.embed import embed_collection
+    from miner_core.features.grouping import collection_for
 
     st = _settings()
-    rb = resolve_backbone(backbone or st.backbone, weights, st.weights_dir, st.resolved_device(), strict=st.strict)
-    if rb.fallback is not None:
-        err_console.print(f"warning: {rb.fallback.requested} unavailable; using {rb.fallback.used}", markup=False)
-    col = load_collection(folder, masks)
+    device = st.resolved_device()
+    rb = resolve_backbone(backbone or st.backbone, weights, st.weights_dir, device, strict=st.strict)
+    fallbacks = [rb.fallback] if rb.fallback is not None else []
     with _progress() as update:
+        col, mask_fallbacks = collection_for(
+            folder, rb.backbone, masks, None, {"model": st.isnet_model, "device": device}, st.strict, update
+        )
         emb = embed_collection(col, rb.backbone, augmentations, seed, progress=lambda d, t: update("embed", d, t))
+    for f in fallbacks + mask_fallbacks:
+        err_console.print(f"warning: {f.component} {f.requested} unavailable; used {f.used}", markup=False)
     emb.save(out)
     for name, reason in emb.skipped:
         err_console.print(f"skipped {name}: {reason}", markup=False, highlight=False)

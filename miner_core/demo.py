@@ -66,6 +66,8 @@ class DemoResult:
     mesh_dir: Path
     picture: Path
     summary_json: Path
+    clustering: dict[str, Any]
+    clusters_picture: Path
 
 
 def run_demo(
@@ -75,8 +77,11 @@ def run_demo(
     size: int = 128,
     seed: int = 0,
     progress: Callable[[str, int, int], None] | None = None,
+    backbone: str = "silhouette",
 ) -> DemoResult:
-    """Run the demo into ``out_dir`` (world/, hulls/, demo.png, summary.json)."""
+    """Run the demo into ``out_dir`` (world/, hulls/, demo.png, clusters.png, summary.json): shape
+    clustering of the world's images with ``backbone`` (falling back to the stand-in, recorded), then per
+    instance the visual hull and bundle adjustment from perturbed cameras."""
     world = out_dir / "world"
     generate_world(
         SynthConfig(shapes=shapes, views=views, size=size, seed=seed),
@@ -84,6 +89,7 @@ def run_demo(
         progress=(lambda d, t: progress("synth", d, t)) if progress else None,
     )
     scene = load_scene(world)
+    clustering, clusters_picture = _cluster_demo(scene, out_dir, min(5, views), seed, backbone, progress)
     oracle = oracle_scene(scene, progress=(lambda d, t: progress("visual hull", d, t)) if progress else None)
     mesh_dir = out_dir / "hulls"
     rng = np.random.default_rng(seed)
@@ -140,8 +146,58 @@ def run_demo(
                 "instances": rows,
                 "mean_f1": float(np.mean([r["f1"] for r in rows])),
                 "mean_cd": float(np.mean([r["cd"] for r in rows])),
+                "clustering": clustering,
             },
             indent=1,
         )
     )
-    return DemoResult(rows, world, mesh_dir, picture, summary)
+    return DemoResult(rows, world, mesh_dir, picture, summary, clustering, clusters_picture)
+
+
+def _cluster_demo(
+    scene: Any,
+    out_dir: Path,
+    min_size: int,
+    seed: int,
+    backbone: str,
+    progress: Callable[[str, int, int], None] | None,
+) -> tuple[dict[str, Any], Path]:
+    """Cluster the world's images (masks given), score against the instances, draw one row per cluster."""
+    from miner_core.features.cluster import ClusterConfig
+    from miner_core.features.grouping import group_folder
+    from miner_core.metrics.clustering import clustering_scores
+
+    g = group_folder(
+        scene.root / "images",
+        mask_dir=scene.root / "masks",
+        backbone=backbone,
+        cluster=ClusterConfig(min_size=min_size),
+        seed=seed,
+        progress=progress,
+    )
+    truth = {Path(im.file).name: im.instance for im in scene.truth.images}
+    of = g.cluster_of()
+    sc = clustering_scores([truth[n] for n in g.names], [of[n] for n in g.names])
+    rows = []
+    for k in range(g.clustering.n_clusters):
+        members = [n for n in g.names if of[n] == k][:8]
+        rows.append(
+            [
+                label(np.asarray(Image.open(scene.root / "images" / n).convert("RGB")), f"c{k} #{truth[n]}")
+                for n in members
+            ]
+        )
+    picture = save_grid(rows or [[np.zeros((scene.size, scene.size, 3), np.uint8)]], out_dir / "clusters.png")
+    info = {
+        "backbone": g.backbone,
+        "fallbacks": [f.__dict__ for f in g.fallbacks],
+        "threshold": g.clustering.threshold,
+        "clusters": g.clustering.n_clusters,
+        "clustered": int((g.clustering.labels >= 0).sum()),
+        "images": len(g.names),
+        "nmi": sc.nmi,
+        "ari": sc.ari,
+        "purity": sc.purity,
+        "cluster_of": of,
+    }
+    return info, picture

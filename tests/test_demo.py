@@ -6,10 +6,12 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 from PIL import Image
 
 from miner_core.demo import run_demo
 from miner_core.mesh_io import load_mesh
+from miner_core.metrics.clustering import clustering_scores
 from miner_core.metrics.shape import evaluate_shape
 from miner_core.scene import load_scene
 
@@ -32,3 +34,13 @@ def test_demo_small(tmp_path: Path) -> None:
     assert img.format == "PNG" and img.height >= 2 * 64
     summary = json.loads(res.summary_json.read_text())
     assert len(summary["instances"]) == 2
+    c = summary["clustering"]
+    assert c == res.clustering and c["backbone"] == "silhouette" and c["images"] == 12
+    # the reported scores are those of the reported labels
+    truth = {Path(im.file).name: im.instance for im in scene.truth.images}
+    files = sorted(c["cluster_of"])
+    again = clustering_scores([truth[f] for f in files], [c["cluster_of"][f] for f in files])
+    assert again.nmi == pytest.approx(c["nmi"], rel=1e-12) and c["clustered"] == sum(
+        v is not None for v in c["cluster_of"].values()
+    )
+    assert Image.open(res.clusters_picture).format == "PNG"

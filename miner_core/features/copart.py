@@ -15,14 +15,13 @@ Steps, for the F images of one cluster:
   4. per image, the bounding-box centre of each kept segment's cells is a keypoint, missing where the
      segment is absent or has fewer than ``min_cells`` cells.
 
-Frames: a cell (row r, column c) of the grid covers model-input pixels from ``c * stride`` to
-``c * stride + patch - 1``; its centre is ``(c * stride + (patch - 1) / 2, r * stride + (patch - 1) / 2)``
-in (u, v) = (x right, y down) with pixel centres at integers. :func:`keypoints_from_backbone` maps them
-back to each original image.
+Frames: cells and their centres as in :mod:`miner_core.features.grid`, in model-input pixels;
+:func:`keypoints_from_backbone` maps the keypoints back to each original image.
 """
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
@@ -33,7 +32,10 @@ from sklearn.cluster import KMeans
 
 from miner_core.errors import InputError
 from miner_core.features.backbones import Backbone
+from miner_core.features.grid import cell_centres
 from miner_core.features.preprocess import resize_crop, to_original, to_tensor
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -157,7 +159,7 @@ def copart_segments(
                 continue
             r_mid = (rr.min() + rr.max()) / 2.0
             c_mid = (cc.min() + cc.max()) / 2.0
-            pts[i, p] = [c_mid * stride + (patch - 1) / 2.0, r_mid * stride + (patch - 1) / 2.0]
+            pts[i, p] = [cell_centres(c_mid, patch, stride), cell_centres(r_mid, patch, stride)]
     return CopartResult(seg, kept, votes.astype(np.int64), pts, K)
 
 
@@ -182,8 +184,15 @@ def keypoints_from_backbone(
     the images are masked first (the paper masks LAION images with IS-Net before part segmentation)."""
     cfg = cfg or CopartConfig()
     size, patch = backbone.image_size, backbone.patch_size
-    stride = cfg.stride if cfg.stride is not None and patch % cfg.stride == 0 else patch
-    if (size - patch) % stride:
+    stride = cfg.stride or patch
+    if patch % stride or (size - patch) % stride:
+        log.warning(
+            "stride %d does not fit %s (patch %d, input %d px); using the patch size",
+            stride,
+            backbone.name,
+            patch,
+            size,
+        )
         stride = patch
     prepared = [resize_crop(img, size) for img in images]
     pmasks: list[NDArray[np.bool_] | None] = (

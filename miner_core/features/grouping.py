@@ -14,9 +14,9 @@ from pathlib import Path
 from typing import Any
 
 from miner_core.errors import InputError
-from miner_core.features.backbones import Fallback, resolve_backbone
+from miner_core.features.backbones import Backbone, Fallback, resolve_backbone
 from miner_core.features.cluster import ClusterConfig, ClusteringResult, cluster_embeddings
-from miner_core.features.collection import load_collection
+from miner_core.features.collection import Collection, load_collection
 from miner_core.features.embed import Embeddings, embed_collection
 from miner_core.features.masks import resolve_masker
 
@@ -58,6 +58,31 @@ class Grouping:
         }
 
 
+def collection_for(
+    folder: Path,
+    backbone: Backbone,
+    mask_dir: Path | None = None,
+    mask_method: str | None = None,
+    mask_options: dict[str, Any] | None = None,
+    strict: bool = False,
+    progress: Progress | None = None,
+) -> tuple[Collection, list[Fallback]]:
+    """Read ``folder`` with the masks ``backbone`` needs: from ``mask_dir``; else from ``mask_method`` when
+    given; else, for the stand-in (which reads silhouettes), from ``isnet`` (falling back to ``grabcut``,
+    recorded); else unmasked."""
+    fallbacks: list[Fallback] = []
+    masker = None
+    if mask_dir is None and (mask_method is not None or backbone.name == "silhouette"):
+        rm = resolve_masker(mask_method or "isnet", strict=strict, backbone=backbone, **(mask_options or {}))
+        masker = rm.masker
+        if rm.fallback is not None:
+            fallbacks.append(rm.fallback)
+    col = load_collection(
+        folder, mask_dir, masker, progress=(lambda d, t: progress("masks", d, t)) if progress else None
+    )
+    return col, fallbacks
+
+
 def group_folder(
     folder: Path,
     mask_dir: Path | None = None,
@@ -91,16 +116,10 @@ def group_folder(
         if rb.fallback is not None:
             fallbacks.append(rb.fallback)
         name = rb.backbone.name
-        masker = None
-        if mask_dir is None and (mask_method is not None or name == "silhouette"):
-            opts = {"backbone": rb.backbone, "device": device, **(mask_options or {})}
-            rm = resolve_masker(mask_method or "isnet", strict=strict, **opts)
-            masker = rm.masker
-            if rm.fallback is not None:
-                fallbacks.append(rm.fallback)
-        col = load_collection(
-            folder, mask_dir, masker, progress=(lambda d, t: progress("masks", d, t)) if progress else None
+        col, mask_fallback = collection_for(
+            folder, rb.backbone, mask_dir, mask_method, {"device": device, **(mask_options or {})}, strict, progress
         )
+        fallbacks += mask_fallback
         emb = embed_collection(
             col, rb.backbone, augmentations, seed, progress=(lambda d, t: progress("embed", d, t)) if progress else None
         )

@@ -32,6 +32,7 @@ import torch
 from numpy.typing import NDArray
 
 from miner_core.errors import InputError
+from miner_core.features.grid import cell_centres, cell_means, grid_shape
 
 LAYOUT = 8
 DESCRIPTOR_DIM = 64 + LAYOUT * LAYOUT
@@ -96,8 +97,7 @@ def silhouette_descriptor(mask: NDArray[np.bool_]) -> NDArray[np.float64]:
 
 def dense_descriptor(mask: NDArray[np.bool_], patch: int, stride: int) -> NDArray[np.float64]:
     """(H, W) bool silhouette -> (h, w, 8) per-cell features on the patch grid (see module docstring)."""
-    H, W = mask.shape
-    h, w = (H - patch) // stride + 1, (W - patch) // stride + 1
+    h, w = grid_shape(mask.shape[0], mask.shape[1], patch, stride)
     m8 = mask.astype(np.uint8)
     out = np.zeros((h, w, 8))
     out[..., 7] = 1.0
@@ -115,16 +115,10 @@ def dense_descriptor(mask: NDArray[np.bool_], patch: int, stride: int) -> NDArra
     c2, s2 = mag * np.cos(ang), mag * np.sin(ang)
 
     def pool(a: NDArray) -> NDArray[np.float64]:
-        # mean over each patch x patch cell at the given stride, by an integral image
-        ii = cv2.integral(np.ascontiguousarray(a, dtype=np.float64))
-        r0 = np.arange(h) * stride
-        c0 = np.arange(w) * stride
-        A = ii[r0[:, None] + patch, c0[None, :] + patch] - ii[r0[:, None], c0[None, :] + patch]
-        A = A - ii[r0[:, None] + patch, c0[None, :]] + ii[r0[:, None], c0[None, :]]
-        return np.asarray(A / (patch * patch))
+        return cell_means(a, patch, stride)
 
-    centres_y = np.arange(h) * stride + (patch - 1) / 2.0
-    centres_x = np.arange(w) * stride + (patch - 1) / 2.0
+    centres_y = cell_centres(np.arange(h), patch, stride)
+    centres_x = cell_centres(np.arange(w), patch, stride)
     out[..., 0] = ((centres_x[None, :] - cx) / rms) * np.ones((h, 1))
     out[..., 1] = ((centres_y[:, None] - cy) / rms) * np.ones((1, w))
     out[..., 2] = pool(dt) * 4.0

@@ -32,13 +32,13 @@ from miner_core.cameras import Camera
 from miner_core.errors import InputError
 from miner_core.geometry.factorization import measurement_matrix, rigid_factorization
 from miner_core.geometry.init import initialise_cameras
-from miner_core.image_io import read_mask
+from miner_core.image_io import IMAGE_EXTENSIONS, read_mask
 from miner_core.mesh_io import save_mesh
 from miner_core.recon.mesh import extract_mesh
 from miner_core.recon.optimize import ReconConfig, reconstruct
 from miner_core.recon.score import reprojection_error
 
-IMAGE_EXTS = (".jpg", ".jpeg", ".png", ".webp", ".bmp")
+IMAGE_EXTS = IMAGE_EXTENSIONS
 
 
 @dataclass

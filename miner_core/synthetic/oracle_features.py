@@ -17,28 +17,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from miner_core.errors import InputError
+from miner_core.features.grid import cell_means
 from miner_core.scene import ImageTruth, Scene
-
-
-def cell_means(a: NDArray[np.floating], patch: int, stride: int) -> NDArray[np.float64]:
-    """(H, W[, C]) -> (h, w[, C]) means over patch x patch cells at ``stride`` (integral images)."""
-    arr = np.asarray(a, dtype=np.float64)
-    squeeze = arr.ndim == 2
-    if squeeze:
-        arr = arr[..., None]
-    H, W, C = arr.shape
-    h, w = (H - patch) // stride + 1, (W - patch) // stride + 1
-    r, c = np.arange(h) * stride, np.arange(w) * stride
-    out = np.empty((h, w, C))
-    for k in range(C):
-        ii = cv2.integral(np.ascontiguousarray(arr[..., k]))
-        out[..., k] = (
-            ii[r[:, None] + patch, c[None, :] + patch]
-            - ii[r[:, None], c[None, :] + patch]
-            - ii[r[:, None] + patch, c[None, :]]
-            + ii[r[:, None], c[None, :]]
-        ) / (patch * patch)
-    return out[..., 0] if squeeze else out
 
 
 def part_features(
