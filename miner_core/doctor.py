@@ -24,26 +24,27 @@ class Check:
 
 
 def check_database(url: str) -> Check:
-    """Connect and run ``SELECT 1``; a SQLite file's folder is created first."""
-    from sqlalchemy import create_engine, text
-    from sqlalchemy.engine import make_url
+    """Connect and run ``SELECT 1`` (a SQLite file's folder is created first), then compare the catalogue's
+    migration revision with the code's (behind it is a warning: run ``shapeminer db upgrade``)."""
+    from miner_core.catalogue.db import CatalogueError, check_reachable, current_revision, head_revision, make_engine
 
     shown = mask_url_password(url)
     try:
-        u = make_url(url)
-    except Exception as e:
-        return Check("database", FAIL, f"{shown}: not a database URL ({e})")
-    if u.get_backend_name() == "sqlite" and u.database and u.database != ":memory:":
-        Path(u.database).parent.mkdir(parents=True, exist_ok=True)
-    try:
-        engine = create_engine(u, connect_args={"connect_timeout": 5} if u.get_backend_name() == "postgresql" else {})
-        with engine.connect() as conn:
-            conn.execute(text("SELECT 1"))
+        engine = make_engine(url)
+        check_reachable(engine)
+        rev = current_revision(engine)
         engine.dispose()
-    except Exception as e:
+    except CatalogueError as e:
+        return Check("database", FAIL, str(e).replace("database unreachable", "cannot connect"))
+    except Exception as e:  # a driver missing, a malformed option
         msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         return Check("database", FAIL, f"{shown}: cannot connect ({msg})")
-    return Check("database", OK, f"{shown}: reachable")
+    if rev != head_revision():
+        where = f"{shown}: reachable; catalogue at revision {rev or 'none'}, code at {head_revision()}"
+        if url.startswith("sqlite"):
+            return Check("database", OK, f"{where}; migrations are applied to a SQLite file on first use")
+        return Check("database", WARN, f"{where}; run `shapeminer db upgrade`")
+    return Check("database", OK, f"{shown}: reachable; catalogue at revision {rev}")
 
 
 def check_store(s: Settings) -> Check:

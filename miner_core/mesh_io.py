@@ -51,3 +51,27 @@ def save_mesh(mesh: trimesh.Trimesh, path: str | Path) -> Path:
     mesh.export(tmp, file_type=ext)
     tmp.replace(p)
     return p
+
+
+EXPORT_FORMATS = ("glb", "ply", "obj")
+
+
+def encode_mesh(mesh: trimesh.Trimesh, fmt: str) -> bytes:
+    """``mesh`` as the bytes of a GLB, PLY (binary) or OBJ file."""
+    if fmt not in EXPORT_FORMATS:
+        raise InputError("--format", f"must be one of {', '.join(EXPORT_FORMATS)}, got {fmt!r}")
+    data = mesh.export(file_type=fmt)
+    return data.encode() if isinstance(data, str) else bytes(data)
+
+
+def decode_mesh(data: bytes, fmt: str, source: str = "mesh") -> trimesh.Trimesh:
+    """The mesh in ``data`` (a GLB, PLY or OBJ file's bytes); InputError naming ``source`` when unreadable."""
+    import io
+
+    try:
+        loaded = trimesh.load(io.BytesIO(data), file_type=fmt, force="mesh", process=False)
+    except Exception as e:  # trimesh raises many kinds on corrupt data
+        raise InputError(source, f"not a readable {fmt.upper()} mesh ({type(e).__name__}: {e})") from None
+    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
+        raise InputError(source, "does not contain a triangle mesh")
+    return loaded

@@ -62,3 +62,20 @@ def save_grid(rows: list[list[NDArray[np.uint8]]], path: str | Path, pad: int = 
     p.parent.mkdir(parents=True, exist_ok=True)
     Image.fromarray(np.concatenate(strips, axis=0)).save(p)
     return p
+
+
+def turntable_pngs(mesh: trimesh.Trimesh, size: int = 128, frames: int = 4) -> list[bytes]:
+    """PNG bytes of ``frames`` grey renders of ``mesh`` (normalised to unit size, centred) at evenly spaced
+    azimuths, rendered on the CPU: the catalogue's thumbnails."""
+    m = mesh.copy()
+    lo, hi = m.bounds
+    m.apply_translation(-(lo + hi) / 2.0)
+    m.apply_scale(1.0 / max(float(np.max(hi - lo)), 1e-12))
+    out = []
+    for k in range(frames):
+        img = render_mesh_views(m, size, (35.0 + 360.0 * k / frames,))
+        ok, buf = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+        if not ok:
+            raise RuntimeError("PNG encoding failed")
+        out.append(buf.tobytes())
+    return out

@@ -14,7 +14,20 @@ import trimesh
 
 from miner_core.mesh_io import save_mesh
 
-COMMANDS = ["synth", "evaluate", "oracle", "doctor", "demo", "bench", "version", "reconstruct", "embed", "cluster"]
+COMMANDS = [
+    "synth",
+    "evaluate",
+    "oracle",
+    "doctor",
+    "demo",
+    "bench",
+    "version",
+    "reconstruct",
+    "embed",
+    "cluster",
+    "db",
+    "store",
+]
 
 
 def run(*args: str, cwd: Path | None = None, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:

@@ -20,7 +20,22 @@ def test_sqlite_default_is_reachable(tmp_path: Path) -> None:
 
 def test_postgres_reachable() -> None:
     c = check_database(PG_URL)
-    assert c.status == OK, c.detail
+    assert c.status in (OK, WARN) and "reachable" in c.detail, c.detail
+
+
+@pytest.mark.postgres
+def test_postgres_revision(postgres_url: str) -> None:
+    from miner_core.catalogue.db import make_engine, upgrade
+    from miner_core.catalogue.models import Base
+
+    engine = make_engine(postgres_url)
+    Base.metadata.drop_all(engine)
+    with engine.begin() as conn:
+        conn.exec_driver_sql("DROP TABLE IF EXISTS alembic_version")
+    behind = check_database(postgres_url)
+    assert behind.status == WARN and "revision none" in behind.detail and "shapeminer db upgrade" in behind.detail
+    upgrade(engine)
+    assert check_database(postgres_url).status == OK
 
 
 def test_postgres_wrong_port_fails_with_masked_password() -> None:

@@ -1,0 +1,118 @@
+"""Query commands over a filed catalogue, on SQLite and PostgreSQL: shapes list/show/export, runs list."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from miner_core.catalogue.db import make_engine, open_catalogue, upgrade
+from miner_core.catalogue.filing import (
+    ClusterRecord,
+    ImageRecord,
+    PoseRecord,
+    ShapeRecord,
+    ensure_run,
+    file_cluster,
+    file_images,
+)
+from miner_core.mesh_io import decode_mesh, encode_mesh
+from miner_core.store.file import FileStore
+from miner_core.viz import turntable_pngs
+from tests.catalogue.test_catalogue import db_url  # noqa: F401  (the sqlite / postgres fixture)
+from tests.test_cli import run
+
+
+def file_world(db: str, store_url: str) -> dict[str, float]:
+    """Two runs: 'chairs' (prompt "office chair", two shapes, one accepted) and 'mugs' (one shape)."""
+    if not db.startswith("sqlite"):
+        upgrade(make_engine(db))
+    factory = open_catalogue(db)
+    store = FileStore(store_url)
+    losses = {}
+    for run_name, prompt, shapes in (
+        ("chairs", "office chair", [(0.02, True), (0.30, False)]),
+        ("mugs", "mug", [(0.05, True)]),
+    ):
+        rid = ensure_run(factory, run_name, "prompt", prompt=prompt)
+        for label, (loss, ok) in enumerate(shapes):
+            names = [f"{run_name}/{label}/{i}.jpg" for i in range(5)]
+            ims = [ImageRecord(f"https://ex.org/{n}", hashlib.sha256(n.encode()).hexdigest()) for n in names]
+            file_images(factory, rid, ims)
+            K = [[60.0, 0.0, 31.5], [0.0, 60.0, 31.5], [0.0, 0.0, 1.0]]
+            mesh = trimesh.creation.icosphere(subdivisions=2, radius=0.3 + 0.1 * label)
+            rec = ShapeRecord(
+                meshes={"glb": encode_mesh(mesh, "glb"), "ply": encode_mesh(mesh, "ply")},
+                reprojection_loss=loss,
+                one_minus_iou=loss * 2,
+                accepted=ok,
+                field_backend="grid",
+                thumbnails=turntable_pngs(mesh, 32, 2),
+                poses=[PoseRecord(im.sha256, np.eye(3).tolist(), [0.0, 0.0, 2.5], K) for im in ims],
+            )
+            file_cluster(factory, store, rid, ClusterRecord(label, 0.6, [im.sha256 for im in ims], rec))
+            losses[f"{run_name}/{label}"] = loss
+    return losses
+
+
+def test_list_show_export_and_runs(db_url: str, tmp_path: Path) -> None:  # noqa: F811
+    store_url = f"file://{tmp_path}/store"
+    file_world(db_url, store_url)
+    env = {"SHAPEMINER_DATABASE_URL": db_url, "SHAPEMINER_STORE_URL": store_url}
+
+    def listed(*args: str) -> list[dict]:
+        r = run("shapes", "list", "--json", *args, env=env)
+        assert r.returncode == 0, r.stderr
+        return list(json.loads(r.stdout))
+
+    everything = listed()
+    assert [s["reprojection_loss"] for s in everything] == [0.02, 0.05, 0.30]  # best first
+    assert {s["run"] for s in listed("--prompt", "CHAIR")} == {"chairs"}
+    assert [s["reprojection_loss"] for s in listed("--accepted")] == [0.02, 0.05]
+    assert [s["reprojection_loss"] for s in listed("--max-error", "0.04")] == [0.02]
+    assert [s["run"] for s in listed("--run", "mugs")] == ["mugs"]
+    table = run("shapes", "list", env={**env, "COLUMNS": "200"})  # wide enough that rich does not wrap cells
+    assert table.returncode == 0 and "office chair" in table.stdout
+
+    sid = everything[0]["id"]
+    r = run("shapes", "show", str(sid), env=env)
+    assert r.returncode == 0, r.stderr
+    detail = json.loads(r.stdout)
+    assert (
+        len(detail["poses"]) == 5 and detail["poses"][0]["t"] == [0.0, 0.0, 2.5] and len(detail["thumbnail_keys"]) == 2
+    )
+
+    store = FileStore(store_url)
+    r = run("shapes", "export", str(sid), "--format", "glb", "--out", str(tmp_path / "s.glb"), env=env)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "s.glb").read_bytes() == store.get(detail["mesh_keys"]["glb"])  # stored bytes, untouched
+    r = run("shapes", "export", str(sid), "--format", "obj", "--out", str(tmp_path / "s.obj"), env=env)
+    assert r.returncode == 0, r.stderr  # not stored: converted
+    sphere = decode_mesh((tmp_path / "s.obj").read_bytes(), "obj")
+    assert len(sphere.faces) == 320 and np.allclose(np.linalg.norm(sphere.vertices, axis=1), 0.3, atol=1e-5)
+
+    r = run("runs", "list", "--json", env=env)
+    assert r.returncode == 0, r.stderr
+    runs = {x["name"]: x for x in json.loads(r.stdout)}
+    assert runs["chairs"]["shapes"] == 2 and runs["chairs"]["images"] == 10 and runs["mugs"]["clusters"] == 1
+
+
+def test_missing_shape_and_bad_format(tmp_path: Path) -> None:
+    env = {"SHAPEMINER_DATABASE_URL": f"sqlite:///{tmp_path}/c.db", "SHAPEMINER_STORE_URL": f"file://{tmp_path}/s"}
+    r = run("shapes", "show", "42", env=env)
+    assert r.returncode == 1 and "shape 42: no such shape" in r.stderr
+    r = run("shapes", "export", "1", "--format", "fbx", "--out", str(tmp_path / "x"), env=env)
+    assert r.returncode == 2 and "--format" in r.stderr
+
+
+def test_turntable_thumbnails_differ_by_azimuth() -> None:
+    # an L of two boxes: no rotational symmetry about the vertical axis, so every frame differs
+    a = trimesh.creation.box(extents=(1.0, 0.2, 0.3))
+    b = trimesh.creation.box(extents=(0.2, 0.6, 0.3))
+    b.apply_translation((0.4, 0.4, 0.0))
+    frames = turntable_pngs(trimesh.util.concatenate([a, b]), 48, 4)
+    assert len(frames) == 4 and all(f.startswith(b"\x89PNG") for f in frames)
+    assert len(set(frames)) == 4
