@@ -32,6 +32,7 @@ bench: $(STAMP)
 	$(BIN)/shapeminer bench --suite perturbed
 	$(BIN)/shapeminer bench --suite geometry
 	$(BIN)/shapeminer bench --suite features
+	$(BIN)/shapeminer bench --suite acquire
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -543,8 +543,62 @@ def runs_list(as_json: Annotated[bool, typer.Option("--json", help="Print a JSON
 
 
 @app.command()
+def acquire(
+    out: Annotated[Path, typer.Option("--out", help="Output folder (images/<sha256>.jpg).")],
+    report: Annotated[Path, typer.Option("--report", help="Report JSON (also the resume state).")],
+    prompt: Annotated[str | None, typer.Option(help="Text prompt for a search source.")] = None,
+    source: Annotated[str, typer.Option(help="Source for --prompt: clip-retrieval | wikimedia.")] = "clip-retrieval",
+    endpoint: Annotated[str | None, typer.Option(help="Service endpoint (default: the setting / public one).")] = None,
+    num_images: Annotated[int, typer.Option(min=1, max=100_000, help="Images to ask the source for.")] = 200,
+    urls: Annotated[Path | None, typer.Option(help="URL list: .txt, .csv, .tsv, .jsonl or .parquet.")] = None,
+    folder: Annotated[Path | None, typer.Option(help="Folder of images (recursive).")] = None,
+    to_store: Annotated[bool, typer.Option("--store/--no-store", help="Also put images in the object store.")] = True,
+    keep_originals: Annotated[bool, typer.Option(help="Also store the downloaded bytes as they came.")] = False,
+) -> None:
+    """Acquire images by prompt, URL list or folder: every item ends ok, duplicate, skipped or failed."""
+    from miner_core.acquire.download import DownloadConfig
+    from miner_core.acquire.download import acquire as run_acquire
+    from miner_core.acquire.guard import HostGuard
+    from miner_core.acquire.sources import SOURCES
+    from miner_core.store.base import open_store
+
+    st = _settings()
+    given = [x is not None for x in (prompt, urls, folder)]
+    if sum(given) != 1:
+        raise typer.BadParameter(
+            "give exactly one of --prompt, --urls, --folder", param_hint="--prompt/--urls/--folder"
+        )
+    guard = HostGuard(st.download_allow_hosts.split(","))
+    if prompt is not None:
+        if source not in ("clip-retrieval", "wikimedia"):
+            raise typer.BadParameter("clip-retrieval or wikimedia", param_hint="--source")
+        ep = endpoint or (st.knn_endpoint if source == "clip-retrieval" else None)
+        items = SOURCES.get(source)(prompt, num_images, **({"endpoint": ep} if ep else {}))
+    elif urls is not None:
+        items = SOURCES.get("urls")(urls)
+    else:
+        assert folder is not None
+        items = SOURCES.get("folder")(folder)
+    cfg = DownloadConfig(
+        concurrency=st.download_concurrency,
+        per_host=st.download_per_host,
+        contact=st.contact,
+        keep_originals=keep_originals,
+    )
+    store = open_store(st.store_url) if to_store else None
+    with _progress() as update:
+        rep = run_acquire(items, out, report, guard, store, cfg, progress=lambda d, c: update("acquire", d, d))
+    counts = rep.counts()
+    console.print(
+        ", ".join(f"{k} {counts.get(k, 0)}" for k in ("ok", "duplicate", "skipped", "failed")) + f" -> {report}"
+    )
+
+
+@app.command()
 def bench(
-    suite: Annotated[str, typer.Option(help="Benchmark suite: synth | metrics | geometry | perturbed | features.")],
+    suite: Annotated[
+        str, typer.Option(help="Benchmark suite: synth | metrics | geometry | perturbed | features | acquire.")
+    ],
     json_file: Annotated[Path | None, typer.Option("--json", help="Also write the JSON here.")] = None,
     out: Annotated[Path, typer.Option(help="Folder for <suite>.json and <suite>.md.")] = Path("benchmarks"),
 ) -> None:

@@ -45,6 +45,13 @@ class Settings(BaseSettings):
     isnet_model: Path = Field(
         DEFAULT_DATA_DIR / "weights" / "isnet-general-use.onnx", description="IS-Net ONNX model file."
     )
+    download_allow_hosts: str = Field(
+        "", description="host:port entries (comma-separated) the downloader may reach although not public."
+    )
+    download_concurrency: int = Field(16, ge=1, le=256, description="Parallel downloads.")
+    download_per_host: int = Field(4, ge=1, le=64, description="Parallel downloads per host.")
+    contact: str = Field("shapeminer@example.org", description="Contact in the downloader's User-Agent.")
+    knn_endpoint: str = Field("https://knn.laion.ai/knn-service", description="clip-retrieval kNN service.")
     strict: bool = Field(False, description="Fail instead of falling back (backbone weights or IS-Net model missing).")
 
     @field_validator("device")

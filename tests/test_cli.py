@@ -27,6 +27,9 @@ COMMANDS = [
     "cluster",
     "db",
     "store",
+    "shapes",
+    "runs",
+    "acquire",
 ]
 
 

@@ -1,0 +1,1 @@
+"""Image acquisition: sources (folder, URL lists, text prompts) and a safe, resumable downloader."""

@@ -1,0 +1,97 @@
+"""Checking and decoding downloaded bytes: magic bytes, Pillow decoding with a decompression-bomb guard,
+EXIF orientation, RGB conversion, minimum size, resize policy, perceptual hash.
+
+Accepted: JPEG, PNG, WebP and GIF (first frame). CMYK, L, LA, P (palette), RGBA and others become RGB
+(transparency composited on white). Frames: (H, W, 3) uint8, row = y.
+"""
+
+from __future__ import annotations
+
+import io
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from PIL import Image, ImageOps
+
+MAGIC = {
+    "jpeg": (b"\xff\xd8\xff",),
+    "png": (b"\x89PNG\r\n\x1a\n",),
+    "gif": (b"GIF87a", b"GIF89a"),
+    "webp": (b"RIFF",),  # plus "WEBP" at offset 8
+}
+
+
+class Refused(Exception):
+    """Bytes that are not a usable image; the message is the recorded reason."""
+
+
+def sniff(data: bytes) -> str:
+    """The image format named by the magic bytes; Refused when none matches."""
+    for fmt, prefixes in MAGIC.items():
+        if any(data.startswith(p) for p in prefixes) and (fmt != "webp" or data[8:12] == b"WEBP"):
+            return fmt
+    raise Refused("not a JPEG, PNG, WebP or GIF file (magic bytes)")
+
+
+@dataclass(frozen=True)
+class Decoded:
+    """A decoded image: RGB pixels, the original format and size, and the 64-bit perceptual hash (hex)."""
+
+    rgb: NDArray[np.uint8]
+    format: str
+    original_size: tuple[int, int]
+    phash: str
+    unchanged: bool = False  # an RGB JPEG kept as it came: its original bytes can be stored as they are
+
+
+def decode(data: bytes, min_side: int = 64, max_pixels: int = 40_000_000, max_side: int | None = 1024) -> Decoded:
+    """Decode ``data`` (see the module docstring); ``max_pixels`` is the bomb guard, checked from the header
+    before any pixel is decoded; ``max_side`` (None: keep) downsizes the longer side."""
+    import imagehash
+
+    fmt = sniff(data)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", Image.DecompressionBombWarning)
+            opened = Image.open(io.BytesIO(data))
+            w, h = opened.size
+            if w * h > max_pixels:
+                raise Refused(f"decompression bomb guard: {w}x{h} exceeds {max_pixels} pixels")
+            opened.seek(0)  # first frame of a GIF
+            opened.load()
+    except Refused:
+        raise
+    except (Image.DecompressionBombError, Image.DecompressionBombWarning) as e:
+        raise Refused(f"decompression bomb guard: {e}") from None
+    except Exception as e:  # Pillow raises many kinds on truncated or corrupt files
+        raise Refused(f"cannot decode {fmt.upper()} ({type(e).__name__}: {e})") from None
+    rotated = opened.getexif().get(0x0112, 1) not in (0, 1)
+    unchanged = fmt == "jpeg" and opened.mode == "RGB" and not rotated
+    im: Image.Image = ImageOps.exif_transpose(opened) or opened
+    if im.mode in ("RGBA", "LA") or (im.mode == "P" and "transparency" in im.info):
+        rgba = im.convert("RGBA")
+        bg = Image.new("RGBA", rgba.size, (255, 255, 255, 255))
+        im = Image.alpha_composite(bg, rgba).convert("RGB")
+    else:
+        im = im.convert("RGB")
+    if min(im.size) < min_side:
+        raise Refused(f"too small: {im.size[0]}x{im.size[1]} (minimum side {min_side})")
+    if max_side is not None and max(im.size) > max_side:
+        unchanged = False
+        s = max_side / max(im.size)
+        im = im.resize((max(1, round(im.size[0] * s)), max(1, round(im.size[1] * s))), Image.Resampling.LANCZOS)
+    return Decoded(np.asarray(im, dtype=np.uint8), fmt, (w, h), str(imagehash.phash(im)), unchanged)
+
+
+def encode_jpeg(rgb: NDArray[np.uint8], quality: int = 95) -> bytes:
+    """RGB pixels as JPEG bytes (what the store keeps after the resize policy)."""
+    buf = io.BytesIO()
+    Image.fromarray(rgb).save(buf, format="JPEG", quality=quality)
+    return buf.getvalue()
+
+
+def phash_distance(a: str, b: str) -> int:
+    """Hamming distance between two hex perceptual hashes."""
+    return int(bin(int(a, 16) ^ int(b, 16)).count("1"))

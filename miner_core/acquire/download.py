@@ -1,0 +1,234 @@
+"""The downloader: many URLs, concurrently, each ending with a recorded status and reason.
+
+Statuses: ``ok`` (decoded, stored, written to ``out/images/<sha256>.jpg``: the original bytes of an RGB
+JPEG that needed no change, else a re-encoded JPEG), ``duplicate`` (the same bytes,
+or a perceptual hash within ``near_duplicate_bits`` of an image already kept, under another URL),
+``skipped`` (blocked by the SSRF guard, opted out) and ``failed`` (network, HTTP, size, type, decode).
+A thread pool fetches with at most ``per_host`` connections per host; work is submitted in a bounded
+window, so memory stays bounded whatever the number of URLs. The report (``{"items": [...], "counts"}``)
+is rewritten atomically as results arrive; a rerun with the same report fetches nothing that ended
+``ok``, ``duplicate`` or ``skipped`` (``failed`` URLs are tried again).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import threading
+from collections import Counter
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from urllib.parse import urlsplit
+
+import httpx
+
+from miner_core import __version__
+from miner_core.acquire.decode import Refused, decode, encode_jpeg, phash_distance
+from miner_core.acquire.fetch import FetchConfig, fetch
+from miner_core.acquire.guard import HostGuard
+from miner_core.store.base import Store
+
+FINAL = ("ok", "duplicate", "skipped")
+
+
+@dataclass(frozen=True)
+class Item:
+    """A URL (or a local file path, for folder sources) to acquire, with what its source knows of it."""
+
+    url: str
+    caption: str | None = None
+    licence: str | None = None
+    attribution: str | None = None
+
+
+@dataclass
+class Result:
+    """One line of the report."""
+
+    url: str
+    status: str
+    reason: str | None = None
+    sha256: str | None = None
+    path: str | None = None
+    store_key: str | None = None
+    phash: str | None = None
+    width: int | None = None
+    height: int | None = None
+    caption: str | None = None
+    licence: str | None = None
+    attribution: str | None = None
+
+
+@dataclass(frozen=True)
+class DownloadConfig:
+    """Options of :func:`acquire`."""
+
+    concurrency: int = 16
+    per_host: int = 4
+    min_side: int = 64
+    max_side: int | None = 1024
+    max_pixels: int = 40_000_000
+    near_duplicate_bits: int = 4
+    keep_originals: bool = False
+    contact: str = "shapeminer@example.org"
+    fetch: FetchConfig = field(default_factory=FetchConfig)
+
+    @property
+    def user_agent(self) -> str:
+        return f"ShapeMiner/{__version__} (+{self.contact})"
+
+
+@dataclass
+class Report:
+    """All results, by URL, in first-seen order."""
+
+    items: dict[str, Result] = field(default_factory=dict)
+
+    def counts(self) -> dict[str, int]:
+        return dict(Counter(r.status for r in self.items.values()))
+
+    def to_json(self) -> dict[str, object]:
+        return {"items": [asdict(r) for r in self.items.values()], "counts": self.counts()}
+
+    def save(self, path: Path) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(json.dumps(self.to_json(), indent=1))
+        tmp.replace(path)
+
+    @classmethod
+    def load(cls, path: Path) -> Report:
+        if not path.is_file():
+            return cls()
+        data = json.loads(path.read_text())
+        return cls({d["url"]: Result(**d) for d in data.get("items", [])})
+
+
+class _Dedupe:
+    def __init__(self, report: Report) -> None:
+        self.lock = threading.Lock()
+        self.sha = {r.sha256: r.url for r in report.items.values() if r.status == "ok" and r.sha256}
+        self.phash = [(r.phash, r.url) for r in report.items.values() if r.status == "ok" and r.phash]
+
+    def claim(self, sha: str, phash: str, bits: int, url: str) -> str | None:
+        """None when new (and now claimed), else the reason it is a duplicate."""
+        with self.lock:
+            if sha in self.sha:
+                return f"same bytes as {self.sha[sha]}"
+            for other, u in self.phash:
+                if phash_distance(other, phash) <= bits:
+                    return f"near duplicate of {u} (perceptual hash)"
+            self.sha[sha] = url
+            self.phash.append((phash, url))
+            return None
+
+
+def _local(url: str) -> Path | None:
+    if url.startswith("file://"):
+        return Path(url[len("file://") :])
+    return Path(url) if "://" not in url else None
+
+
+def acquire(
+    items: Iterable[Item],
+    out_dir: Path,
+    report_path: Path,
+    guard: HostGuard,
+    store: Store | None = None,
+    cfg: DownloadConfig | None = None,
+    progress: Callable[[int, dict[str, int]], None] | None = None,
+) -> Report:
+    """Acquire ``items`` into ``out_dir/images`` (and ``store``); see the module docstring."""
+    cfg = cfg or DownloadConfig()
+    report = Report.load(report_path)
+    dedupe = _Dedupe(report)
+    img_dir = out_dir / "images"
+    img_dir.mkdir(parents=True, exist_ok=True)
+    hosts: dict[str, threading.Semaphore] = {}
+    hosts_lock = threading.Lock()
+    done = 0
+
+    def slot(url: str) -> threading.Semaphore:
+        host = (urlsplit(url).hostname or "").lower()
+        with hosts_lock:
+            return hosts.setdefault(host, threading.Semaphore(cfg.per_host))
+
+    limits = httpx.Limits(max_connections=cfg.concurrency, max_keepalive_connections=cfg.concurrency)
+    with httpx.Client(headers={"User-Agent": cfg.user_agent}, limits=limits, trust_env=False) as client:
+
+        def work(item: Item) -> Result:
+            local = _local(item.url)
+            if local is not None:
+                try:
+                    data: bytes | None = local.read_bytes()
+                except OSError as e:
+                    return Result(item.url, "failed", f"cannot read file ({e.strerror or e})")
+            else:
+                with slot(item.url):
+                    got = fetch(client, item.url, guard, cfg.fetch)
+                if got.status != "ok":
+                    return Result(item.url, got.status, got.reason)
+                data = got.data
+            assert data is not None
+            try:
+                dec = decode(data, cfg.min_side, cfg.max_pixels, cfg.max_side)
+            except Refused as e:
+                return Result(item.url, "failed", str(e))
+            sha = hashlib.sha256(data).hexdigest()
+            res = Result(item.url, "ok", None, sha, None, None, dec.phash, dec.rgb.shape[1], dec.rgb.shape[0],
+                         item.caption, item.licence, item.attribution)  # fmt: skip
+            dup = dedupe.claim(sha, dec.phash, cfg.near_duplicate_bits, item.url)
+            if dup is not None:
+                res.status, res.reason = "duplicate", dup
+                return res
+            jpeg = data if dec.unchanged else encode_jpeg(dec.rgb)
+            path = img_dir / f"{sha}.jpg"
+            tmp = path.with_name(path.name + ".tmp")
+            tmp.write_bytes(jpeg)
+            tmp.replace(path)
+            res.path = str(path)
+            if store is not None:
+                res.store_key = store.put(jpeg, "images", ".jpg")
+                if cfg.keep_originals:
+                    store.put(data, "originals", f".{dec.format}")
+            return res
+
+        def safe_work(item: Item) -> Result:
+            try:
+                return work(item)
+            except Exception as e:  # a bad item never ends the run: it is recorded
+                return Result(item.url, "failed", f"{type(e).__name__}: {e}")
+
+        def todo() -> Iterator[Item]:
+            for it in items:
+                prev = report.items.get(it.url)
+                if prev is not None and prev.status in FINAL:
+                    continue
+                yield it
+
+        window = max(4 * cfg.concurrency, 8)
+        with ThreadPoolExecutor(max_workers=cfg.concurrency) as pool:
+            pending: set[Future[Result]] = set()
+            source = iter(todo())
+            exhausted = False
+            while pending or not exhausted:
+                while not exhausted and len(pending) < window:
+                    try:
+                        pending.add(pool.submit(safe_work, next(source)))
+                    except StopIteration:
+                        exhausted = True
+                if not pending:
+                    break
+                finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for f in finished:
+                    r = f.result()
+                    report.items[r.url] = r
+                    done += 1
+                if progress is not None:
+                    progress(done, report.counts())
+                if done % 50 == 0:
+                    report.save(report_path)
+    report.save(report_path)
+    return report
