@@ -595,6 +595,19 @@ def acquire(
 
 
 @app.command()
+def export(
+    run_name: Annotated[str, typer.Option("--run", help="Run name.")],
+    out: Annotated[Path, typer.Option("--out", help="Manifest JSON (meshes beside it).")],
+) -> None:
+    """The run as a JSON manifest: images with cluster, pose and error; clusters with their shape."""
+    from miner_core.mining import export_manifest
+
+    st = _settings()
+    m = export_manifest(st.database_url, st.store_url, run_name, out)
+    console.print(f"{len(m['images'])} images, {len(m['clusters'])} clusters -> {out}")
+
+
+@app.command()
 def bench(
     suite: Annotated[
         str, typer.Option(help="Benchmark suite: synth | metrics | geometry | perturbed | features | acquire.")

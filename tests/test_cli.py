@@ -37,7 +37,7 @@ def run(*args: str, cwd: Path | None = None, env: dict[str, str] | None = None) 
     e = {**os.environ, **(env or {})}
     e.pop("SHAPEMINER_DEBUG", None)
     return subprocess.run(
-        [sys.executable, "-m", "miner_core.cli", *args], capture_output=True, text=True, cwd=cwd, env=e, timeout=300
+        [sys.executable, "-m", "flows.cli", *args], capture_output=True, text=True, cwd=cwd, env=e, timeout=300
     )
 
 

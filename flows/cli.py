@@ -1,0 +1,48 @@
+"""The ``shapeminer`` console script: the library's commands plus the ones that run Prefect flows.
+
+:mod:`miner_core.cli` never imports Prefect; this module adds ``mine`` (the mining flows) to its app.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from miner_core.cli import app, console, main
+from miner_core.errors import ShapeMinerError
+
+__all__ = ["app", "main"]
+
+
+@app.command()
+def mine(
+    folder: Annotated[Path | None, typer.Option(help="Folder of images to mine.")] = None,
+    masks: Annotated[Path | None, typer.Option(help="Folder of masks matched by file stem.")] = None,
+    prompt: Annotated[str | None, typer.Option(help="Text prompt: acquire images first.")] = None,
+    source: Annotated[str, typer.Option(help="Source for --prompt: clip-retrieval | wikimedia.")] = "clip-retrieval",
+    num_images: Annotated[int, typer.Option(min=1, max=100_000, help="Images to acquire for --prompt.")] = 200,
+    name: Annotated[str | None, typer.Option(help="Run name (a rerun with the same name resumes).")] = None,
+    min_size: Annotated[int, typer.Option(min=2, help="Smallest cluster reconstructed.")] = 5,
+    iters: Annotated[int, typer.Option(min=1, max=100_000, help="Bundle-adjustment steps per cluster.")] = 800,
+) -> None:
+    """Mine shapes through the Prefect flow (ephemeral Prefect API unless PREFECT_API_URL is set)."""
+    if (folder is None) == (prompt is None):
+        raise typer.BadParameter("give exactly one of --folder, --prompt", param_hint="--folder/--prompt")
+    from flows.mining import mine_folder, mine_prompt
+
+    if folder is not None:
+        if not folder.is_dir():
+            raise ShapeMinerError(f"{folder}: not a folder")
+        summary = mine_folder(str(folder.resolve()), str(masks.resolve()) if masks else None,
+                              name or folder.resolve().name, min_size, iters)  # fmt: skip
+    else:
+        assert prompt is not None
+        summary = mine_prompt(prompt, source, num_images, name or prompt.replace(" ", "-"), min_size, iters)
+    console.print_json(json.dumps(summary))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,157 @@
+"""Prefect flows of a mining run: thin tasks over :mod:`miner_core.mining` (no method code here).
+
+``mine_folder`` and ``mine_prompt`` share one body: [acquire ->] masks -> embed + cluster -> one
+``reconstruct`` task per cluster (tag ``gpu``, for a Prefect concurrency limit on GPU workers) -> file
+into the catalogue and the store -> the run summary. Only the I/O tasks (acquire, file) retry. Tasks pass
+paths and small JSON, never arrays: images, masks and meshes live in the run folder and the store.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+from prefect import flow, get_run_logger, task
+
+from miner_core.settings import Settings, get_settings
+
+
+@task(retries=2, retry_delay_seconds=5)
+def acquire_task(prompt: str, source: str, num_images: int, run_dir: str, settings: dict[str, Any]) -> str:
+    """Download the prompt's images into ``run_dir/acquired/images``; returns that folder."""
+    from miner_core.acquire.download import DownloadConfig, acquire
+    from miner_core.acquire.guard import HostGuard
+    from miner_core.acquire.sources import SOURCES
+    from miner_core.store.base import open_store
+
+    st = Settings(**settings)
+    out = Path(run_dir) / "acquired"
+    kw = {"endpoint": st.knn_endpoint} if source == "clip-retrieval" else {}
+    items = SOURCES.get(source)(prompt, num_images, **kw)
+    cfg = DownloadConfig(concurrency=st.download_concurrency, per_host=st.download_per_host, contact=st.contact)
+    rep = acquire(
+        items, out, out / "report.json", HostGuard(st.download_allow_hosts.split(",")), open_store(st.store_url), cfg
+    )
+    get_run_logger().info("acquired: %s", rep.counts())
+    return str(out / "images")
+
+
+@task
+def masks_task(images_dir: str, masks_dir: str | None, run_dir: str, settings: dict[str, Any]) -> dict[str, Any]:
+    """The mask folder: the provided one, or masks computed with the configured method."""
+    from miner_core.mining import prepare_masks
+
+    if masks_dir is not None:
+        return {"masks": masks_dir, "refused": [], "fallbacks": []}
+    st = Settings(**settings)
+    folder, refused, fallbacks = prepare_masks(
+        Path(images_dir), Path(run_dir), st.mask_method, {"model": st.isnet_model, "device": "cpu"}, st.strict
+    )
+    return {"masks": str(folder), "refused": refused, "fallbacks": fallbacks}
+
+
+@task
+def group_task(images_dir: str, masks_dir: str, settings: dict[str, Any], min_size: int) -> dict[str, Any]:
+    """Embeddings and clusters of the run's images (JSON of :class:`~miner_core.features.grouping.Grouping`)."""
+    from miner_core.features.cluster import ClusterConfig
+    from miner_core.features.grouping import group_folder
+
+    st = Settings(**settings)
+    g = group_folder(
+        Path(images_dir),
+        mask_dir=Path(masks_dir),
+        backbone=st.backbone,
+        weights_dir=st.weights_dir,
+        device=st.resolved_device(),
+        strict=st.strict,
+        cluster=ClusterConfig(min_size=min_size),
+        seed=st.seed,
+    )
+    return g.to_json()
+
+
+@task(tags=["gpu"])
+def reconstruct_task(
+    run_dir: str,
+    cluster_id: int,
+    files: list[str],
+    images_dir: str,
+    masks_dir: str,
+    settings: dict[str, Any],
+    iters: int,
+) -> dict[str, Any]:
+    """One cluster end to end; a failure is recorded for the cluster, not raised (the run goes on)."""
+    from miner_core.errors import ShapeMinerError
+    from miner_core.features.backbones import resolve_backbone
+    from miner_core.mining import cluster_folder
+    from miner_core.recon.cluster import reconstruct_cluster
+    from miner_core.recon.optimize import ReconConfig
+
+    st = Settings(**settings)
+    base = cluster_folder(Path(run_dir), cluster_id, files, Path(images_dir), Path(masks_dir))
+    rb = resolve_backbone(st.backbone, None, st.weights_dir, st.resolved_device(), strict=st.strict)
+    fallbacks = [asdict(rb.fallback)] if rb.fallback is not None else []
+    try:
+        cfg = ReconConfig(iters=iters, seed=st.seed, device=st.device)
+        res = reconstruct_cluster(base / "images", base / "out", cfg, masks_dir=base / "masks", backbone=rb.backbone,
+                                  fallbacks=fallbacks)  # fmt: skip
+    except ShapeMinerError as e:
+        get_run_logger().warning("cluster %d not reconstructed: %s", cluster_id, e)
+        return {"error": str(e)}
+    return {"out": str(base / "out"), "report": res.report}
+
+
+@task(retries=2, retry_delay_seconds=5)
+def file_task(
+    run_name: str, source_kind: str, images_dir: str, grouping: dict[str, Any], results: dict[int, dict[str, Any]],
+    settings: dict[str, Any], prompt: str | None,
+) -> dict[str, Any]:  # fmt: skip
+    """File the run into the catalogue and the store (objects first, one transaction per cluster)."""
+    from miner_core.mining import file_run
+
+    st = Settings(**settings)
+    return file_run(st.database_url, st.store_url, run_name, source_kind, Path(images_dir), grouping, results,
+                    st.accept_max_loss, prompt=prompt, settings=settings)  # fmt: skip
+
+
+def _settings_json() -> dict[str, Any]:
+    st = get_settings()
+    out = st.model_dump(mode="json")
+    if st.s3_secret_access_key is not None:
+        out["s3_secret_access_key"] = st.s3_secret_access_key.get_secret_value()
+    return out
+
+
+def _body(images_dir: str, masks: str | None, name: str, source_kind: str, prompt: str | None, min_size: int,
+          iters: int, settings: dict[str, Any]) -> dict[str, Any]:  # fmt: skip
+    run_dir = str(Path(settings["data_dir"]) / "runs" / name)
+    m = masks_task(images_dir, masks, run_dir, settings)
+    grouping = group_task(images_dir, m["masks"], settings, min_size)
+    grouping["fallbacks"] = [*m["fallbacks"], *grouping["fallbacks"]]
+    futures = {
+        c["id"]: reconstruct_task.submit(run_dir, c["id"], c["files"], images_dir, m["masks"], settings, iters)
+        for c in grouping["clusters"]
+    }
+    results = {k: f.result() for k, f in futures.items()}
+    summary = file_task(name, source_kind, images_dir, grouping, results, settings, prompt)
+    get_run_logger().info("run %s: %s", name, summary)
+    return dict(summary)
+
+
+@flow(name="mine-folder")
+def mine_folder(
+    path: str, masks: str | None = None, name: str = "folder-run", min_size: int = 5, iters: int = 800
+) -> dict[str, Any]:
+    """Mine the images of a folder (masks matched by stem when given, else computed)."""
+    return _body(path, masks, name, "folder", None, min_size, iters, _settings_json())
+
+
+@flow(name="mine-prompt")
+def mine_prompt(prompt: str, source: str = "clip-retrieval", num_images: int = 200, name: str = "prompt-run",
+                min_size: int = 5, iters: int = 800) -> dict[str, Any]:  # fmt: skip
+    """Mine the images a text prompt finds (acquired first, then as a folder)."""
+    settings = _settings_json()
+    run_dir = str(Path(settings["data_dir"]) / "runs" / name)
+    images = acquire_task(prompt, source, num_images, run_dir, settings)
+    return _body(images, None, name, "prompt", prompt, min_size, iters, settings)

@@ -1,0 +1,254 @@
+"""The stages of one mining run over a folder of images, as plain functions (the flows wrap them).
+
+1. :func:`prepare_masks` -- masks for every image: the provided folder, or computed with the configured
+   mask method and written to ``run_dir/masks/<stem>.png`` (refused masks recorded).
+2. grouping -- embeddings and clustering (:func:`miner_core.features.grouping.group_folder`).
+3. per cluster -- :func:`cluster_folder` links its images and masks under ``run_dir/clusters/<id>/`` and
+   :func:`miner_core.recon.cluster.reconstruct_cluster` runs co-part keypoints, factorization, bundle
+   adjustment, meshing and reprojection error there.
+4. :func:`file_run` -- images, clusters, shapes and poses into the catalogue and the store, one cluster
+   per transaction (:mod:`miner_core.catalogue.filing`); a shape is accepted when its converged
+   reprojection loss is at most ``accept_max_loss``.
+5. :func:`export_manifest` -- the run as the JSON manifest of DESIGN.md.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from sqlalchemy import select
+
+from miner_core.catalogue.db import open_catalogue
+from miner_core.catalogue.filing import (
+    ClusterRecord,
+    ImageRecord,
+    PoseRecord,
+    ShapeRecord,
+    ensure_run,
+    file_cluster,
+    file_images,
+)
+from miner_core.catalogue.models import Cluster, Image, Pose, Run, Shape
+from miner_core.errors import InputError
+from miner_core.features.masks import compute_mask, resolve_masker
+from miner_core.image_io import list_images, read_rgb
+from miner_core.mesh_io import encode_mesh, load_mesh
+from miner_core.store.base import open_store
+from miner_core.viz import turntable_pngs
+
+
+def prepare_masks(
+    images_dir: Path, run_dir: Path, mask_method: str, mask_options: dict[str, Any], strict: bool
+) -> tuple[Path, list[dict[str, str]], list[dict[str, Any]]]:
+    """Compute and write a mask per image; returns (mask folder, refused [{file, reason}], fallbacks)."""
+    rm = resolve_masker(mask_method, strict=strict, **mask_options)
+    out = run_dir / "masks"
+    out.mkdir(parents=True, exist_ok=True)
+    refused = []
+    for p in list_images(images_dir):
+        try:
+            outcome = compute_mask(rm.masker, read_rgb(p), p.name)
+        except InputError as e:
+            refused.append({"file": p.name, "reason": e.problem})
+            continue
+        if outcome.mask is None:
+            refused.append({"file": p.name, "reason": str(outcome.reason)})
+            continue
+        cv2.imwrite(str(out / f"{p.stem}.png"), outcome.mask.astype(np.uint8) * 255)
+    return out, refused, [asdict(rm.fallback)] if rm.fallback is not None else []
+
+
+def cluster_folder(run_dir: Path, cluster_id: int, files: list[str], images_dir: Path, masks_dir: Path) -> Path:
+    """``run_dir/clusters/<id>/{images,masks}`` holding links (copies where links fail) to the cluster's files."""
+    base = run_dir / "clusters" / f"{cluster_id:03d}"
+    for sub, src_dir, names in (
+        ("images", images_dir, files),
+        ("masks", masks_dir, [f"{Path(f).stem}.png" for f in files]),
+    ):
+        d = base / sub
+        if d.exists():
+            shutil.rmtree(d)
+        d.mkdir(parents=True)
+        for n in names:
+            src = (src_dir / n).resolve()
+            try:
+                os.symlink(src, d / n)
+            except OSError:
+                shutil.copy2(src, d / n)
+    return base
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def file_run(
+    database_url: str,
+    store_url: str,
+    run_name: str,
+    source_kind: str,
+    images_dir: Path,
+    grouping: dict[str, Any],
+    results: dict[int, dict[str, Any]],
+    accept_max_loss: float,
+    prompt: str | None = None,
+    settings: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """File the run (see the module docstring); ``results`` maps cluster id -> reconstruction outcome
+    (``{"out": dir, "report": {...}}`` or ``{"error": reason}``). Returns the run summary."""
+    from miner_core import __version__
+
+    factory = open_catalogue(database_url)
+    store = open_store(store_url)
+    run_id = ensure_run(
+        factory,
+        run_name,
+        source_kind,
+        prompt=prompt,
+        source=str(images_dir),
+        settings=settings,
+        versions={"shapeminer": __version__},
+    )
+    sha: dict[str, str] = {}
+    recs = []
+    for im in grouping["images"]:
+        p = images_dir / im["file"]
+        if not p.is_file():
+            continue
+        sha[im["file"]] = sha256_file(p)
+        status, reason = ("skipped", im["skipped"]) if im.get("skipped") else ("ok", None)
+        key = store.put(p.read_bytes(), "images", p.suffix.lower()) if status == "ok" else None
+        recs.append(
+            ImageRecord(source=str(p.resolve()), sha256=sha[im["file"]], store_key=key, status=status, reason=reason)
+        )
+    file_images(factory, run_id, recs)
+    stem_to_file = {Path(f).stem: f for f in sha}
+    shapes = accepted = 0
+    for c in grouping["clusters"]:
+        res = results.get(c["id"], {})
+        shape = None
+        if "report" in res:
+            out = Path(res["out"])
+            mesh = load_mesh(out / "mesh.ply")
+            cams = json.loads((out / "cameras.json").read_text())["images"]
+            per = {e["file"]: e for e in res["report"]["images"]}
+            poses = [
+                PoseRecord(
+                    sha[stem_to_file[e["file"]]],
+                    e["R"],
+                    e["t"],
+                    e["K"],
+                    per.get(e["file"], {}).get("reprojection_loss"),
+                    per.get(e["file"], {}).get("one_minus_iou"),
+                )
+                for e in cams
+            ]
+            loss = float(res["report"]["cluster"]["reprojection_loss"])
+            shape = ShapeRecord(
+                meshes={f: encode_mesh(mesh, f) for f in ("glb", "ply")},
+                reprojection_loss=loss,
+                one_minus_iou=float(res["report"]["cluster"]["one_minus_iou"]),
+                accepted=loss <= accept_max_loss,
+                field_backend=str(res["report"]["settings"]["backend"]),
+                thumbnails=turntable_pngs(mesh, 128, 4),
+                timings=res["report"]["timings_s"],
+                poses=poses,
+            )
+            shapes += 1
+            accepted += int(shape.accepted)
+        file_cluster(
+            factory, store, run_id, ClusterRecord(c["id"], grouping["threshold"], [sha[f] for f in c["files"]], shape)
+        )
+    failed = {str(k): v["error"] for k, v in results.items() if "error" in v}
+    counts = {"images": len(recs), "clusters": len(grouping["clusters"]), "shapes": shapes, "accepted": accepted}
+    with factory() as s, s.begin():
+        run = s.scalars(select(Run).where(Run.id == run_id)).one()
+        from miner_core.catalogue.models import utcnow
+
+        run.status, run.ended_at = "succeeded", utcnow()
+        run.counts = {**counts, "reconstruction_failures": failed}
+        run.fallbacks = grouping.get("fallbacks", [])
+    return {"run": run_name, **counts, "failed_clusters": failed}
+
+
+def export_manifest(database_url: str, store_url: str, run_name: str, out: Path) -> dict[str, Any]:
+    """The run as JSON (DESIGN.md): images with cluster, pose and error; clusters with their shape, whose
+    mesh is also written next to the manifest (``mesh_path``) and named by its store URI (``mesh_uri``)."""
+    factory = open_catalogue(database_url)
+    store = open_store(store_url)
+    mesh_dir = out.parent / f"{out.stem}_meshes"
+    with factory() as s:
+        run = s.scalars(select(Run).where(Run.name == run_name)).one_or_none()
+        if run is None:
+            raise InputError(f"run {run_name}", "no such run in the catalogue")
+        clusters = list(s.scalars(select(Cluster).where(Cluster.run_id == run.id).order_by(Cluster.label)))
+        label_of = {c.id: c.label for c in clusters}
+        images = list(s.scalars(select(Image).where(Image.run_id == run.id).order_by(Image.id)))
+        shapes = {
+            sh.cluster_id: sh for sh in s.scalars(select(Shape).where(Shape.cluster_id.in_([c.id for c in clusters])))
+        }
+        poses = {
+            p.image_id: p for p in s.scalars(select(Pose).where(Pose.shape_id.in_([sh.id for sh in shapes.values()])))
+        }
+        img_rows = []
+        for im in images:
+            p = poses.get(im.id)
+            img_rows.append(
+                {
+                    "id": im.id,
+                    "file": Path(im.source).name,
+                    "source": im.source,
+                    "cluster": label_of.get(im.cluster_id) if im.cluster_id is not None else None,
+                    "pose": {"R": p.R, "t": p.t, "K": p.K} if p is not None else None,
+                    "reprojection_error": p.reprojection_loss if p is not None else None,
+                }
+            )
+        cl_rows = []
+        for c in clusters:
+            sh = shapes.get(c.id)
+            shape = None
+            if sh is not None:
+                key = sh.mesh_keys.get("glb") or next(iter(sh.mesh_keys.values()))
+                mesh_dir.mkdir(parents=True, exist_ok=True)
+                path = mesh_dir / f"shape_{sh.id}{Path(key).suffix}"
+                path.write_bytes(store.get(key))
+                shape = {
+                    "id": sh.id,
+                    "mesh_path": str(path.resolve()),
+                    "mesh_uri": f"{store_url.rstrip('/')}/{key}",
+                    "reprojection_error": sh.reprojection_loss,
+                    "accepted": sh.accepted,
+                }
+            cl_rows.append(
+                {"id": c.label, "images": [i["id"] for i in img_rows if i["cluster"] == c.label], "shape": shape}
+            )
+        manifest = {
+            "run": {
+                "name": run.name,
+                "source_kind": run.source_kind,
+                "prompt": run.prompt,
+                "source": run.source,
+                "status": run.status,
+                "counts": run.counts,
+                "fallbacks": run.fallbacks,
+            },
+            "images": img_rows,
+            "clusters": cl_rows,
+        }
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(json.dumps(manifest, indent=1))
+    tmp.replace(out)
+    return manifest

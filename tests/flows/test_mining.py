@@ -1,0 +1,90 @@
+"""The mining flow end to end through Prefect (ephemeral API): a small world mined from a folder, the
+catalogue checked against the ground truth, the manifest, and a rerun that adds nothing."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+from sqlalchemy import func, select
+
+from miner_core.catalogue.db import open_catalogue
+from miner_core.catalogue.models import Cluster, Image, Pose, Shape
+from miner_core.metrics.clustering import clustering_scores
+from miner_core.scene import load_scene
+from miner_core.store.file import FileStore
+from miner_core.synthetic.world import SynthConfig, generate_world
+from tests.test_cli import run
+
+
+@pytest.mark.slow
+def test_mine_folder_then_export_and_rerun(tmp_path: Path) -> None:
+    world = tmp_path / "world"
+    generate_world(SynthConfig(shapes=3, views=8, size=96, seed=3), world)
+    images = tmp_path / "images"
+    shutil.copytree(world / "images", images)
+    masks = tmp_path / "masks"
+    shutil.copytree(world / "masks", masks)
+    (images / "broken.jpg").write_bytes(b"\xff\xd8\xff not really")  # a corrupt file: recorded, not fatal
+    shutil.copy(masks / "img_0000.png", masks / "broken.png")
+    (images / "notes.txt").write_text("not an image")
+    db, store_url = f"sqlite:///{tmp_path}/catalogue.db", f"file://{tmp_path}/store"
+    env = {
+        "PREFECT_HOME": str(tmp_path / "prefect"),
+        "SHAPEMINER_DATA_DIR": str(tmp_path / "data"),
+        "SHAPEMINER_DATABASE_URL": db,
+        "SHAPEMINER_STORE_URL": store_url,
+        "SHAPEMINER_BACKBONE": "silhouette",
+    }
+    args = [
+        "mine",
+        "--folder",
+        str(images),
+        "--masks",
+        str(masks),
+        "--name",
+        "e2e",
+        "--min-size",
+        "4",
+        "--iters",
+        "150",
+    ]
+    r = run(*args, env=env)
+    assert r.returncode == 0, r.stderr[-3000:]
+    summary = json.loads(r.stdout[r.stdout.index("{") : r.stdout.rindex("}") + 1])
+    assert summary["clusters"] >= 2 and summary["shapes"] == summary["clusters"]
+
+    factory = open_catalogue(db)
+    store = FileStore(store_url)
+    with factory() as s:
+        n = {m.__tablename__: s.scalar(select(func.count()).select_from(m)) for m in (Image, Cluster, Shape, Pose)}
+        broken = s.scalars(select(Image).where(Image.source.endswith("broken.jpg"))).one()
+        assert broken.status == "skipped" and "decodable" in (broken.reason or "")
+        for sh in s.scalars(select(Shape)):  # every object a row points at exists
+            assert all(store.exists(k) for k in [*sh.mesh_keys.values(), *sh.thumbnail_keys])
+        for im in s.scalars(select(Image).where(Image.status == "ok")):
+            assert im.store_key and store.exists(im.store_key)
+    assert n["images"] == 25 and n["shapes"] == summary["shapes"] and n["poses"] > 0
+
+    out = tmp_path / "manifest.json"
+    r = run("export", "--run", "e2e", "--out", str(out), env=env)
+    assert r.returncode == 0, r.stderr
+    m = json.loads(out.read_text())
+    assert {"run", "images", "clusters"} <= set(m)
+    truth = {Path(im.file).name: im.instance for im in load_scene(world).truth.images}
+    rows = [im for im in m["images"] if im["file"] in truth]
+    sc = clustering_scores([truth[im["file"]] for im in rows], [im["cluster"] for im in rows])
+    assert sc.purity >= 0.6  # clusters mostly hold one instance (stand-in backbone)
+    for c in m["clusters"]:
+        if c["shape"] is not None:
+            assert Path(c["shape"]["mesh_path"]).is_file() and c["shape"]["mesh_uri"].startswith(store_url)
+    posed = [im for im in m["images"] if im["pose"] is not None]
+    assert posed and all(len(im["pose"]["R"]) == 3 for im in posed)
+
+    r = run(*args, env=env)  # same name: nothing new
+    assert r.returncode == 0, r.stderr[-3000:]
+    with factory() as s:
+        again = {m.__tablename__: s.scalar(select(func.count()).select_from(m)) for m in (Image, Cluster, Shape, Pose)}
+    assert again == n
