@@ -116,11 +116,9 @@ def file_task(
 
 
 def _settings_json() -> dict[str, Any]:
-    st = get_settings()
-    out = st.model_dump(mode="json")
-    if st.s3_secret_access_key is not None:
-        out["s3_secret_access_key"] = st.s3_secret_access_key.get_secret_value()
-    return out
+    """The run's settings as task parameters, secrets left out: Prefect stores parameters, so each task
+    reads secrets (S3 keys) from its own worker's environment instead."""
+    return get_settings().model_dump(mode="json", exclude={"s3_secret_access_key"})
 
 
 def _body(images_dir: str, masks: str | None, name: str, source_kind: str, prompt: str | None, min_size: int,

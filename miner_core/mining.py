@@ -36,7 +36,7 @@ from miner_core.catalogue.filing import (
     file_cluster,
     file_images,
 )
-from miner_core.catalogue.models import Cluster, Image, Pose, Run, Shape
+from miner_core.catalogue.models import Cluster, Image, Pose, Run, Shape, utcnow
 from miner_core.errors import InputError
 from miner_core.features.masks import compute_mask, resolve_masker
 from miner_core.image_io import list_images, read_rgb
@@ -175,8 +175,6 @@ def file_run(
     counts = {"images": len(recs), "clusters": len(grouping["clusters"]), "shapes": shapes, "accepted": accepted}
     with factory() as s, s.begin():
         run = s.scalars(select(Run).where(Run.id == run_id)).one()
-        from miner_core.catalogue.models import utcnow
-
         run.status, run.ended_at = "succeeded", utcnow()
         run.counts = {**counts, "reconstruction_failures": failed}
         run.fallbacks = grouping.get("fallbacks", [])

@@ -88,3 +88,19 @@ def test_mine_folder_then_export_and_rerun(tmp_path: Path) -> None:
     with factory() as s:
         again = {m.__tablename__: s.scalar(select(func.count()).select_from(m)) for m in (Image, Cluster, Shape, Pose)}
     assert again == n
+
+
+def test_task_parameters_carry_no_secrets(monkeypatch: pytest.MonkeyPatch) -> None:
+    from flows.mining import _settings_json
+    from miner_core.settings import Settings, get_settings
+
+    monkeypatch.setenv("SHAPEMINER_S3_SECRET_ACCESS_KEY", "hunter2")
+    get_settings.cache_clear()
+    try:
+        params = _settings_json()
+        assert "hunter2" not in json.dumps(params) and "s3_secret_access_key" not in params
+        # a task rebuilding its settings from the parameters still finds the secret in its environment
+        secret = Settings(**params).s3_secret_access_key
+        assert secret is not None and secret.get_secret_value() == "hunter2"
+    finally:
+        get_settings.cache_clear()
