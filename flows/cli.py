@@ -40,7 +40,7 @@ def mine(
                               name or folder.resolve().name, min_size, iters)  # fmt: skip
     else:
         assert prompt is not None
-        summary = mine_prompt(prompt, source, num_images, name or prompt.replace(" ", "-"), min_size, iters)
+        summary = mine_prompt(prompt, source, num_images, name, min_size, iters)
     console.print_json(json.dumps(summary))
 
 

@@ -146,10 +146,14 @@ def mine_folder(
 
 
 @flow(name="mine-prompt")
-def mine_prompt(prompt: str, source: str = "clip-retrieval", num_images: int = 200, name: str = "prompt-run",
+def mine_prompt(prompt: str, source: str = "clip-retrieval", num_images: int = 200, name: str | None = None,
                 min_size: int = 5, iters: int = 800) -> dict[str, Any]:  # fmt: skip
-    """Mine the images a text prompt finds (acquired first, then as a folder)."""
+    """Mine the images a text prompt finds (acquired first, then as a folder). Without ``name`` the run is
+    ``<prompt>-<UTC date>``, so a daily schedule files one run a day and a same-day rerun resumes it."""
+    from datetime import UTC, datetime
+
     settings = _settings_json()
+    name = name or f"{prompt.strip().replace(' ', '-')}-{datetime.now(UTC):%Y-%m-%d}"
     run_dir = str(Path(settings["data_dir"]) / "runs" / name)
     images = acquire_task(prompt, source, num_images, run_dir, settings)
     return _body(images, None, name, "prompt", prompt, min_size, iters, settings)
