@@ -27,20 +27,26 @@ def mine(
     name: Annotated[str | None, typer.Option(help="Run name (a rerun with the same name resumes).")] = None,
     min_size: Annotated[int, typer.Option(min=2, help="Smallest cluster reconstructed.")] = 5,
     iters: Annotated[int, typer.Option(min=1, max=100_000, help="Bundle-adjustment steps per cluster.")] = 800,
+    dask: Annotated[
+        str | None, typer.Option(help="Run the tasks on the Dask cluster at this address (default: a thread pool).")
+    ] = None,
 ) -> None:
     """Mine shapes through the Prefect flow (ephemeral Prefect API unless PREFECT_API_URL is set)."""
     if (folder is None) == (prompt is None):
         raise typer.BadParameter("give exactly one of --folder, --prompt", param_hint="--folder/--prompt")
-    from flows.mining import mine_folder, mine_prompt
+    from flows.mining import mine_folder, mine_prompt, with_runner
+    from miner_core.settings import get_settings
+
+    address = dask or get_settings().dask_address
 
     if folder is not None:
         if not folder.is_dir():
             raise ShapeMinerError(f"{folder}: not a folder")
-        summary = mine_folder(str(folder.resolve()), str(masks.resolve()) if masks else None,
+        summary = with_runner(mine_folder, address)(str(folder.resolve()), str(masks.resolve()) if masks else None,
                               name or folder.resolve().name, min_size, iters)  # fmt: skip
     else:
         assert prompt is not None
-        summary = mine_prompt(prompt, source, num_images, name, min_size, iters)
+        summary = with_runner(mine_prompt, address)(prompt, source, num_images, name, min_size, iters)
     console.print_json(json.dumps(summary))
 
 

@@ -137,6 +137,15 @@ def _body(images_dir: str, masks: str | None, name: str, source_kind: str, promp
     return dict(summary)
 
 
+def with_runner(fl: Any, dask_address: str | None) -> Any:
+    """``fl`` on the default thread pool, or on an existing Dask cluster at ``dask_address`` (prefect-dask)."""
+    if not dask_address:
+        return fl
+    from prefect_dask import DaskTaskRunner
+
+    return fl.with_options(task_runner=DaskTaskRunner(address=dask_address))
+
+
 @flow(name="mine-folder")
 def mine_folder(
     path: str, masks: str | None = None, name: str = "folder-run", min_size: int = 5, iters: int = 800

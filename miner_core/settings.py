@@ -52,6 +52,7 @@ class Settings(BaseSettings):
     download_per_host: int = Field(4, ge=1, le=64, description="Parallel downloads per host.")
     contact: str = Field("shapeminer@example.org", description="Contact in the downloader's User-Agent.")
     knn_endpoint: str = Field("https://knn.laion.ai/knn-service", description="clip-retrieval kNN service.")
+    dask_address: str | None = Field(None, description="Dask scheduler for the mining tasks (tcp://host:8786).")
     accept_max_loss: float = Field(
         0.4, gt=0, description="A shape is accepted when its converged reprojection loss is at most this."
     )
