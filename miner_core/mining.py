@@ -86,14 +86,6 @@ def cluster_folder(run_dir: Path, cluster_id: int, files: list[str], images_dir:
     return base
 
 
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def file_run(
     database_url: str,
     store_url: str,
@@ -127,9 +119,10 @@ def file_run(
         p = images_dir / im["file"]
         if not p.is_file():
             continue
-        sha[im["file"]] = sha256_file(p)
+        data = p.read_bytes()  # read once: hashed for the row, put in the store under the same content key
+        sha[im["file"]] = hashlib.sha256(data).hexdigest()
         status, reason = ("skipped", im["skipped"]) if im.get("skipped") else ("ok", None)
-        key = store.put(p.read_bytes(), "images", p.suffix.lower()) if status == "ok" else None
+        key = store.put(data, "images", p.suffix.lower()) if status == "ok" else None
         recs.append(
             ImageRecord(source=str(p.resolve()), sha256=sha[im["file"]], store_key=key, status=status, reason=reason)
         )

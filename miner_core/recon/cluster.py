@@ -38,8 +38,6 @@ from miner_core.recon.mesh import extract_mesh
 from miner_core.recon.optimize import ReconConfig, reconstruct
 from miner_core.recon.score import reprojection_error
 
-IMAGE_EXTS = IMAGE_EXTENSIONS
-
 
 @dataclass
 class ClusterOutputs:
@@ -96,7 +94,7 @@ def load_cluster(
         if not isinstance(entry, dict) or "file" not in entry:
             raise InputError(src, 'every image entry needs a "file"')
         stem = Path(str(entry["file"])).stem
-        img_path = _find(folder, stem, IMAGE_EXTS, "image")
+        img_path = _find(folder, stem, IMAGE_EXTENSIONS, "image")
         with Image.open(img_path) as im:
             wh = im.size
         if size is None:
@@ -121,7 +119,7 @@ def copart_keypoints_listing(
     from miner_core.features.copart import keypoints_from_backbone
     from miner_core.image_io import read_rgb
 
-    imgs = [read_rgb(_find(folder, st, IMAGE_EXTS, "image")) for st in stems]
+    imgs = [read_rgb(_find(folder, st, IMAGE_EXTENSIONS, "image")) for st in stems]
     kp = keypoints_from_backbone(imgs, backbone, masks)
     listing = {
         "images": [
