@@ -11,7 +11,7 @@ from typing import Annotated
 
 import typer
 
-from miner_core.cli import app, console, main
+from miner_core.cli import app, console, err_console, main
 from miner_core.errors import ShapeMinerError
 
 __all__ = ["app", "main"]
@@ -34,19 +34,23 @@ def mine(
     """Mine shapes through the Prefect flow (ephemeral Prefect API unless PREFECT_API_URL is set)."""
     if (folder is None) == (prompt is None):
         raise typer.BadParameter("give exactly one of --folder, --prompt", param_hint="--folder/--prompt")
-    from flows.mining import mine_folder, mine_prompt, with_runner
+    from flows.mining import gpu_resources, mine_folder, mine_prompt, with_runner
     from miner_core.settings import get_settings
 
     address = dask or get_settings().dask_address
+    resources = gpu_resources(address)
+    if address:
+        err_console.print(f"dask {address}: reconstruction " + (f"needs {resources}" if resources else
+                      "runs on any worker (no worker declares a GPU resource)"), style="dim")  # fmt: skip
 
     if folder is not None:
         if not folder.is_dir():
             raise ShapeMinerError(f"{folder}: not a folder")
         summary = with_runner(mine_folder, address)(str(folder.resolve()), str(masks.resolve()) if masks else None,
-                              name or folder.resolve().name, min_size, iters)  # fmt: skip
+                              name or folder.resolve().name, min_size, iters, resources)  # fmt: skip
     else:
         assert prompt is not None
-        summary = with_runner(mine_prompt, address)(prompt, source, num_images, name, min_size, iters)
+        summary = with_runner(mine_prompt, address)(prompt, source, num_images, name, min_size, iters, resources)
     console.print_json(json.dumps(summary))
 
 

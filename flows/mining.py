@@ -4,17 +4,29 @@
 ``reconstruct`` task per cluster (tag ``gpu``, for a Prefect concurrency limit on GPU workers) -> file
 into the catalogue and the store -> the run summary. Only the I/O tasks (acquire, file) retry. Tasks pass
 paths and small JSON, never arrays: images, masks and meshes live in the run folder and the store.
+
+Resume: the compute tasks (masks, group, reconstruct) cache on their inputs and their source code
+(``INPUTS + TASK_SOURCE``) with persisted results, and their inputs carry a fingerprint of the image and
+mask folders (names, sizes, modification times), so a rerun after a crash or ``kill -9`` takes every
+finished task from the cache (Prefect logs ``Cached``) and recomputes only the rest, while changed images
+recompute. Results persist where Prefect's result settings say (``PREFECT_RESULTS_LOCAL_STORAGE_PATH``,
+default ``$PREFECT_HOME/storage``; a shared block such as S3 for workers on several machines). Filing is
+idempotent (upserts keyed by run name and content hashes), so it runs again and adds nothing.
 """
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 from prefect import flow, get_run_logger, task
+from prefect.cache_policies import INPUTS, TASK_SOURCE
 
 from miner_core.settings import Settings, get_settings
+
+CACHE = INPUTS + TASK_SOURCE
 
 
 @task(retries=2, retry_delay_seconds=5)
@@ -37,9 +49,22 @@ def acquire_task(prompt: str, source: str, num_images: int, run_dir: str, settin
     return str(out / "images")
 
 
-@task
-def masks_task(images_dir: str, masks_dir: str | None, run_dir: str, settings: dict[str, Any]) -> dict[str, Any]:
-    """The mask folder: the provided one, or masks computed with the configured method."""
+@task(retries=2, retry_delay_seconds=5)
+def preflight_task(settings: dict[str, Any]) -> None:
+    """Fail before any compute when the catalogue is unreachable or behind its migrations, or the store is
+    not writable (hours of reconstruction must not end in a filing error)."""
+    from miner_core.mining import preflight
+
+    st = Settings(**settings)
+    preflight(st.database_url, st.store_url)
+
+
+@task(cache_policy=CACHE, persist_result=True)
+def masks_task(
+    images_dir: str, masks_dir: str | None, run_dir: str, settings: dict[str, Any], fingerprint: str
+) -> dict[str, Any]:
+    """The mask folder: the provided one, or masks computed with the configured method. ``fingerprint``
+    (of the folders) is only a cache input."""
     from miner_core.mining import prepare_masks
 
     if masks_dir is not None:
@@ -51,8 +76,10 @@ def masks_task(images_dir: str, masks_dir: str | None, run_dir: str, settings: d
     return {"masks": str(folder), "refused": refused, "fallbacks": fallbacks}
 
 
-@task
-def group_task(images_dir: str, masks_dir: str, settings: dict[str, Any], min_size: int) -> dict[str, Any]:
+@task(cache_policy=CACHE, persist_result=True)
+def group_task(
+    images_dir: str, masks_dir: str, settings: dict[str, Any], min_size: int, fingerprint: str
+) -> dict[str, Any]:
     """Embeddings and clusters of the run's images (JSON of :class:`~miner_core.features.grouping.Grouping`)."""
     from miner_core.features.cluster import ClusterConfig
     from miner_core.features.grouping import group_folder
@@ -71,7 +98,7 @@ def group_task(images_dir: str, masks_dir: str, settings: dict[str, Any], min_si
     return g.to_json()
 
 
-@task(tags=["gpu"])
+@task(tags=["gpu"], cache_policy=CACHE, persist_result=True)
 def reconstruct_task(
     run_dir: str,
     cluster_id: int,
@@ -80,6 +107,7 @@ def reconstruct_task(
     masks_dir: str,
     settings: dict[str, Any],
     iters: int,
+    fingerprint: str,
 ) -> dict[str, Any]:
     """One cluster end to end; a failure is recorded for the cluster, not raised (the run goes on)."""
     from miner_core.errors import ShapeMinerError
@@ -122,15 +150,26 @@ def _settings_json() -> dict[str, Any]:
 
 
 def _body(images_dir: str, masks: str | None, name: str, source_kind: str, prompt: str | None, min_size: int,
-          iters: int, settings: dict[str, Any]) -> dict[str, Any]:  # fmt: skip
+          iters: int, settings: dict[str, Any], resources: dict[str, float] | None) -> dict[str, Any]:  # fmt: skip
+    import dask
+
+    from miner_core.mining import folder_fingerprint
+
     run_dir = str(Path(settings["data_dir"]) / "runs" / name)
-    m = masks_task(images_dir, masks, run_dir, settings)
-    grouping = group_task(images_dir, m["masks"], settings, min_size)
+    preflight_task(settings)
+    print_ = folder_fingerprint(Path(images_dir), Path(masks) if masks else None)
+    m = masks_task(images_dir, masks, run_dir, settings, print_)
+    grouping = group_task(images_dir, m["masks"], settings, min_size, print_)
     grouping["fallbacks"] = [*m["fallbacks"], *grouping["fallbacks"]]
-    futures = {
-        c["id"]: reconstruct_task.submit(run_dir, c["id"], c["files"], images_dir, m["masks"], settings, iters)
-        for c in grouping["clusters"]
-    }
+    # On a Dask cluster whose GPU workers declare the resource, reconstruction runs only there (one task per
+    # GPU unit); the annotation is inert on the thread pool.
+    with dask.annotate(resources=resources) if resources else contextlib.nullcontext():
+        futures = {
+            c["id"]: reconstruct_task.submit(
+                run_dir, c["id"], c["files"], images_dir, m["masks"], settings, iters, print_
+            )
+            for c in grouping["clusters"]
+        }
     results = {k: f.result() for k, f in futures.items()}
     summary = file_task(name, source_kind, images_dir, grouping, results, settings, prompt)
     get_run_logger().info("run %s: %s", name, summary)
@@ -146,17 +185,39 @@ def with_runner(fl: Any, dask_address: str | None) -> Any:
     return fl.with_options(task_runner=DaskTaskRunner(address=dask_address))
 
 
+def gpu_resources(dask_address: str | None, resource: str = "GPU") -> dict[str, float] | None:
+    """``{resource: 1}`` when a worker of the Dask cluster at ``dask_address`` declares ``resource``
+    (``dask worker ... --resources GPU=1``): reconstruction is then annotated to need one unit of it. With no
+    such worker, None (reconstruction may run on any worker), so that a CPU-only cluster never waits."""
+    if not dask_address:
+        return None
+    from distributed import Client
+
+    with Client(dask_address, timeout=30) as client:
+        workers = client.scheduler_info(n_workers=-1)["workers"].values()
+        if any(w.get("resources", {}).get(resource, 0) > 0 for w in workers):
+            return {resource: 1.0}
+    return None
+
+
 @flow(name="mine-folder")
 def mine_folder(
-    path: str, masks: str | None = None, name: str = "folder-run", min_size: int = 5, iters: int = 800
+    path: str,
+    masks: str | None = None,
+    name: str = "folder-run",
+    min_size: int = 5,
+    iters: int = 800,
+    resources: dict[str, float] | None = None,
 ) -> dict[str, Any]:
-    """Mine the images of a folder (masks matched by stem when given, else computed)."""
-    return _body(path, masks, name, "folder", None, min_size, iters, _settings_json())
+    """Mine the images of a folder (masks matched by stem when given, else computed). ``resources``: the
+    Dask resources each reconstruction task needs (e.g. ``{"GPU": 1}``; see :func:`gpu_resources`)."""
+    return _body(path, masks, name, "folder", None, min_size, iters, _settings_json(), resources)
 
 
 @flow(name="mine-prompt")
 def mine_prompt(prompt: str, source: str = "clip-retrieval", num_images: int = 200, name: str | None = None,
-                min_size: int = 5, iters: int = 800) -> dict[str, Any]:  # fmt: skip
+                min_size: int = 5, iters: int = 800,
+                resources: dict[str, float] | None = None) -> dict[str, Any]:  # fmt: skip
     """Mine the images a text prompt finds (acquired first, then as a folder). Without ``name`` the run is
     ``<prompt>-<UTC date>``, so a daily schedule files one run a day and a same-day rerun resumes it."""
     from datetime import UTC, datetime
@@ -165,4 +226,4 @@ def mine_prompt(prompt: str, source: str = "clip-retrieval", num_images: int = 2
     name = name or f"{prompt.strip().replace(' ', '-')}-{datetime.now(UTC):%Y-%m-%d}"
     run_dir = str(Path(settings["data_dir"]) / "runs" / name)
     images = acquire_task(prompt, source, num_images, run_dir, settings)
-    return _body(images, None, name, "prompt", prompt, min_size, iters, settings)
+    return _body(images, None, name, "prompt", prompt, min_size, iters, settings, resources)

@@ -18,6 +18,7 @@ import hashlib
 import json
 import os
 import shutil
+import uuid
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -43,6 +44,28 @@ from miner_core.image_io import list_images, read_rgb
 from miner_core.mesh_io import encode_mesh, load_mesh
 from miner_core.store.base import open_store
 from miner_core.viz import turntable_pngs
+
+
+def preflight(database_url: str, store_url: str) -> None:
+    """Raise (naming the URL) unless the catalogue opens at the code's revision and the store takes a write."""
+    open_catalogue(database_url)
+    store = open_store(store_url)
+    store.delete(store.put(f"preflight {uuid.uuid4()}".encode(), "preflight", ".txt"))  # unique: runs may overlap
+
+
+def folder_fingerprint(*folders: Path | None) -> str:
+    """A sha256 over the names, sizes and modification times (ns) of the files below ``folders`` (None
+    skipped): a cache input that changes when an image or mask is added, removed or rewritten, without
+    reading the files (the rule make and rsync use)."""
+    h = hashlib.sha256()
+    for folder in folders:
+        if folder is None:
+            continue
+        h.update(f"{folder.resolve()}\0".encode())
+        for p in sorted(q for q in folder.rglob("*") if q.is_file()):
+            st = p.stat()
+            h.update(f"{p.relative_to(folder)}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+    return h.hexdigest()
 
 
 def prepare_masks(

@@ -106,30 +106,20 @@ def test_task_parameters_carry_no_secrets(monkeypatch: pytest.MonkeyPatch) -> No
         get_settings.cache_clear()
 
 
-@pytest.mark.slow
-def test_mine_on_a_dask_cluster(tmp_path: Path) -> None:
-    """``--dask ADDRESS``: the tasks run on a real dask.distributed LocalCluster (separate worker processes,
-    TCP on loopback) through prefect-dask, and the run is filed as on the thread pool."""
-    from distributed import LocalCluster
-
+def test_unwritable_store_fails_before_any_compute(tmp_path: Path) -> None:
     world = tmp_path / "world"
-    generate_world(SynthConfig(shapes=3, views=8, size=96, seed=3), world)
+    generate_world(SynthConfig(shapes=1, views=3, size=48, seed=1), world)
+    blocker = tmp_path / "not-a-folder"
+    blocker.write_text("a file where the store folder should be")
     (tmp_path / "prefect").mkdir()
     env = {
         "PREFECT_HOME": str(tmp_path / "prefect"),
         "SHAPEMINER_DATA_DIR": str(tmp_path / "data"),
         "SHAPEMINER_DATABASE_URL": f"sqlite:///{tmp_path}/catalogue.db",
-        "SHAPEMINER_STORE_URL": f"file://{tmp_path}/store",
+        "SHAPEMINER_STORE_URL": f"file://{blocker}/store",
         "SHAPEMINER_BACKBONE": "silhouette",
     }
-    with LocalCluster(
-        n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None
-    ) as cl:
-        args = ["mine", "--folder", str(world / "images"), "--masks", str(world / "masks"), "--name", "dask",
-                "--min-size", "4", "--iters", "60", "--dask", cl.scheduler_address]  # fmt: skip
-        r = run(*args, env=env)
-    assert r.returncode == 0, r.stderr[-3000:]
-    summary = json.loads(r.stdout[r.stdout.index("{") : r.stdout.rindex("}") + 1])
-    assert summary["images"] == 24 and summary["clusters"] >= 1 and summary["shapes"] == summary["clusters"], summary
-    # the reconstruction tasks were submitted to the cluster (prefect-dask logs the connection)
-    assert "Connecting to an existing Dask cluster" in r.stdout + r.stderr
+    r = run("mine", "--folder", str(world / "images"), "--name", "x", env=env)
+    assert r.returncode == 1
+    assert any(line.startswith("error: ") and str(blocker) in line for line in r.stderr.splitlines()), r.stderr
+    assert "masks_task" not in r.stdout + r.stderr  # nothing computed

@@ -1,0 +1,120 @@
+"""Resume after a crash: ``kill -9`` a running ``shapeminer mine`` once some reconstruction has finished,
+rerun it with the same ``--name``: it completes, the finished tasks come from Prefect's cache (logged
+``Cached``) while the interrupted ones are recomputed, and the catalogue equals that of a clean run."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+from sqlalchemy import select
+
+from miner_core.catalogue.db import open_catalogue
+from miner_core.catalogue.models import Cluster, Image, Pose, Run, Shape
+from miner_core.synthetic.world import SynthConfig, generate_world
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _env(base: Path) -> dict[str, str]:
+    (base / "prefect").mkdir(parents=True, exist_ok=True)
+    return {
+        **os.environ,
+        "PREFECT_HOME": str(base / "prefect"),
+        "SHAPEMINER_DATA_DIR": str(base / "data"),
+        "SHAPEMINER_DATABASE_URL": f"sqlite:///{base}/catalogue.db",
+        "SHAPEMINER_STORE_URL": f"file://{base}/store",
+        "SHAPEMINER_BACKBONE": "silhouette",
+    }
+
+
+def snapshot(database_url: str) -> dict[str, Any]:
+    """The catalogue's content, without surrogate ids and timestamps: what two equal runs must share."""
+    with open_catalogue(database_url)() as s:
+        clusters = {c.id: c for c in s.scalars(select(Cluster))}
+        images = list(s.scalars(select(Image)))
+        sha = {im.id: im.sha256 for im in images}
+        shapes = list(s.scalars(select(Shape)))
+        return {
+            "runs": sorted(
+                (r.name, r.status, tuple(sorted(r.counts.items(), key=str))) for r in s.scalars(select(Run))
+            ),
+            "images": sorted(
+                (im.sha256, Path(im.source).name, im.status, clusters[im.cluster_id].label if im.cluster_id else None)
+                for im in images
+            ),
+            "clusters": sorted((c.label, c.size, round(c.threshold, 6)) for c in clusters.values()),
+            "shapes": sorted(
+                (
+                    clusters[sh.cluster_id].label,
+                    tuple(sorted(sh.mesh_keys.items())),
+                    round(sh.reprojection_loss, 6),
+                    sh.accepted,
+                )
+                for sh in shapes
+            ),
+            "poses": sorted(
+                (sha[p.image_id], tuple(round(v, 5) for row in p.R for v in row)) for p in s.scalars(select(Pose))
+            ),
+        }
+
+
+def _mine(env: dict[str, str], world: Path, log: Path) -> subprocess.Popen[bytes]:
+    args = ["mine", "--folder", str(world / "images"), "--masks", str(world / "masks"), "--name", "resume",
+            "--min-size", "4", "--iters", "120"]  # fmt: skip
+    with log.open("wb") as f:
+        return subprocess.Popen(
+            [sys.executable, "-m", "flows.cli", *args], cwd=ROOT, env=env, stdout=f, stderr=subprocess.STDOUT,
+            start_new_session=True,  # its own process group: the kill takes the ephemeral Prefect server too
+        )  # fmt: skip
+
+
+def _finished(log: str, task: str, state: str) -> int:
+    return sum(1 for line in log.splitlines() if f"Task run '{task}-" in line and f"Finished in state {state}" in line)
+
+
+@pytest.mark.slow
+def test_kill_9_then_rerun_resumes_from_the_cache(tmp_path: Path) -> None:
+    world = tmp_path / "world"
+    generate_world(SynthConfig(shapes=4, views=6, size=64, seed=3), world)
+    env = _env(tmp_path / "crash")
+    # one reconstruction at a time, as on a one-GPU worker: the tag limit the deployments document
+    r = subprocess.run([str(Path(sys.executable).with_name("prefect")), "concurrency-limit", "create", "gpu", "1"],
+                       env=env, capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr
+
+    storage = Path(env["PREFECT_HOME"]) / "storage"
+    p = _mine(env, world, tmp_path / "crash.log")
+    deadline = time.monotonic() + 400
+    # masks + group + one reconstruction persisted: kill -9 the whole process group mid-run
+    while not (storage.is_dir() and len(list(storage.iterdir())) >= 3):
+        assert p.poll() is None, "the run ended before it could be killed:\n" + (tmp_path / "crash.log").read_text()
+        assert time.monotonic() < deadline, "no reconstruction finished in time"
+        time.sleep(0.2)
+    os.killpg(p.pid, signal.SIGKILL)
+    p.wait(timeout=30)
+    assert p.returncode == -signal.SIGKILL
+    crash_log = (tmp_path / "crash.log").read_text()
+    done_before = _finished(crash_log, "reconstruct_task", "Completed()")
+    assert done_before >= 1 and "file_task" not in crash_log  # killed mid-way, before filing
+
+    p = _mine(env, world, tmp_path / "resume.log")
+    assert p.wait(timeout=600) == 0, (tmp_path / "resume.log").read_text()[-3000:]
+    log = (tmp_path / "resume.log").read_text()
+    assert _finished(log, "masks_task", "Cached") == 1 and _finished(log, "group_task", "Cached") == 1, log
+    cached = _finished(log, "reconstruct_task", "Cached")
+    recomputed = _finished(log, "reconstruct_task", "Completed()")
+    assert cached >= done_before and recomputed >= 1, log  # finished work reused, the interrupted work redone
+
+    clean_env = _env(tmp_path / "clean")
+    p = _mine(clean_env, world, tmp_path / "clean.log")
+    assert p.wait(timeout=600) == 0, (tmp_path / "clean.log").read_text()[-3000:]
+    resumed, clean = snapshot(env["SHAPEMINER_DATABASE_URL"]), snapshot(clean_env["SHAPEMINER_DATABASE_URL"])
+    assert len(resumed["shapes"]) == cached + recomputed >= 2
+    assert resumed == clean  # same rows, no duplicates, same meshes (content keys) and poses
