@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test lint bench clean
+.PHONY: install vendor demo test lint bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -14,12 +14,34 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
-install: $(STAMP)
+install: $(STAMP) vendor
+
+# The gallery's 3D view: @google/model-viewer from the npm registry, vendored into the package (git-ignored,
+# never loaded from a CDN). Without npm the gallery works and says that its 3D view is off.
+MODEL_VIEWER_VERSION ?= 4.4.0
+VENDOR_DIR := miner_core/service/static/vendor
+VIEWER := $(VENDOR_DIR)/model-viewer.min.js
+
+vendor: $(VIEWER)
+
+$(VIEWER):
+	@if command -v npm >/dev/null 2>&1; then \
+	  tmp=$$(mktemp -d) && \
+	  (cd $$tmp && npm pack --silent @google/model-viewer@$(MODEL_VIEWER_VERSION) >/dev/null) && \
+	  tar -xzf $$tmp/google-model-viewer-$(MODEL_VIEWER_VERSION).tgz -C $$tmp && \
+	  mkdir -p $(VENDOR_DIR) && \
+	  sed '/^\/\/# sourceMappingURL=/d' $$tmp/package/dist/model-viewer.min.js > $@.tmp && \
+	  cp $$tmp/package/LICENSE $(VENDOR_DIR)/model-viewer.LICENSE && mv $@.tmp $@ && \
+	  echo "vendored @google/model-viewer $(MODEL_VIEWER_VERSION) -> $@"; \
+	  status=$$?; rm -rf $$tmp; exit $$status; \
+	else \
+	  echo "warning: npm not found: the gallery's 3D view stays off (install npm, then run make vendor)"; \
+	fi
 
 demo: $(STAMP)
 	$(BIN)/shapeminer demo
 
-test: $(STAMP)
+test: $(STAMP) vendor
 	$(BIN)/pytest -q
 
 lint: $(STAMP)
@@ -33,6 +55,8 @@ bench: $(STAMP)
 	$(BIN)/shapeminer bench --suite geometry
 	$(BIN)/shapeminer bench --suite features
 	$(BIN)/shapeminer bench --suite acquire
+	$(BIN)/shapeminer bench --suite threshold
+	$(BIN)/shapeminer bench --suite service
 
 clean:
-	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache $(VENDOR_DIR)

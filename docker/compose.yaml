@@ -1,6 +1,7 @@
 # The whole service on one host: `docker compose -f docker/compose.yaml up`.
 # Prefect server on its own PostgreSQL database (separate from the catalogue's), the catalogue on
-# PostgreSQL, MinIO as the S3-compatible store, and a CPU worker. Change every CHANGE_ME.
+# PostgreSQL, MinIO as the S3-compatible store, a CPU worker and the catalogue service (API, gallery and
+# ops page on :8000). Change every CHANGE_ME.
 services:
   db:
     image: postgres:16
@@ -49,6 +50,15 @@ services:
       PREFECT_API_URL: http://prefect:4200/api
     volumes: [weights:/weights]
     depends_on: [prefect, db, minio, migrate]
+
+  api:
+    build: {context: .., dockerfile: docker/Dockerfile.cpu}
+    command: ["serve", "--host", "0.0.0.0", "--port", "8000"]
+    env_file: ../deploy/shapeminer.env.example
+    environment:
+      PREFECT_API_URL: http://prefect:4200/api
+    ports: ["8000:8000"]
+    depends_on: [db, minio, migrate]
 
 volumes:
   catalogue: {}

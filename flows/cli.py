@@ -1,6 +1,7 @@
 """The ``shapeminer`` console script: the library's commands plus the ones that run Prefect flows.
 
-:mod:`miner_core.cli` never imports Prefect; this module adds ``mine`` (the mining flows) to its app.
+:mod:`miner_core.cli` never imports Prefect; this module adds ``mine`` (the mining flows) and ``demo``
+(a synthetic world mined through the flow) to its app.
 """
 
 from __future__ import annotations
@@ -9,9 +10,11 @@ import json
 from pathlib import Path
 from typing import Annotated
 
+import numpy as np
 import typer
+from rich.table import Table
 
-from miner_core.cli import app, console, err_console, main
+from miner_core.cli import _progress, _settings, app, console, err_console, main
 from miner_core.errors import ShapeMinerError
 
 __all__ = ["app", "main"]
@@ -52,6 +55,66 @@ def mine(
         assert prompt is not None
         summary = with_runner(mine_prompt, address)(prompt, source, num_images, name, min_size, iters, resources)
     console.print_json(json.dumps(summary))
+
+
+@app.command()
+def demo(
+    out: Annotated[Path | None, typer.Option(help="Output folder (default: <data_dir>/demo).")] = None,
+    shapes: Annotated[int, typer.Option(min=1, max=50, help="Object instances in the world.")] = 8,
+    views: Annotated[int, typer.Option(min=5, max=100, help="Images per instance.")] = 12,
+    size: Annotated[int, typer.Option(min=48, max=512, help="Image side in pixels.")] = 96,
+    junk: Annotated[float, typer.Option(min=0.0, max=1.0, help="Junk images, as a fraction of the others.")] = 0.05,
+    seed: Annotated[int, typer.Option(help="Seed of the world (1: a typical one, see the README).")] = 1,
+    iters: Annotated[int, typer.Option(min=1, max=100_000, help="Bundle-adjustment steps per cluster.")] = 800,
+) -> None:
+    """Generate a synthetic world, mine it through the flow on the embedded defaults, score it against the
+    truth (NMI, F1 per shape) and draw the clusters, the error-vs-F1 filter and the mesh turntables."""
+    from flows.mining import mine_folder
+    from miner_core.demo import demo_report, demo_world
+    from miner_core.mining import export_manifest
+
+    st = _settings()
+    target = (out or st.data_dir / "demo").resolve()
+    if target.exists() and any(target.iterdir()) and not (target / "summary.json").exists():
+        raise ShapeMinerError(f"{target}: exists and is not a demo folder; give --out")
+    name = f"demo-{target.name}-s{seed}-{shapes}x{views}"
+    with _progress() as update:
+        scene = demo_world(target / "world", shapes, views, size, seed, junk, progress=update)
+    err_console.print(f"mining {len(scene.truth.images)} images through the flow (run {name}) ...")
+    summary = mine_folder(str(scene.root / "images"), str(scene.root / "masks"), name, min(5, views), iters)
+    manifest = export_manifest(st.database_url, st.store_url, name, target / "manifest.json")
+    with _progress() as update:
+        rep = demo_report(manifest, scene, target, st.accept_max_loss, progress=update)
+    sc = rep.score
+    t = Table("cluster", "images", "truth", "purity", "shape", "reproj. loss", "accepted", "F1@0.05",
+              title=f"run {name}: {summary['clusters']} clusters, {summary['shapes']} shapes, "
+              f"{summary['accepted']} accepted (loss <= {st.accept_max_loss:g})")  # fmt: skip
+    for c in sc.clusters:
+        t.add_row(str(c.cluster), str(c.size), f"#{c.instance} {c.family}" if c.instance is not None else "junk",
+                  f"{c.purity:.2f}", str(c.shape_id or "-"),
+                  f"{c.reprojection_error:.3f}" if c.reprojection_error is not None else "-",
+                  {True: "yes", False: "no", None: "-"}[c.accepted],
+                  f"{c.f1:.3f}" if c.f1 is not None else "-")  # fmt: skip
+    console.print(t)
+    acc = sc.accepted_f1
+    console.print(
+        f"clustering: NMI {sc.nmi:.3f}, ARI {sc.ari:.3f}, purity {sc.purity:.3f}; {sc.clustered} of "
+        f"{sc.object_images} object images clustered, {sc.instances} true instances. Accepted shapes: "
+        f"{len(acc)}, mean F1@0.05 {np.mean(acc) if acc else float('nan'):.3f}."
+    )
+    backbone_fb = [f for f in manifest["run"]["fallbacks"] if f.get("component") == "backbone"]
+    if backbone_fb or st.backbone == "silhouette":
+        why = backbone_fb[0]["reason"] if backbone_fb else "SHAPEMINER_BACKBONE=silhouette"
+        console.print(
+            f"[yellow]backbone: the weights-free stand-in `silhouette` is in use[/] ({why}). For DINO features "
+            f"put the official checkpoint (dino_vits8: dino_deitsmall8_pretrain.pth) in {st.weights_dir} or the "
+            "torch hub cache and set SHAPEMINER_BACKBONE=dino_vits8 (the default); `shapeminer doctor` checks it.",
+            soft_wrap=True,
+        )
+    console.print(
+        f"world:      {scene.root}\nmanifest:   {target / 'manifest.json'}\nclusters:   {rep.clusters_picture}\n"
+        f"error/F1:   {rep.error_picture}\nturntables: {rep.turntables_picture}\nsummary:    {rep.summary_json}"
+    )
 
 
 if __name__ == "__main__":

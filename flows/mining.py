@@ -108,8 +108,10 @@ def reconstruct_task(
     settings: dict[str, Any],
     iters: int,
     fingerprint: str,
+    backbone: str,
 ) -> dict[str, Any]:
-    """One cluster end to end; a failure is recorded for the cluster, not raised (the run goes on)."""
+    """One cluster end to end with the ``backbone`` the grouping used (so that a fallback is resolved once
+    per run, not per cluster); a failure is recorded for the cluster, not raised (the run goes on)."""
     from miner_core.errors import ShapeMinerError
     from miner_core.features.backbones import resolve_backbone
     from miner_core.mining import cluster_folder
@@ -118,7 +120,7 @@ def reconstruct_task(
 
     st = Settings(**settings)
     base = cluster_folder(Path(run_dir), cluster_id, files, Path(images_dir), Path(masks_dir))
-    rb = resolve_backbone(st.backbone, None, st.weights_dir, st.resolved_device(), strict=st.strict)
+    rb = resolve_backbone(backbone, None, st.weights_dir, st.resolved_device(), strict=st.strict)
     fallbacks = [asdict(rb.fallback)] if rb.fallback is not None else []
     try:
         cfg = ReconConfig(iters=iters, seed=st.seed, device=st.device)
@@ -146,7 +148,7 @@ def file_task(
 def _settings_json() -> dict[str, Any]:
     """The run's settings as task parameters, secrets left out: Prefect stores parameters, so each task
     reads secrets (S3 keys) from its own worker's environment instead."""
-    return get_settings().model_dump(mode="json", exclude={"s3_secret_access_key"})
+    return get_settings().without_secrets()
 
 
 def _body(images_dir: str, masks: str | None, name: str, source_kind: str, prompt: str | None, min_size: int,
@@ -166,7 +168,7 @@ def _body(images_dir: str, masks: str | None, name: str, source_kind: str, promp
     with dask.annotate(resources=resources) if resources else contextlib.nullcontext():
         futures = {
             c["id"]: reconstruct_task.submit(
-                run_dir, c["id"], c["files"], images_dir, m["masks"], settings, iters, print_
+                run_dir, c["id"], c["files"], images_dir, m["masks"], settings, iters, print_, grouping["backbone"]
             )
             for c in grouping["clusters"]
         }

@@ -183,7 +183,9 @@ def _markdown(suite: str, result: dict[str, Any]) -> str:
 def run_suite(suite: str, out_dir: Path = Path("benchmarks"), json_path: Path | None = None) -> dict[str, Any]:
     """Run a suite and write ``<out_dir>/<suite>.json`` (or ``json_path``) and ``<out_dir>/<suite>.md``."""
     import miner_core.bench_acquire
-    import miner_core.bench_features  # noqa: F401  (register their suites)
+    import miner_core.bench_features
+    import miner_core.bench_service
+    import miner_core.bench_threshold  # noqa: F401  (register their suites)
 
     fn = SUITES.get(suite)
     t0 = time.perf_counter()

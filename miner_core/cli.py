@@ -195,55 +195,6 @@ def doctor() -> None:
 
 
 @app.command()
-def demo(
-    out: Annotated[Path | None, typer.Option(help="Output folder (default: <data_dir>/demo).")] = None,
-    shapes: Annotated[int, typer.Option(min=1, max=50)] = 4,
-    views: Annotated[int, typer.Option(min=2, max=100)] = 8,
-    size: Annotated[int, typer.Option(min=32, max=1024)] = 128,
-    seed: Annotated[int, typer.Option()] = 0,
-) -> None:
-    """Run what exists end to end on the embedded defaults and print a summary table."""
-    from miner_core.demo import run_demo
-    from miner_core.settings import Settings
-
-    target = out or Settings().data_dir / "demo"
-    st = _settings()
-    with _progress() as update:
-        res = run_demo(target, shapes=shapes, views=views, size=size, seed=seed, progress=update, backbone=st.backbone)
-    t = Table(
-        "instance",
-        "family",
-        "views",
-        "hull CD",
-        "hull F1",
-        "F1 no BA",
-        "F1 with BA",
-        title="visual hull from true cameras; occupancy field from cameras 10 deg / 15 % off (F1@0.05)",
-    )
-    for r in res.rows:
-        t.add_row(
-            str(r["instance"]),
-            r["family"],
-            str(r["views"]),
-            f"{r['cd']:.4f}",
-            f"{r['f1']:.3f}",
-            f"{r['f1_perturbed_no_ba']:.3f}",
-            f"{r['f1_perturbed_ba']:.3f}",
-        )
-    c = res.clustering
-    used = c["backbone"] + (f" (fallback from {c['fallbacks'][0]['requested']})" if c["fallbacks"] else "")
-    console.print(
-        f"clustering ({used}): {c['clusters']} clusters holding {c['clustered']} of {c['images']} images at "
-        f"threshold {c['threshold']:g}; NMI {c['nmi']:.3f}, ARI {c['ari']:.3f} against the instances"
-    )
-    console.print(t)
-    console.print(
-        f"world:   {res.world_dir}\nmeshes:  {res.mesh_dir}\npicture: {res.picture}\nclusters: {res.clusters_picture}\n"
-        f"summary: {res.summary_json}"
-    )
-
-
-@app.command()
 def reconstruct(
     folder: Annotated[Path, typer.Option("--folder", help="Folder with the cluster's images.")],
     out: Annotated[Path, typer.Option("--out", help="Output folder (mesh.ply, mesh.glb, cameras.json, report.json).")],
@@ -610,7 +561,10 @@ def export(
 @app.command()
 def bench(
     suite: Annotated[
-        str, typer.Option(help="Benchmark suite: synth | metrics | geometry | perturbed | features | acquire.")
+        str,
+        typer.Option(
+            help="Benchmark suite: synth | metrics | geometry | perturbed | features | acquire | threshold | service."
+        ),
     ],
     json_file: Annotated[Path | None, typer.Option("--json", help="Also write the JSON here.")] = None,
     out: Annotated[Path, typer.Option(help="Folder for <suite>.json and <suite>.md.")] = Path("benchmarks"),
@@ -620,6 +574,26 @@ def bench(
 
     res = run_suite(suite, out_dir=out, json_path=json_file)
     console.print_json(json.dumps(res["summary"]))
+
+
+@app.command()
+def serve(
+    host: Annotated[
+        str | None, typer.Option(help="Address to bind (default: SHAPEMINER_SERVE_HOST, 127.0.0.1).")
+    ] = None,
+    port: Annotated[
+        int | None, typer.Option(min=1, max=65535, help="TCP port (default: SHAPEMINER_SERVE_PORT, 8000).")
+    ] = None,
+) -> None:
+    """Serve the catalogue: the JSON API (OpenAPI at /openapi.json), the gallery at /, the ops page at /ops."""
+    from miner_core.service.app import create_app
+    from miner_core.service.server import serve as run_server
+
+    st = _settings()
+    h, p = host or st.serve_host, port or st.serve_port
+    writes = "enabled" if st.api_token is not None and st.api_token.get_secret_value() else "disabled (no API token)"
+    err_console.print(f"serving the catalogue on http://{h}:{p} (writes {writes})", markup=False, highlight=False)
+    run_server(create_app(st), h, p)
 
 
 def main() -> None:

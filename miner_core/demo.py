@@ -1,36 +1,33 @@
-"""``shapeminer demo``: what the pipeline can do today, end to end on the embedded defaults.
+"""``shapeminer demo``: a synthetic world mined through the flow on the embedded defaults, then scored
+against its ground truth and drawn (the flow itself runs in :mod:`flows`; this module holds what is not
+Prefect: the world, the scoring and the pictures).
 
-Today: generate a synthetic world, carve each instance's visual hull from its ground-truth cameras and
-masks (the silhouette-only ceiling) and score it against the true mesh; then perturb the cameras by 10
-degrees and 15 % in focal length and reconstruct with the occupancy field, once with the cameras frozen
-and once bundle-adjusted (the supplementary's ablation), scored after CPD alignment; draw a picture.
-Later stages (clustering, keypoints, the catalogue, the flows) replace the oracle steps as they land.
+1. :func:`demo_world` -- N shapes x K views plus a few junk images, with masks and full truth.
+2. the mining flow ``mine-folder`` over the images and the masks (:mod:`flows.mining`), then the manifest.
+3. :func:`demo_report` -- NMI and per-shape F1 against the truth (:mod:`miner_core.run_scoring`) and three
+   pictures: ``clusters.png`` (a contact sheet per cluster, each image labelled with its true instance),
+   ``error_vs_f1.png`` (the paper's filtering figure, with the acceptance threshold) and
+   ``turntables.png`` (per shape: the true mesh, then the mined mesh turning, with its scores).
 """
 
 from __future__ import annotations
 
 import json
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import trimesh
 from PIL import Image
 from scipy.spatial.transform import Rotation
 
 from miner_core.cameras import Camera
-from miner_core.image_io import read_mask
-from miner_core.mesh_io import load_mesh, save_mesh
-from miner_core.metrics.alignment import SimilarityTransform
-from miner_core.metrics.shape import evaluate_shape, gt_normalisation
-from miner_core.oracle import oracle_scene
-from miner_core.recon.mesh import extract_mesh
-from miner_core.recon.optimize import ReconConfig, reconstruct
-from miner_core.scene import load_scene
+from miner_core.mesh_io import load_mesh
+from miner_core.run_scoring import RunScore, aligned_to_truth, score_manifest
+from miner_core.scene import Scene, load_scene
 from miner_core.synthetic.world import SynthConfig, generate_world
-from miner_core.viz import label, part_colors, render_mesh_views, save_grid
+from miner_core.viz import label, plot_error_vs_f1, render_mesh_views, save_grid
 
 
 def perturb_cameras(cameras: list[Camera], rng: np.random.Generator, rotation_deg: float, focal: float) -> list[Camera]:
@@ -48,156 +45,83 @@ def perturb_cameras(cameras: list[Camera], rng: np.random.Generator, rotation_de
     return out
 
 
-def aligned_to_truth(mesh: trimesh.Trimesh, gt: trimesh.Trimesh, T: SimilarityTransform) -> trimesh.Trimesh:
-    """``mesh`` moved by the CPD similarity ``T`` found in ``gt``'s normalised frame, back in ``gt``'s frame
-    (so that pictures and files show it where the truth is)."""
-    center, scale = gt_normalisation(gt)
-    out = mesh.copy()
-    out.vertices = T.apply((np.asarray(mesh.vertices) - center) * scale) / scale + center
-    return out
+def demo_world(out: Path, shapes: int, views: int, size: int, seed: int, junk: float = 0.05,
+               progress: Callable[[str, int, int], None] | None = None) -> Scene:  # fmt: skip
+    """The demo's world: ``shapes`` x ``views`` object images (per-instance textures) plus ``junk``. A world
+    already in ``out`` with the same configuration is reused untouched, so that a rerun resumes the run
+    from the flow's cache (rewritten files would change the folder fingerprint)."""
+    cfg = SynthConfig(shapes=shapes, views=views, size=size, seed=seed, junk=junk, texture_mode="per-instance")
+    truth = out / "truth.json"
+    if truth.is_file():
+        try:
+            if json.loads(truth.read_text()).get("config") == json.loads(json.dumps(asdict(cfg))):
+                return load_scene(out)
+        except (ValueError, OSError):
+            pass  # unreadable: generate it again
+    generate_world(cfg, out, progress=(lambda d, t: progress("synth", d, t)) if progress else None)
+    return load_scene(out)
 
 
 @dataclass
-class DemoResult:
-    """Rows of the summary table and where the outputs are."""
+class DemoReport:
+    """The scored run and where its pictures and summary are."""
 
-    rows: list[dict[str, Any]]
-    world_dir: Path
-    mesh_dir: Path
-    picture: Path
-    summary_json: Path
-    clustering: dict[str, Any]
+    score: RunScore
     clusters_picture: Path
+    error_picture: Path
+    turntables_picture: Path
+    summary_json: Path
 
 
-def run_demo(
+def demo_report(
+    manifest: dict[str, Any],
+    scene: Scene,
     out_dir: Path,
-    shapes: int = 4,
-    views: int = 8,
-    size: int = 128,
-    seed: int = 0,
+    accept_max_loss: float,
     progress: Callable[[str, int, int], None] | None = None,
-    backbone: str = "silhouette",
-) -> DemoResult:
-    """Run the demo into ``out_dir`` (world/, hulls/, demo.png, clusters.png, summary.json): shape
-    clustering of the world's images with ``backbone`` (falling back to the stand-in, recorded), then per
-    instance the visual hull and bundle adjustment from perturbed cameras."""
-    world = out_dir / "world"
-    generate_world(
-        SynthConfig(shapes=shapes, views=views, size=size, seed=seed),
-        world,
-        progress=(lambda d, t: progress("synth", d, t)) if progress else None,
-    )
-    scene = load_scene(world)
-    clustering, clusters_picture = _cluster_demo(scene, out_dir, min(5, views), seed, backbone, progress)
-    oracle = oracle_scene(scene, progress=(lambda d, t: progress("visual hull", d, t)) if progress else None)
-    mesh_dir = out_dir / "hulls"
-    rng = np.random.default_rng(seed)
-    rows, grid = [], []
-    for n, o in enumerate(oracle):
-        inst = scene.truth.instances[n]
-        gt = load_mesh(scene.path(inst.mesh))
-        hull_path = save_mesh(o.mesh, mesh_dir / f"inst_{o.instance:02d}.ply")
-        ims_all = scene.images_of(o.instance)
-        masks = [read_mask(scene.path(im.mask)) for im in ims_all]
-        off = perturb_cameras([scene.camera(im) for im in ims_all], rng, rotation_deg=10.0, focal=0.15)
-        f1_ba: dict[str, float] = {}
-        ba_mesh = o.mesh
-        for mode, free in (("none", False), ("all", True)):
-            cfg = ReconConfig(
-                iters=400, optimize_rotation=free, optimize_translation=free, optimize_focal=free, seed=seed
-            )
-            res = reconstruct(masks, off, cfg)
-            fm = extract_mesh(res.field, masks, res.cameras)
-            score = evaluate_shape(fm.mesh, gt, align=True)
-            f1_ba[mode] = score.f1
-            if free:
-                ba_mesh = aligned_to_truth(fm.mesh, gt, score.transform)
-                ba_path = save_mesh(ba_mesh, mesh_dir / f"ba_{o.instance:02d}.ply")
-        rows.append(
-            {
-                "instance": o.instance,
-                "family": o.family,
-                "views": o.n_views,
-                "cd": o.metrics.cd,
-                "f1": o.metrics.f1,
-                "f1_at": o.metrics.to_json()["f1_at"],
-                "f1_perturbed_no_ba": f1_ba["none"],
-                "f1_perturbed_ba": f1_ba["all"],
-                "mesh": str(hull_path),
-                "ba_mesh": str(ba_path),
-            }
-        )
-        ims = ims_all[:3]
-        tiles = [label(np.asarray(Image.open(scene.path(im.file)).convert("RGB")), f"#{o.instance}") for im in ims]
-        tiles.append(part_colors(np.asarray(Image.open(scene.path(ims[0].part_mask)))))
-        tiles.append(label(render_mesh_views(gt, size), "truth"))
-        tiles.append(label(render_mesh_views(o.mesh, size), f"hull F1 {o.metrics.f1:.2f}"))
-        tiles.append(label(render_mesh_views(ba_mesh, size), f"BA F1 {f1_ba['all']:.2f}"))
-        grid.append(tiles)
-        if progress:
-            progress("score", n + 1, len(oracle))
-    picture = save_grid(grid, out_dir / "demo.png")
-    summary = out_dir / "summary.json"
-    summary.write_text(
-        json.dumps(
-            {
-                "world": str(world),
-                "instances": rows,
-                "mean_f1": float(np.mean([r["f1"] for r in rows])),
-                "mean_cd": float(np.mean([r["cd"] for r in rows])),
-                "clustering": clustering,
-            },
-            indent=1,
-        )
-    )
-    return DemoResult(rows, world, mesh_dir, picture, summary, clustering, clusters_picture)
-
-
-def _cluster_demo(
-    scene: Any,
-    out_dir: Path,
-    min_size: int,
-    seed: int,
-    backbone: str,
-    progress: Callable[[str, int, int], None] | None,
-) -> tuple[dict[str, Any], Path]:
-    """Cluster the world's images (masks given), score against the instances, draw one row per cluster."""
-    from miner_core.features.cluster import ClusterConfig
-    from miner_core.features.grouping import group_folder
-    from miner_core.metrics.clustering import clustering_scores
-
-    g = group_folder(
-        scene.root / "images",
-        mask_dir=scene.root / "masks",
-        backbone=backbone,
-        cluster=ClusterConfig(min_size=min_size),
-        seed=seed,
-        progress=progress,
-    )
+) -> DemoReport:
+    """Score the run of ``manifest`` against ``scene`` and draw the module's three pictures into ``out_dir``."""
+    score = score_manifest(manifest, scene, progress)
     truth = {Path(im.file).name: im.instance for im in scene.truth.images}
-    of = g.cluster_of()
-    sc = clustering_scores([truth[n] for n in g.names], [of[n] for n in g.names])
-    rows = []
-    for k in range(g.clustering.n_clusters):
-        members = [n for n in g.names if of[n] == k][:8]
-        rows.append(
-            [
-                label(np.asarray(Image.open(scene.root / "images" / n).convert("RGB")), f"c{k} #{truth[n]}")
-                for n in members
-            ]
-        )
-    picture = save_grid(rows or [[np.zeros((scene.size, scene.size, 3), np.uint8)]], out_dir / "clusters.png")
-    info = {
-        "backbone": g.backbone,
-        "fallbacks": [f.__dict__ for f in g.fallbacks],
-        "threshold": g.clustering.threshold,
-        "clusters": g.clustering.n_clusters,
-        "clustered": int((g.clustering.labels >= 0).sum()),
-        "images": len(g.names),
-        "nmi": sc.nmi,
-        "ari": sc.ari,
-        "purity": sc.purity,
-        "cluster_of": of,
-    }
-    return info, picture
+    size = scene.size
+    by_cluster: dict[int | None, list[str]] = {}
+    for im in manifest["images"]:
+        by_cluster.setdefault(im["cluster"], []).append(im["file"])
+
+    def tile(name: str, text: str) -> np.ndarray:
+        return label(np.asarray(Image.open(scene.root / "images" / name).convert("RGB")), text)
+
+    def inst(name: str) -> str:
+        return "junk" if truth.get(name) is None else f"#{truth[name]}"
+
+    rows = [[tile(n, f"c{k} {inst(n)}") for n in sorted(by_cluster[k])[:10]] for k in sorted(
+        k for k in by_cluster if k is not None)]  # fmt: skip
+    if by_cluster.get(None):
+        rows.append([tile(n, f"none {inst(n)}") for n in sorted(by_cluster[None])[:10]])
+    clusters_picture = save_grid(rows or [[np.zeros((size, size, 3), np.uint8)]], out_dir / "clusters.png")
+
+    scored = [c for c in score.clusters if c.f1 is not None and c.reprojection_error is not None]
+    error_picture = plot_error_vs_f1(
+        [float(c.reprojection_error or 0.0) for c in scored], [float(c.f1 or 0.0) for c in scored],
+        out_dir / "error_vs_f1.png", {"accept_max_loss": accept_max_loss},
+        title="mined shapes: reprojection loss against F1 to the truth",
+    )  # fmt: skip
+    by_id = {i.id: i for i in scene.truth.instances}
+    turn = []
+    for c in scored:
+        assert c.mesh_path is not None and c.instance is not None
+        gt = load_mesh(scene.path(by_id[c.instance].mesh))
+        mesh = aligned_to_truth(load_mesh(c.mesh_path), gt, score.transforms[c.cluster])
+        frames = render_mesh_views(mesh, size, azimuths=(0.0, 90.0, 180.0, 270.0))
+        tiles = [label(render_mesh_views(gt, size), f"truth #{c.instance}")]
+        tiles += [frames[:, k * size : (k + 1) * size] for k in range(4)]
+        verdict = "accepted" if c.accepted else "rejected"
+        tiles[1] = label(np.ascontiguousarray(tiles[1]), f"c{c.cluster} F1 {c.f1:.2f}")
+        tiles[2] = label(np.ascontiguousarray(tiles[2]), f"err {c.reprojection_error:.3f} {verdict}")
+        turn.append(tiles)
+    turntables_picture = save_grid(turn or [[np.zeros((size, size, 3), np.uint8)]], out_dir / "turntables.png")
+
+    summary = out_dir / "summary.json"
+    summary.write_text(json.dumps({"run": manifest["run"], "accept_max_loss": accept_max_loss,
+                                   **score.to_json()}, indent=1))  # fmt: skip
+    return DemoReport(score, clusters_picture, error_picture, turntables_picture, summary)

@@ -19,6 +19,7 @@ import json
 import os
 import shutil
 import uuid
+from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -42,6 +43,7 @@ from miner_core.errors import InputError
 from miner_core.features.masks import compute_mask, resolve_masker
 from miner_core.image_io import list_images, read_rgb
 from miner_core.mesh_io import encode_mesh, load_mesh
+from miner_core.settings import Settings
 from miner_core.store.base import open_store
 from miner_core.viz import turntable_pngs
 
@@ -266,3 +268,51 @@ def export_manifest(database_url: str, store_url: str, run_name: str, out: Path)
     tmp.write_text(json.dumps(manifest, indent=1))
     tmp.replace(out)
     return manifest
+
+
+def mine_sequential(
+    images_dir: Path,
+    masks_dir: Path | None,
+    run_name: str,
+    settings: Settings,
+    min_size: int = 5,
+    iters: int = 800,
+    progress: Callable[[str, int, int], None] | None = None,
+) -> dict[str, Any]:
+    """The mining flow's stages one after the other in this process, without Prefect (benchmarks and
+    scripts; the service runs :mod:`flows.mining`, which composes the same functions as tasks). Returns
+    the run summary of :func:`file_run`."""
+    from miner_core.errors import ShapeMinerError
+    from miner_core.features.backbones import resolve_backbone
+    from miner_core.features.cluster import ClusterConfig
+    from miner_core.features.grouping import group_folder
+    from miner_core.recon.cluster import reconstruct_cluster
+    from miner_core.recon.optimize import ReconConfig
+
+    run_dir = settings.data_dir / "runs" / run_name
+    preflight(settings.database_url, settings.store_url)
+    fallbacks: list[dict[str, Any]] = []
+    if masks_dir is None:
+        mask_opts = {"model": settings.isnet_model, "device": "cpu"}
+        masks_dir, _, fallbacks = prepare_masks(images_dir, run_dir, settings.mask_method, mask_opts, settings.strict)
+    device = settings.resolved_device()
+    g = group_folder(images_dir, mask_dir=masks_dir, backbone=settings.backbone, weights_dir=settings.weights_dir,
+                     device=device, strict=settings.strict, cluster=ClusterConfig(min_size=min_size),
+                     seed=settings.seed, progress=progress).to_json()  # fmt: skip
+    g["fallbacks"] = [*fallbacks, *g["fallbacks"]]
+    rb = resolve_backbone(g["backbone"], None, settings.weights_dir, device, strict=settings.strict)
+    results: dict[int, dict[str, Any]] = {}
+    for n, c in enumerate(g["clusters"]):
+        base = cluster_folder(run_dir, c["id"], c["files"], images_dir, masks_dir)
+        cfg = ReconConfig(iters=iters, seed=settings.seed, device=settings.device)
+        try:
+            res = reconstruct_cluster(base / "images", base / "out", cfg, masks_dir=base / "masks",
+                                      backbone=rb.backbone)  # fmt: skip
+            results[c["id"]] = {"out": str(base / "out"), "report": res.report}
+        except ShapeMinerError as e:
+            results[c["id"]] = {"error": str(e)}
+        if progress:
+            progress("reconstruct", n + 1, len(g["clusters"]))
+    settings_json = settings.without_secrets()
+    return file_run(settings.database_url, settings.store_url, run_name, "folder", images_dir, g, results,
+                    settings.accept_max_loss, settings=settings_json)  # fmt: skip

@@ -10,7 +10,7 @@ from __future__ import annotations
 import re
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
+from typing import Any, get_args
 
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -54,9 +54,23 @@ class Settings(BaseSettings):
     knn_endpoint: str = Field("https://knn.laion.ai/knn-service", description="clip-retrieval kNN service.")
     dask_address: str | None = Field(None, description="Dask scheduler for the mining tasks (tcp://host:8786).")
     accept_max_loss: float = Field(
-        0.4, gt=0, description="A shape is accepted when its converged reprojection loss is at most this."
+        0.075,
+        gt=0,
+        description="A shape is accepted when its converged reprojection loss is at most this. Chosen on ground "
+        "truth by `shapeminer bench --suite threshold` (best F0.5 of accepting shapes with F1 >= 0.5 on held-out "
+        "worlds; benchmarks/threshold.md); the paper's 0.4 is on its own loss scale and accepts every shape here.",
     )
     strict: bool = Field(False, description="Fail instead of falling back (backbone weights or IS-Net model missing).")
+    api_token: SecretStr | None = Field(
+        None, description="Bearer token of the service's write endpoints (masked in output); unset: writes disabled."
+    )
+    cors_origins: str = Field("", description="Origins (comma-separated) the service allows by CORS; empty: CORS off.")
+    serve_host: str = Field("127.0.0.1", description="Address `shapeminer serve` binds.")
+    serve_port: int = Field(8000, ge=1, le=65535, description="TCP port `shapeminer serve` listens on.")
+    run_launcher: str = Field(
+        "auto",
+        description="How POST /api/runs starts a run: auto (prefect when PREFECT_API_URL is set), prefect, subprocess.",
+    )
 
     @field_validator("device")
     @classmethod
@@ -71,6 +85,17 @@ class Settings(BaseSettings):
         if not (v.startswith("file://") or v.startswith("s3://")):
             raise ValueError(f"store URL must start with file:// or s3://, got {v!r}")
         return v
+
+    def cors_origin_list(self) -> list[str]:
+        """The CORS origins as a list (empty: CORS off)."""
+        return [o.strip() for o in self.cors_origins.split(",") if o.strip()]
+
+    def without_secrets(self) -> dict[str, Any]:
+        """The settings as JSON with every secret field (``SecretStr``) left out -- not masked, not null:
+        task parameters and run records are stored, and whoever rebuilds ``Settings(**params)`` (a worker)
+        must read the secrets from its own environment instead of getting a mask or a null over them."""
+        secret = {k for k, f in type(self).model_fields.items() if SecretStr in (f.annotation, *get_args(f.annotation))}
+        return self.model_dump(mode="json", exclude=secret)
 
     def resolved_device(self) -> str:
         """The torch device string to use: ``auto`` becomes ``cuda`` when CUDA is present, else ``cpu``."""

@@ -79,3 +79,38 @@ def turntable_pngs(mesh: trimesh.Trimesh, size: int = 128, frames: int = 4) -> l
             raise RuntimeError("PNG encoding failed")
         out.append(buf.tobytes())
     return out
+
+
+def plot_error_vs_f1(
+    errors: list[float],
+    f1s: list[float],
+    path: str | Path,
+    thresholds: dict[str, float] | None = None,
+    good_f1: float = 0.5,
+    title: str = "reprojection error against F1 (each point a mined shape)",
+) -> Path:
+    """The paper's filtering figure: a scatter of each shape's converged reprojection loss against its F1
+    to the truth, with vertical lines at the named acceptance ``thresholds`` and a horizontal one at
+    ``good_f1``. Written as PNG (matplotlib, Agg backend)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 4), dpi=120)
+    ax.scatter(errors, f1s, s=18, c=["tab:green" if f >= good_f1 else "tab:red" for f in f1s], alpha=0.8)
+    ax.axhline(good_f1, color="grey", lw=0.8, ls=":")
+    for (name, t), style in zip((thresholds or {}).items(), ("-", "--", "-.", ":"), strict=False):
+        ax.axvline(t, color="black", lw=1, ls=style, label=f"{name} = {t:.3g}")
+    ax.set_xlabel("converged reprojection loss")
+    ax.set_ylabel("F1@0.05 against the true mesh")
+    ax.set_ylim(0, 1)
+    ax.set_title(title, fontsize=9)
+    if thresholds:
+        ax.legend(fontsize=8, loc="lower left")
+    fig.tight_layout()
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out)
+    plt.close(fig)
+    return out

@@ -30,6 +30,7 @@ COMMANDS = [
     "shapes",
     "runs",
     "acquire",
+    "serve",
 ]
 
 

@@ -1,46 +1,60 @@
-"""The demo end to end on a small world, as `make demo` runs it."""
+"""``shapeminer demo`` end to end on a small world: through the mining flow, scored against the truth; the
+reported figures are recomputed here from the manifest and the meshes on disk."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
 
-import numpy as np
 import pytest
 from PIL import Image
 
-from miner_core.demo import run_demo
 from miner_core.mesh_io import load_mesh
 from miner_core.metrics.clustering import clustering_scores
 from miner_core.metrics.shape import evaluate_shape
 from miner_core.scene import load_scene
+from tests.test_cli import run
 
 
+@pytest.mark.slow
 def test_demo_small(tmp_path: Path) -> None:
-    res = run_demo(tmp_path, shapes=2, views=6, size=64, seed=1)
-    assert len(res.rows) == 2
-    scene = load_scene(res.world_dir)
-    for r in res.rows:
-        hull = load_mesh(r["mesh"])
-        gt = load_mesh(scene.path(scene.truth.instances[r["instance"]].mesh))
-        # the hull from true silhouettes contains the object (up to the voxel size)
-        assert hull.volume >= 0.95 * gt.volume
-        # the reported score is the score of the mesh written to disk
-        assert evaluate_shape(hull, gt, align=False).f1 == r["f1"]
-        assert Path(r["ba_mesh"]).is_file()
-    # bundle adjustment recovers from the perturbed cameras (the supplementary's ablation)
-    assert np.mean([r["f1_perturbed_ba"] for r in res.rows]) > np.mean([r["f1_perturbed_no_ba"] for r in res.rows])
-    img = Image.open(res.picture)
-    assert img.format == "PNG" and img.height >= 2 * 64
-    summary = json.loads(res.summary_json.read_text())
-    assert len(summary["instances"]) == 2
-    c = summary["clustering"]
-    assert c == res.clustering and c["backbone"] == "silhouette" and c["images"] == 12
-    # the reported scores are those of the reported labels
+    (tmp_path / "prefect").mkdir()
+    env = {"PREFECT_HOME": str(tmp_path / "prefect"), "SHAPEMINER_DATA_DIR": str(tmp_path / "data"),
+           "SHAPEMINER_BACKBONE": "dino_vits8", "SHAPEMINER_WEIGHTS_DIR": str(tmp_path / "no-weights")}  # fmt: skip
+    out = tmp_path / "demo"
+    r = run("demo", "--out", str(out), "--shapes", "2", "--views", "6", "--size", "64", "--iters", "100", env=env)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "stand-in `silhouette` is in use" in r.stdout and "dino_deitsmall8_pretrain.pth" in r.stdout
+    summary = json.loads((out / "summary.json").read_text())
+    manifest = json.loads((out / "manifest.json").read_text())
+    scene = load_scene(out / "world")
+    assert len(scene.truth.images) == 13  # 2 x 6 and one junk image
+
+    # NMI over the object images, an unclustered image in one shared noise label
     truth = {Path(im.file).name: im.instance for im in scene.truth.images}
-    files = sorted(c["cluster_of"])
-    again = clustering_scores([truth[f] for f in files], [c["cluster_of"][f] for f in files])
-    assert again.nmi == pytest.approx(c["nmi"], rel=1e-12) and c["clustered"] == sum(
-        v is not None for v in c["cluster_of"].values()
-    )
-    assert Image.open(res.clusters_picture).format == "PNG"
+    label = {im["file"]: im["cluster"] for im in manifest["images"]}
+    objects = sorted(f for f, i in truth.items() if i is not None)
+    again = clustering_scores([truth[f] for f in objects], [-1 if label[f] is None else label[f] for f in objects])
+    assert summary["nmi"] == pytest.approx(again.nmi, abs=1e-12) and summary["nmi"] >= 0.6
+    assert summary["object_images"] == 12 and summary["instances"] == 2
+
+    by_id = {i.id: i for i in scene.truth.instances}
+    shapes = [c for c in summary["clusters"] if c["shape_id"] is not None]
+    assert len(shapes) == summary["shapes"] >= 1
+    for c in shapes:  # each reported F1 is the F1 of the mesh on disk against its majority instance
+        m = evaluate_shape(load_mesh(c["mesh_path"]), load_mesh(scene.path(by_id[c["instance"]].mesh)))
+        assert c["f1"] == pytest.approx(m.f1, abs=1e-9)
+        assert c["accepted"] == (c["reprojection_error"] <= summary["accept_max_loss"])
+    for name, rows in (("clusters.png", len(manifest["clusters"])), ("turntables.png", len(shapes))):
+        img = Image.open(out / name)
+        assert img.format == "PNG" and img.height >= rows * 64, name
+    assert Image.open(out / "error_vs_f1.png").format == "PNG"
+
+    r = run("demo", "--out", str(out), "--shapes", "2", "--views", "6", "--size", "64", "--iters", "100", env=env)
+    assert r.returncode == 0, r.stderr[-3000:]  # a rerun resumes from the cache and reports the same
+    keys = ("cluster", "size", "instance", "shape_id", "reprojection_error", "accepted")
+    rerun = json.loads((out / "summary.json").read_text())["clusters"]
+    assert [[c[k] for k in keys] for c in rerun] == [[c[k] for k in keys] for c in summary["clusters"]]
+    # F1 and CD again from the same meshes (CPD's float sums may differ in the last bits between processes)
+    assert [c["f1"] for c in rerun] == pytest.approx([c["f1"] for c in summary["clusters"]], abs=1e-9)
+    assert "Cached" in r.stdout + r.stderr

@@ -52,12 +52,18 @@ def test_docker_files_match_the_package() -> None:
     for name in ("Dockerfile.cpu", "Dockerfile.gpu"):
         text = (ROOT / "docker" / name).read_text()
         assert "torch==2.13.0" in text  # the version the project is tested with
-        for src in re.findall(r"^COPY (\S+)", text, flags=re.M):
+        for src in re.findall(r"^COPY (?!--from)(\S+)", text, flags=re.M):
             assert (ROOT / src).exists(), (name, src)
+    # the image vendors the same 3D viewer as `make vendor`
+    make_version = re.search(r"^MODEL_VIEWER_VERSION \?= (\S+)", (ROOT / "Makefile").read_text(), flags=re.M)
+    assert (
+        make_version and f"@google/model-viewer@{make_version.group(1)}" in (ROOT / "docker/Dockerfile.cpu").read_text()
+    )
     compose = yaml.safe_load((ROOT / "docker" / "compose.yaml").read_text())
     services = compose["services"]
     assert {"db", "prefect-db", "prefect", "minio", "worker-cpu", "migrate"} <= set(services)
     assert services["migrate"]["command"] == ["db", "upgrade"]
+    assert services["api"]["command"][:3] == ["serve", "--host", "0.0.0.0"] and "8000:8000" in services["api"]["ports"]
     # the Prefect server has its own database, not the catalogue's
     assert "prefect-db" in services["prefect"]["environment"]["PREFECT_API_DATABASE_CONNECTION_URL"]
     for svc in services.values():

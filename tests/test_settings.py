@@ -53,3 +53,22 @@ def test_mask_url_password() -> None:
     assert mask_url_password("postgresql://a:b@h:5432/d") == "postgresql://a:***@h:5432/d"
     assert mask_url_password("sqlite:///x.db") == "sqlite:///x.db"
     assert mask_url_password("postgresql://a@h/d") == "postgresql://a@h/d"
+
+
+def test_service_settings(monkeypatch: pytest.MonkeyPatch) -> None:
+    for k in list(__import__("os").environ):
+        if k.startswith("SHAPEMINER_"):
+            monkeypatch.delenv(k)
+    s = Settings()
+    assert s.api_token is None and s.cors_origin_list() == [] and (s.serve_host, s.serve_port) == ("127.0.0.1", 8000)
+    assert s.run_launcher == "auto"
+    monkeypatch.setenv("SHAPEMINER_API_TOKEN", "tok-123")
+    monkeypatch.setenv("SHAPEMINER_CORS_ORIGINS", "https://a.example, https://b.example")
+    monkeypatch.setenv("SHAPEMINER_SERVE_PORT", "9001")
+    s = Settings()
+    assert s.api_token is not None and s.api_token.get_secret_value() == "tok-123"
+    assert s.masked()["api_token"] == "********" and "tok-123" not in repr(s) and "tok-123" not in str(s.masked())
+    assert s.cors_origin_list() == ["https://a.example", "https://b.example"] and s.serve_port == 9001
+    monkeypatch.setenv("SHAPEMINER_SERVE_PORT", "70000")
+    with pytest.raises(ValidationError):
+        Settings()

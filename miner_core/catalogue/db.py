@@ -26,8 +26,10 @@ class CatalogueError(ShapeMinerError):
     """The catalogue database cannot be used (unreachable, not migrated, bad URL)."""
 
 
-def make_engine(url: str) -> Engine:
-    """An engine for ``url``; SQLite gets foreign keys on, a 30 s busy timeout and its folder created."""
+def make_engine(url: str, pool_size: int | None = None) -> Engine:
+    """An engine for ``url``; SQLite gets foreign keys on, a 30 s busy timeout and its folder created.
+    ``pool_size`` (server databases): connections kept open, as many again allowed on top (default 5 + 10);
+    a server with many request threads sets it so that no request opens a connection of its own."""
     try:
         u = make_url(url)
     except ArgumentError:
@@ -45,7 +47,8 @@ def make_engine(url: str) -> Engine:
 
         return engine
     connect_args = {"connect_timeout": 10} if u.get_backend_name() == "postgresql" else {}
-    return create_engine(u, pool_pre_ping=True, connect_args=connect_args)
+    pool = {"pool_size": pool_size, "max_overflow": pool_size} if pool_size else {}
+    return create_engine(u, pool_pre_ping=True, connect_args=connect_args, **pool)
 
 
 def _config(engine: Engine):  # type: ignore[no-untyped-def]
@@ -97,11 +100,11 @@ def check_reachable(engine: Engine) -> None:
         ) from None
 
 
-def open_catalogue(url: str, auto_upgrade_sqlite: bool = True) -> sessionmaker[Session]:
+def open_catalogue(url: str, auto_upgrade_sqlite: bool = True, pool_size: int | None = None) -> sessionmaker[Session]:
     """A session factory on ``url`` (see the module docstring). A database behind the migrations raises
     :class:`CatalogueError` telling to run ``shapeminer db upgrade`` -- except a SQLite file, which is
-    upgraded in place when ``auto_upgrade_sqlite``."""
-    engine = make_engine(url)
+    upgraded in place when ``auto_upgrade_sqlite``. ``pool_size``: see :func:`make_engine`."""
+    engine = make_engine(url, pool_size)
     check_reachable(engine)
     rev = current_revision(engine)
     if rev != head_revision():

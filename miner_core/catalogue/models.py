@@ -1,8 +1,9 @@
 """The shape catalogue's tables (SQLAlchemy 2, typed ``Mapped[...]``); the same on SQLite and PostgreSQL.
 
 Runs file images; images fall into clusters; a cluster yields at most one shape; a pose ties an image to
-the shape reconstructed from it. Arrays (R 3x3, t 3, K 3x3) are JSON lists of floats: Python floats are
-IEEE doubles and JSON keeps their shortest round-trip repr, so float64 values come back bit-exact.
+the shape reconstructed from it; a review records a person's verdict on a shape. Arrays (R 3x3, t 3,
+K 3x3) are JSON lists of floats: Python floats are IEEE doubles and JSON keeps their shortest round-trip
+repr, so float64 values come back bit-exact.
 Large objects (meshes, thumbnails, images) live in the object store; rows hold their content-addressed
 keys. Uniqueness keys make a rerun an upsert: an image is unique per run and content (sha256), a cluster
 per run and label, a shape per cluster, a pose per image and shape.
@@ -125,6 +126,7 @@ class Shape(Base):
 
     cluster: Mapped[Cluster] = relationship(back_populates="shape")
     poses: Mapped[list[Pose]] = relationship(back_populates="shape", cascade="all, delete-orphan")
+    reviews: Mapped[list[Review]] = relationship(back_populates="shape", cascade="all, delete-orphan")
 
 
 class Pose(Base):
@@ -144,3 +146,21 @@ class Pose(Base):
 
     image: Mapped[Image] = relationship(back_populates="poses")
     shape: Mapped[Shape] = relationship(back_populates="poses")
+
+
+class Review(Base):
+    """A person's verdict on a shape (``accept`` or ``reject``) with a note, recorded with its UTC time.
+
+    Reviews are kept, never overwritten: the newest is the shape's current verdict. The automatic
+    ``Shape.accepted`` flag (the reprojection-loss filter) is left as mined.
+    """
+
+    __tablename__ = "reviews"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    shape_id: Mapped[int] = mapped_column(ForeignKey("shapes.id", ondelete="CASCADE"), index=True)
+    decision: Mapped[str] = mapped_column(String(10))  # accept | reject
+    note: Mapped[str] = mapped_column(Text, default="")
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+    shape: Mapped[Shape] = relationship(back_populates="reviews")

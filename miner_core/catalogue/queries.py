@@ -1,14 +1,27 @@
-"""What people ask of the catalogue: shapes by prompt, run, acceptance and error; one shape; the runs."""
+"""What people ask of the catalogue: shapes by prompt, run, acceptance and error; one shape; the runs.
+
+The CLI uses :func:`list_shapes`, :func:`shape_detail` and :func:`list_runs`; the service adds paging
+with a total and a keyset cursor (:func:`page_shapes`), clusters, run details, per-prompt statistics,
+reviews and the mesh bytes of a shape in any export format (:func:`shape_mesh_bytes`, the same bytes as
+``shapeminer shapes export``).
+"""
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-from typing import Any
+import base64
+import binascii
+import itertools
+import json
+import math
+from collections import Counter
+from dataclasses import asdict, dataclass, field
+from datetime import UTC, datetime
+from typing import Any, Literal
 
-from sqlalchemy import func, select
+from sqlalchemy import Select, and_, func, or_, select
 from sqlalchemy.orm import Session, sessionmaker
 
-from miner_core.catalogue.models import Cluster, Image, Pose, Run, Shape
+from miner_core.catalogue.models import Cluster, Image, Pose, Review, Run, Shape, utcnow
 from miner_core.errors import InputError
 
 
@@ -70,18 +83,31 @@ def list_shapes(
 
 
 def shape_detail(factory: sessionmaker[Session], shape_id: int) -> dict[str, Any]:
-    """Everything about one shape: its row, run, cluster, object keys and every pose with its image."""
+    """Everything about one shape: its row, run, cluster, object keys, every pose with its image, and its
+    reviews, newest first (three queries in one session)."""
     with factory() as s:
-        sh = s.get(Shape, shape_id)
-        if sh is None:
+        row = s.execute(
+            select(Shape, Cluster.id, Cluster.label, Cluster.threshold, Cluster.size, Run.name, Run.prompt)
+            .join(Cluster, Shape.cluster_id == Cluster.id)
+            .join(Run, Cluster.run_id == Run.id)
+            .where(Shape.id == shape_id)
+        ).first()
+        if row is None:
             raise InputError(f"shape {shape_id}", "no such shape in the catalogue")
-        cl = sh.cluster
-        poses = s.execute(select(Pose, Image).join(Image, Pose.image_id == Image.id).where(Pose.shape_id == sh.id))
+        sh, cl_id, cl_label, cl_threshold, cl_size, run_name, run_prompt = row
+        poses = s.execute(
+            select(Pose.R, Pose.t, Pose.K, Pose.reprojection_loss, Pose.one_minus_iou, Image.source, Image.id,
+                   Image.store_key, Image.width, Image.height, Image.sha256)
+            .join(Image, Pose.image_id == Image.id)
+            .where(Pose.shape_id == shape_id)
+            .order_by(Image.id)
+        ).all()  # fmt: skip
+        reviews = s.scalars(select(Review).where(Review.shape_id == shape_id).order_by(Review.id.desc())).all()
         return {
             "id": sh.id,
-            "run": cl.run.name,
-            "prompt": cl.run.prompt,
-            "cluster": {"label": cl.label, "threshold": cl.threshold, "size": cl.size},
+            "run": run_name,
+            "prompt": run_prompt,
+            "cluster": {"id": cl_id, "label": cl_label, "threshold": cl_threshold, "size": cl_size},
             "reprojection_loss": sh.reprojection_loss,
             "one_minus_iou": sh.one_minus_iou,
             "accepted": sh.accepted,
@@ -92,18 +118,12 @@ def shape_detail(factory: sessionmaker[Session], shape_id: int) -> dict[str, Any
             "metrics": sh.metrics,
             "created_at": sh.created_at.isoformat() if sh.created_at else None,
             "poses": [
-                {
-                    "image": im.source,
-                    "sha256": im.sha256,
-                    "R": p.R,
-                    "t": p.t,
-                    "K": p.K,
-                    "reprojection_loss": p.reprojection_loss,
-                    "one_minus_iou": p.one_minus_iou,
-                }
-                for p, im in poses.all()
+                {"image": src, "image_id": iid, "image_key": key, "width": w, "height": h, "sha256": sha, "R": R,
+                 "t": t, "K": K, "reprojection_loss": loss, "one_minus_iou": miou}
+                for R, t, K, loss, miou, src, iid, key, w, h, sha in poses
             ],
-        }
+            "reviews": [review_json(r) for r in reviews],
+        }  # fmt: skip
 
 
 def list_runs(factory: sessionmaker[Session]) -> list[dict[str, Any]]:
@@ -136,3 +156,305 @@ def list_runs(factory: sessionmaker[Session]) -> list[dict[str, Any]]:
             }
             for r in s.scalars(select(Run).order_by(Run.started_at.desc(), Run.id.desc()))
         ]
+
+
+SortKey = Literal["error", "-error", "date", "-date"]
+SORT_KEYS: tuple[str, ...] = ("error", "-error", "date", "-date")
+# reprojection-loss histogram edges (converged BCE); the last bin holds everything from 1.0 up
+ERROR_BIN_EDGES: tuple[float, ...] = (0.0, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.6, 0.8, 1.0, math.inf)
+
+
+@dataclass(frozen=True)
+class ShapeQuery:
+    """Filters, order and page of :func:`page_shapes`. ``prompt`` matches case-insensitively as a literal
+    substring (``%`` and ``_`` are not wildcards); ``accepted`` None means either; ``max_error`` bounds the
+    converged reprojection loss. ``cursor`` (from a previous page) continues after its last row and wins
+    over ``offset``."""
+
+    prompt: str | None = None
+    run: str | None = None
+    accepted: bool | None = None
+    max_error: float | None = None
+    sort: SortKey = "error"
+    limit: int = 50
+    offset: int = 0
+    cursor: str | None = None
+
+
+@dataclass(frozen=True)
+class ShapePage:
+    """One page of shapes: the rows, how many match in all, and the cursor of the next page (None at the end)."""
+
+    items: list[ShapeRow]
+    total: int
+    next_cursor: str | None
+    created: list[str] = field(default_factory=list)  # ISO times of the rows, aligned with items
+
+
+def _sort_column(sort: str) -> Any:
+    return Shape.reprojection_loss if sort.lstrip("-") == "error" else Shape.created_at
+
+
+def utc_iso(dt: datetime | None) -> str | None:
+    """ISO 8601 in UTC with the offset; SQLite hands back naive datetimes, which were written as UTC."""
+    if dt is None:
+        return None
+    return (dt if dt.tzinfo is not None else dt.replace(tzinfo=UTC)).isoformat()
+
+
+def encode_cursor(sort: str, value: float | datetime, shape_id: int) -> str:
+    """An opaque cursor: the sort key and id of the last row of a page (URL-safe base64 of JSON)."""
+    v: Any = utc_iso(value) if isinstance(value, datetime) else float(value)
+    raw = json.dumps({"s": sort, "v": v, "i": int(shape_id)}, separators=(",", ":")).encode()
+    return base64.urlsafe_b64encode(raw).decode().rstrip("=")
+
+
+def decode_cursor(cursor: str, sort: str) -> tuple[float | datetime, int]:
+    """The (sort key, id) of ``cursor``; InputError when it is malformed or was made for another order."""
+    try:
+        raw = base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4))
+        d = json.loads(raw)
+        if not isinstance(d, dict) or d.get("s") != sort or not isinstance(d.get("i"), int):
+            raise ValueError
+        shape_id = int(d["i"])
+        if not 0 <= shape_id < 2**31:
+            raise ValueError
+        if sort.lstrip("-") == "error":
+            num = float(d["v"])
+            if not math.isfinite(num):
+                raise ValueError
+            value: float | datetime = num
+        else:
+            value = datetime.fromisoformat(str(d["v"]))
+            if value.tzinfo is None:
+                raise ValueError
+    except (ValueError, TypeError, KeyError, binascii.Error, UnicodeDecodeError, OverflowError):
+        raise InputError("cursor", f"not a cursor of a {sort!r} listing") from None
+    return value, shape_id
+
+
+def _filtered(q: ShapeQuery, stmt: Select[Any]) -> Select[Any]:
+    if q.prompt is not None:
+        stmt = stmt.where(func.lower(Run.prompt).contains(q.prompt.lower(), autoescape=True))
+    if q.run is not None:
+        stmt = stmt.where(Run.name == q.run)
+    if q.accepted is not None:
+        stmt = stmt.where(Shape.accepted.is_(q.accepted))
+    if q.max_error is not None:
+        stmt = stmt.where(Shape.reprojection_loss <= q.max_error)
+    return stmt
+
+
+def page_shapes(factory: sessionmaker[Session], q: ShapeQuery) -> ShapePage:
+    """One page of the shapes matching ``q``, in the order ``q.sort`` (``error``: lowest converged
+    reprojection loss first; ``date``: oldest filed first; ``-`` reverses), ties broken by id. Paging by
+    cursor is stable under concurrent inserts; paging by offset is the plain SQL offset. One query: the
+    total rides along as a window count (a second, plain count runs only for a page past the end)."""
+    if q.sort not in SORT_KEYS:
+        raise InputError("sort", f"must be one of {', '.join(SORT_KEYS)}, got {q.sort!r}")
+    col = _sort_column(q.sort)
+    desc = q.sort.startswith("-")
+    joined = select(func.count(Shape.id)).select_from(Shape).join(Cluster, Shape.cluster_id == Cluster.id)
+    count_stmt = _filtered(q, joined.join(Run, Cluster.run_id == Run.id))
+    cols = (Shape.id, Run.name, Run.prompt, Cluster.label, Cluster.size, Shape.reprojection_loss, Shape.one_minus_iou,
+            Shape.accepted, Shape.field_backend, Shape.mesh_keys, Shape.created_at)  # fmt: skip
+    base = select(*cols).join(Cluster, Shape.cluster_id == Cluster.id).join(Run, Cluster.run_id == Run.id)
+    stmt = _filtered(q, base)
+    # the total over the filters alone, before the cursor narrows the rows
+    stmt = stmt.add_columns(func.count().over().label("total")) if q.cursor is None else stmt
+    if q.cursor is not None:
+        value, last_id = decode_cursor(q.cursor, q.sort)
+        if desc:
+            stmt = stmt.where(or_(col < value, and_(col == value, Shape.id < last_id)))
+        else:
+            stmt = stmt.where(or_(col > value, and_(col == value, Shape.id > last_id)))
+    order = (col.desc(), Shape.id.desc()) if desc else (col.asc(), Shape.id.asc())
+    stmt = stmt.order_by(*order).limit(q.limit + 1)
+    if q.cursor is None and q.offset:
+        stmt = stmt.offset(q.offset)
+    with factory() as s:
+        rows = s.execute(stmt).all()
+        if q.cursor is None and rows:
+            total = int(rows[0][-1])
+        else:
+            total = int(s.scalar(count_stmt) or 0)
+    more = len(rows) > q.limit
+    rows = rows[: q.limit]
+    items = [ShapeRow(r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], sorted(r[9] or {})) for r in rows]
+    nxt = None
+    if more and rows:
+        last = rows[-1]
+        nxt = encode_cursor(q.sort, last[5] if q.sort.lstrip("-") == "error" else last[10], last[0])
+    created = [utc_iso(r[10]) or "" for r in rows]
+    return ShapePage(items, total, nxt, created)
+
+
+def shape_mesh_bytes(factory: sessionmaker[Session], store: Any, shape_id: int, fmt: str) -> bytes:
+    """The shape's mesh as ``fmt`` (glb | ply | obj): the stored object, or converted from a stored format
+    (the first in sorted order) exactly as ``shapeminer shapes export`` does."""
+    from miner_core.mesh_io import EXPORT_FORMATS, decode_mesh, encode_mesh
+
+    if fmt not in EXPORT_FORMATS:
+        raise InputError("format", f"must be one of {', '.join(EXPORT_FORMATS)}, got {fmt!r}")
+    with factory() as s:
+        sh = s.get(Shape, shape_id)
+        if sh is None:
+            raise InputError(f"shape {shape_id}", "no such shape in the catalogue")
+        keys: dict[str, str] = dict(sh.mesh_keys)
+    if not keys:
+        raise InputError(f"shape {shape_id}", "no mesh stored")
+    if fmt in keys:
+        return bytes(store.get(keys[fmt]))
+    src = sorted(keys)[0]
+    return encode_mesh(decode_mesh(store.get(keys[src]), src, keys[src]), fmt)
+
+
+def cluster_detail(factory: sessionmaker[Session], cluster_id: int) -> dict[str, Any]:
+    """One cluster: its run, label, threshold, size, member images (id, source, status) and shape id."""
+    with factory() as s:
+        cl = s.get(Cluster, cluster_id)
+        if cl is None:
+            raise InputError(f"cluster {cluster_id}", "no such cluster in the catalogue")
+        ims = s.scalars(select(Image).where(Image.cluster_id == cl.id).order_by(Image.id)).all()
+        return {
+            "id": cl.id,
+            "run": cl.run.name,
+            "prompt": cl.run.prompt,
+            "label": cl.label,
+            "threshold": cl.threshold,
+            "size": cl.size,
+            "shape_id": cl.shape.id if cl.shape is not None else None,
+            "images": [{"id": im.id, "source": im.source, "status": im.status, "sha256": im.sha256} for im in ims],
+        }
+
+
+def run_detail(factory: sessionmaker[Session], name: str) -> dict[str, Any]:
+    """One run: status, recorded and row counts, timings (wall seconds and the per-stage seconds of its
+    shapes' reconstructions, summed), fallbacks, skipped images with their reasons, failed clusters."""
+    with factory() as s:
+        run = s.scalar(select(Run).where(Run.name == name))
+        if run is None:
+            raise InputError(f"run {name}", "no such run in the catalogue")
+        status_counts = Counter(st for (st,) in s.execute(select(Image.status).where(Image.run_id == run.id)))
+        skipped = s.execute(
+            select(Image.source, Image.status, Image.reason).where(Image.run_id == run.id, Image.status != "ok")
+        ).all()
+        n_cl = s.scalar(select(func.count()).select_from(Cluster).where(Cluster.run_id == run.id)) or 0
+        shapes = s.execute(
+            select(Shape.accepted, Shape.timings)
+            .join(Cluster, Shape.cluster_id == Cluster.id)
+            .where(Cluster.run_id == run.id)
+        ).all()
+        stage: dict[str, float] = {}
+        for _, timings in shapes:
+            for k, v in (timings or {}).items():
+                if isinstance(v, int | float) and not isinstance(v, bool):
+                    stage[k] = stage.get(k, 0.0) + float(v)
+        wall = (run.ended_at - run.started_at).total_seconds() if run.ended_at and run.started_at else None
+        return {
+            "name": run.name,
+            "source_kind": run.source_kind,
+            "prompt": run.prompt,
+            "status": run.status,
+            "started_at": run.started_at.isoformat() if run.started_at else None,
+            "ended_at": run.ended_at.isoformat() if run.ended_at else None,
+            "counts": {
+                "images": sum(status_counts.values()),
+                "images_ok": status_counts.get("ok", 0),
+                "images_skipped": status_counts.get("skipped", 0),
+                "images_failed": status_counts.get("failed", 0),
+                "clusters": int(n_cl),
+                "shapes": len(shapes),
+                "accepted": sum(1 for a, _ in shapes if a),
+            },
+            "recorded_counts": run.counts,
+            "timings": {"wall_s": wall, "reconstruction_s": stage},
+            "fallbacks": run.fallbacks,
+            "skipped": [{"source": src, "status": st, "reason": reason} for src, st, reason in skipped],
+            "skip_reasons": dict(Counter(reason or "unknown" for _, _, reason in skipped)),
+            "failed_clusters": (run.counts or {}).get("reconstruction_failures", {}),
+        }
+
+
+def histogram(values: list[float], edges: tuple[float, ...] = ERROR_BIN_EDGES) -> list[dict[str, Any]]:
+    """Counts of ``values`` in ``[edges[k], edges[k + 1])`` (the last bin is open above)."""
+    out = []
+    for lo, hi in itertools.pairwise(edges):
+        n = sum(1 for v in values if lo <= v < hi)
+        out.append({"lo": lo, "hi": None if math.isinf(hi) else hi, "count": n})
+    return out
+
+
+def catalogue_stats(factory: sessionmaker[Session]) -> list[dict[str, Any]]:
+    """Per prompt (None for folder and URL-list runs): runs, images, clusters, shapes, accepted and the
+    histogram of the shapes' converged reprojection loss (:data:`ERROR_BIN_EDGES`)."""
+    with factory() as s:
+        runs = {r.id: r.prompt for r in s.scalars(select(Run))}
+        imgs = dict(s.execute(select(Image.run_id, func.count()).group_by(Image.run_id)).tuples().all())
+        cls = dict(s.execute(select(Cluster.run_id, func.count()).group_by(Cluster.run_id)).tuples().all())
+        shapes = s.execute(
+            select(Cluster.run_id, Shape.reprojection_loss, Shape.accepted).join(
+                Cluster, Shape.cluster_id == Cluster.id
+            )
+        ).all()
+    by: dict[str | None, dict[str, Any]] = {}
+    for rid, prompt in runs.items():
+        e = by.setdefault(
+            prompt, {"prompt": prompt, "runs": 0, "images": 0, "clusters": 0, "errors": [], "accepted": 0}
+        )
+        e["runs"] += 1
+        e["images"] += int(imgs.get(rid, 0))
+        e["clusters"] += int(cls.get(rid, 0))
+    for rid, loss, acc in shapes:
+        e = by[runs[rid]]
+        e["errors"].append(float(loss))
+        e["accepted"] += int(bool(acc))
+    out = []
+    for prompt in sorted(by, key=lambda p: (p is not None, p or "")):
+        e = by[prompt]
+        errs = e.pop("errors")
+        out.append({**e, "shapes": len(errs), "error_histogram": histogram(errs)})
+    return out
+
+
+def add_review(factory: sessionmaker[Session], shape_id: int, decision: str, note: str) -> dict[str, Any]:
+    """Record a review (``accept`` | ``reject``, a note) of a shape at the current UTC time."""
+    if decision not in ("accept", "reject"):
+        raise InputError("decision", f"must be accept or reject, got {decision!r}")
+    with factory() as s, s.begin():
+        if s.get(Shape, shape_id) is None:
+            raise InputError(f"shape {shape_id}", "no such shape in the catalogue")
+        rv = Review(shape_id=shape_id, decision=decision, note=note, created_at=utcnow())
+        s.add(rv)
+        s.flush()
+        return review_json(rv)
+
+
+def review_json(rv: Review) -> dict[str, Any]:
+    return {"id": rv.id, "shape_id": rv.shape_id, "decision": rv.decision, "note": rv.note,
+            "created_at": utc_iso(rv.created_at)}  # fmt: skip
+
+
+def reviews_of(factory: sessionmaker[Session], shape_id: int) -> list[dict[str, Any]]:
+    """A shape's reviews, newest first."""
+    with factory() as s:
+        rows = s.scalars(select(Review).where(Review.shape_id == shape_id).order_by(Review.id.desc())).all()
+        return [review_json(r) for r in rows]
+
+
+def image_object(factory: sessionmaker[Session], image_id: int) -> tuple[str, str]:
+    """(store key, source) of an image; InputError when there is no such image or it was not stored."""
+    with factory() as s:
+        im = s.get(Image, image_id)
+        if im is None or not im.store_key:
+            raise InputError(f"image {image_id}", "no such stored image in the catalogue")
+        return im.store_key, im.source
+
+
+def catalogue_gauges(factory: sessionmaker[Session]) -> dict[str, Any]:
+    """Runs by status, shapes and accepted shapes: what ``/metrics`` exports."""
+    with factory() as s:
+        by_status = dict(s.execute(select(Run.status, func.count()).group_by(Run.status)).tuples().all())
+        n_shapes = int(s.scalar(select(func.count()).select_from(Shape)) or 0)
+        n_acc = int(s.scalar(select(func.count()).select_from(Shape).where(Shape.accepted.is_(True))) or 0)
+    return {"runs": {str(k): int(v) for k, v in by_status.items()}, "shapes": n_shapes, "accepted": n_acc}

@@ -36,7 +36,7 @@ from miner_core.store.file import FileStore
 from miner_core.store.s3 import S3Store, StoreError
 from tests.test_cli import run
 
-TABLES = ["clusters", "images", "poses", "runs", "shapes"]
+TABLES = ["clusters", "images", "poses", "reviews", "runs", "shapes"]
 
 
 @pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
@@ -117,7 +117,7 @@ class TestMigrations:
     def test_cli_upgrade_on_both(self, db_url: str) -> None:
         r = run("db", "upgrade", "--url", db_url)
         assert r.returncode == 0, r.stderr
-        assert "tables: clusters, images, poses, runs, shapes" in r.stdout
+        assert "tables: clusters, images, poses, reviews, runs, shapes" in r.stdout.replace("\n", "")  # rich wraps
 
 
 class TestFiling:

@@ -133,20 +133,22 @@ def test_mine_on_postgres_s3_and_dask(
     factory = open_catalogue(postgres_url)
     store = S3Store("s3://e2e/mined", s3_endpoint.url, "us-east-1", "test", "test")
     truth = {Path(im.file).name: im.instance for im in load_scene(world).truth.images}
-    with factory() as s:
+    with factory() as s:  # the session's database is shared with other tests: look at this run only
         run_row = s.scalars(select(Run).where(Run.name == "e2e")).one()
         assert run_row.status == "succeeded" and run_row.counts["shapes"] == summary["shapes"]
-        label = {c.id: c.label for c in s.scalars(select(Cluster))}
-        images = list(s.scalars(select(Image)))
+        clusters = list(s.scalars(select(Cluster).where(Cluster.run_id == run_row.id)))
+        label = {c.id: c.label for c in clusters}
+        images = list(s.scalars(select(Image).where(Image.run_id == run_row.id)))
         assert len(images) == 24 and all(im.store_key and store.exists(im.store_key) for im in images)
         clustered = [im for im in images if im.cluster_id is not None]
         sc = clustering_scores(
             [truth[Path(im.source).name] for im in clustered], [label[im.cluster_id] for im in clustered]
         )
         assert sc.purity >= 0.6, sc
-        shapes = list(s.scalars(select(Shape)))
+        shapes = list(s.scalars(select(Shape).where(Shape.cluster_id.in_(label))))
         assert len(shapes) == summary["shapes"]
         for sh in shapes:
             assert {"glb", "ply"} <= set(sh.mesh_keys) and sh.thumbnail_keys
             assert all(store.exists(k) for k in [*sh.mesh_keys.values(), *sh.thumbnail_keys])
-        assert s.scalar(select(func.count()).select_from(Pose)) == len(clustered)
+        n_poses = s.scalar(select(func.count()).select_from(Pose).where(Pose.shape_id.in_([sh.id for sh in shapes])))
+        assert n_poses == len(clustered)

@@ -95,13 +95,17 @@ def test_task_parameters_carry_no_secrets(monkeypatch: pytest.MonkeyPatch) -> No
     from miner_core.settings import Settings, get_settings
 
     monkeypatch.setenv("SHAPEMINER_S3_SECRET_ACCESS_KEY", "hunter2")
+    monkeypatch.setenv("SHAPEMINER_API_TOKEN", "sesame")
     get_settings.cache_clear()
     try:
         params = _settings_json()
-        assert "hunter2" not in json.dumps(params) and "s3_secret_access_key" not in params
-        # a task rebuilding its settings from the parameters still finds the secret in its environment
-        secret = Settings(**params).s3_secret_access_key
-        assert secret is not None and secret.get_secret_value() == "hunter2"
+        text = json.dumps(params)
+        assert "hunter2" not in text and "sesame" not in text and "***" not in text
+        assert not {"s3_secret_access_key", "api_token"} & set(params)
+        # a task rebuilding its settings from the parameters still finds the secrets in its environment
+        rebuilt = Settings(**params)
+        assert rebuilt.s3_secret_access_key is not None and rebuilt.s3_secret_access_key.get_secret_value() == "hunter2"
+        assert rebuilt.api_token is not None and rebuilt.api_token.get_secret_value() == "sesame"
     finally:
         get_settings.cache_clear()
 

@@ -1,0 +1,98 @@
+"""Server-rendered pages (Jinja2, a little JavaScript): the shape gallery, a shape's page, the ops page.
+
+* ``/`` -- a grid of shapes with their thumbnails, the listing's filters as a form, pages.
+* ``/shapes/{id}`` -- the turntable frames (cycled by ``turntable.js``), an interactive 3D view of the
+  GLB (``<model-viewer>``, vendored under ``static/vendor/`` by ``make vendor``; without it the page says
+  so and shows everything else), the cluster's images with the reprojected silhouette drawn over each and
+  their errors, and the reviews.
+* ``/ops`` -- recent runs with status and counts, and the reprojection-error distribution (inline SVG).
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from fastapi import APIRouter, Query, Request
+from fastapi.responses import HTMLResponse
+from fastapi.templating import Jinja2Templates
+
+from miner_core.catalogue import queries
+from miner_core.service.api import IdPath, list_page, runs_view, shape_view
+from miner_core.service.context import TEMPLATES_DIR, ServiceContext
+from miner_core.service.schemas import PROBLEM_JSON, TEXT_PATTERN
+
+router = APIRouter()
+templates = Jinja2Templates(directory=str(TEMPLATES_DIR))
+PAGE = 24
+HTML = {"content": {"text/html": {"schema": {"type": "string"}}}, "description": "HTML page"}
+
+
+def _ctx(request: Request) -> ServiceContext:
+    ctx: ServiceContext = request.app.state.ctx
+    return ctx
+
+
+@router.get("/", response_class=HTMLResponse, tags=["pages"], responses={200: HTML, 422: PROBLEM_JSON[422]})
+def gallery(
+    request: Request,
+    prompt: Annotated[str | None, Query(max_length=200, pattern=TEXT_PATTERN)] = None,
+    run: Annotated[str | None, Query(max_length=200, pattern=TEXT_PATTERN)] = None,
+    accepted: Annotated[bool | None, Query()] = None,
+    max_error: Annotated[float | None, Query(ge=0, le=1e9, allow_inf_nan=False)] = None,
+    sort: Annotated[Literal["error", "-error", "date", "-date"], Query()] = "error",
+    page: Annotated[int, Query(ge=1, le=100_000)] = 1,
+) -> HTMLResponse:
+    """The gallery: a grid of shapes with thumbnails and filters."""
+    prompt, run = prompt or None, run or None
+    q = queries.ShapeQuery(prompt, run, accepted, max_error, sort, PAGE, (page - 1) * PAGE)
+    data = list_page(_ctx(request), q)
+    pages = max(1, -(-data["total"] // PAGE))
+    filters = {"prompt": prompt or "", "run": run or "", "accepted": "" if accepted is None else str(accepted).lower(),
+               "max_error": "" if max_error is None else f"{max_error:g}", "sort": sort}  # fmt: skip
+    return templates.TemplateResponse(
+        request, "gallery.html", {"data": data, "page": page, "pages": pages, "filters": filters, "title": "Shapes"}
+    )
+
+
+@router.get("/shapes/{shape_id}", response_class=HTMLResponse, tags=["pages"],
+            responses={200: HTML, 404: PROBLEM_JSON[404], 422: PROBLEM_JSON[422]})  # fmt: skip
+def shape_page(request: Request, shape_id: IdPath) -> HTMLResponse:
+    """One shape: turntable, 3D view, the cluster's images with reprojected silhouettes and errors."""
+    ctx = _ctx(request)
+    d = shape_view(ctx, shape_id)
+    return templates.TemplateResponse(
+        request, "shape.html", {"s": d, "viewer": ctx.viewer_available, "title": f"Shape {shape_id}"}
+    )
+
+
+def _svg_bars(bins: list[dict[str, Any]], width: int = 560, height: int = 180) -> dict[str, Any]:
+    """Bar geometry (pixels) of a histogram for the ops page's inline SVG."""
+    peak = max([b["count"] for b in bins] + [1])
+    bw = width / max(len(bins), 1)
+    bars = []
+    for k, b in enumerate(bins):
+        h = (height - 30) * b["count"] / peak
+        label = f"≥{b['lo']:g}" if b["hi"] is None else f"{b['lo']:g}–{b['hi']:g}"
+        bars.append({"x": k * bw + 2, "y": height - 20 - h, "w": bw - 4, "h": h, "count": b["count"], "label": label,
+                     "cx": k * bw + bw / 2})  # fmt: skip
+    return {"width": width, "height": height, "bars": bars}
+
+
+@router.get("/ops", response_class=HTMLResponse, tags=["pages"], responses={200: HTML})
+def ops_page(request: Request) -> HTMLResponse:
+    """Operators' view: recent runs with status and counts, and the reprojection-error distribution."""
+    ctx = _ctx(request)
+    runs = runs_view(ctx)[:50]
+    stats = queries.catalogue_stats(ctx.factory)
+    total = [dict(b) for b in stats[0]["error_histogram"]] if stats else queries.histogram([])
+    for st in stats[1:]:
+        for t, b in zip(total, st["error_histogram"], strict=True):
+            t["count"] += b["count"]
+    by_status: dict[str, int] = {}
+    for r in runs:
+        by_status[r["status"]] = by_status.get(r["status"], 0) + 1
+    return templates.TemplateResponse(
+        request,
+        "ops.html",
+        {"runs": runs, "stats": stats, "chart": _svg_bars(total), "by_status": by_status, "title": "Operations"},
+    )

@@ -1,0 +1,272 @@
+"""Request and response models of the API (pydantic); the OpenAPI spec at ``/openapi.json`` comes from them.
+
+Every client-sent value is bounded here: ids are positive 32-bit integers (the catalogue's key type),
+names follow the run-name pattern, free text has no control characters and a maximum length, numbers
+are finite. Anything else is answered 422 by FastAPI before a handler runs.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, Field
+
+MAX_ID = 2**31 - 1
+MAX_PAGE = 200
+RUN_NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,199}$"
+# printable text: no control characters (PostgreSQL refuses NUL; none belongs in a filter)
+TEXT_PATTERN = r"^[^\x00-\x1f\x7f]*$"
+
+ShapeId = Annotated[int, Field(ge=1, le=MAX_ID)]
+
+
+class Problem(BaseModel):
+    """An error: ``{"detail": ...}`` (a message, or FastAPI's list of validation errors)."""
+
+    detail: Any
+
+
+# the same, for routes whose success is not JSON (FastAPI would document their errors under that type)
+PROBLEM_JSON: dict[int | str, dict[str, Any]] = {
+    code: {"content": {"application/json": {"schema": {"type": "object", "properties": {"detail": {}},
+                                                       "required": ["detail"]}}}, "description": text}
+    for code, text in ((400, "Malformed request"), (404, "No such object"), (422, "Invalid parameters"))
+}  # fmt: skip
+
+
+class ShapeItem(BaseModel):
+    """One shape of a listing."""
+
+    id: int
+    run: str
+    prompt: str | None
+    cluster: int = Field(description="The cluster's label within its run.")
+    images: int = Field(description="Images in the shape's cluster.")
+    reprojection_loss: float = Field(description="Converged silhouette BCE (the paper's acceptance score).")
+    one_minus_iou: float
+    accepted: bool = Field(description="Automatic acceptance: reprojection_loss <= SHAPEMINER_ACCEPT_MAX_LOSS.")
+    field_backend: str
+    formats: list[str] = Field(description="Mesh formats in the store (others are converted on download).")
+    created_at: str = Field(description="When the shape was filed (ISO 8601, UTC).")
+    url: str
+    thumbnail_url: str
+
+
+class ShapeList(BaseModel):
+    """A page of shapes: ``total`` matches in all; pass ``next_cursor`` as ``cursor`` for the next page."""
+
+    items: list[ShapeItem]
+    total: int
+    limit: int
+    offset: int
+    next_cursor: str | None
+
+
+class ClusterRef(BaseModel):
+    id: int
+    label: int
+    threshold: float
+    size: int
+    url: str
+
+
+class ImagePose(BaseModel):
+    """One image of the shape's cluster with its estimated camera (OpenCV, world-to-camera, the image's
+    pixel frame: ``x_cam = R @ x_world + t``, pixel ``K @ x_cam / z``) and its reprojection errors."""
+
+    image_id: int
+    file: str | None = Field(description="The image's file name or URL (never a server path).")
+    width: int | None
+    height: int | None
+    R: list[list[float]]
+    t: list[float]
+    K: list[list[float]]
+    reprojection_loss: float | None
+    one_minus_iou: float | None
+    image_url: str | None
+    overlay_url: str | None = Field(description="The image with the reprojected silhouette drawn over it (PNG).")
+
+
+class ReviewOut(BaseModel):
+    id: int
+    shape_id: int
+    decision: Literal["accept", "reject"]
+    note: str
+    created_at: str
+
+
+class ShapeDetail(BaseModel):
+    """Everything about one shape."""
+
+    id: int
+    run: str
+    prompt: str | None
+    cluster: ClusterRef
+    reprojection_loss: float
+    one_minus_iou: float
+    accepted: bool
+    field_backend: str
+    formats: list[str]
+    mesh_keys: dict[str, str] = Field(description="Store keys by format (content-addressed).")
+    mesh_urls: dict[str, str]
+    thumbnail_urls: list[str] = Field(description="Turntable frames (PNG), evenly spaced azimuths.")
+    timings: dict[str, Any]
+    metrics: dict[str, Any] | None
+    created_at: str | None
+    images: list[ImagePose]
+    review: ReviewOut | None = Field(description="The newest review, if any.")
+    reviews: list[ReviewOut]
+
+
+class ClusterImage(BaseModel):
+    id: int
+    file: str | None
+    status: str
+    image_url: str | None
+
+
+class ClusterDetail(BaseModel):
+    id: int
+    run: str
+    prompt: str | None
+    label: int
+    threshold: float
+    size: int
+    shape_id: int | None
+    shape_url: str | None
+    images: list[ClusterImage]
+
+
+class RunSummary(BaseModel):
+    name: str
+    source_kind: str
+    prompt: str | None
+    status: str
+    started_at: str | None
+    ended_at: str | None
+    images: int
+    clusters: int
+    shapes: int
+    fallbacks: int = Field(description="How many fallbacks the run recorded (details in /api/runs/{name}).")
+    url: str
+
+
+class RunList(BaseModel):
+    items: list[RunSummary]
+
+
+class SkippedImage(BaseModel):
+    file: str | None
+    status: str
+    reason: str | None
+
+
+class RunTimings(BaseModel):
+    wall_s: float | None = Field(description="From the run's start to its end, seconds.")
+    reconstruction_s: dict[str, float] = Field(description="Per-stage reconstruction seconds, summed over shapes.")
+
+
+class RunDetail(BaseModel):
+    name: str
+    source_kind: str
+    prompt: str | None
+    status: str
+    started_at: str | None
+    ended_at: str | None
+    counts: dict[str, int]
+    recorded_counts: dict[str, Any]
+    timings: RunTimings
+    fallbacks: list[Any]
+    skip_reasons: dict[str, int]
+    skipped: list[SkippedImage]
+    failed_clusters: dict[str, Any]
+
+
+class HistogramBin(BaseModel):
+    lo: float
+    hi: float | None = Field(description="Upper edge (exclusive); null for the open last bin.")
+    count: int
+
+
+class PromptStats(BaseModel):
+    prompt: str | None = Field(description="The runs' prompt; null for folder and URL-list runs.")
+    runs: int
+    images: int
+    clusters: int
+    shapes: int
+    accepted: int
+    error_histogram: list[HistogramBin]
+
+
+class Stats(BaseModel):
+    prompts: list[PromptStats]
+
+
+class Health(BaseModel):
+    status: Literal["ok"]
+
+
+class Ready(BaseModel):
+    status: Literal["ok", "unavailable"]
+    database: Literal["ok", "unavailable"]
+    store: Literal["ok", "unavailable"]
+
+
+Text = Annotated[str, Field(pattern=TEXT_PATTERN)]
+
+
+class ReviewIn(BaseModel):
+    """A verdict on a shape."""
+
+    model_config = {"extra": "forbid"}
+
+    decision: Literal["accept", "reject"]
+    note: Annotated[str, Field(max_length=2000, pattern=TEXT_PATTERN)] = ""
+
+
+class _RunCommon(BaseModel):
+    model_config = {"extra": "forbid"}
+
+    min_size: Annotated[int, Field(ge=2, le=10_000, description="Smallest cluster reconstructed.")] = 5
+    iters: Annotated[int, Field(ge=1, le=100_000, description="Bundle-adjustment steps per cluster.")] = 800
+    deployment: Annotated[str, Field(pattern=r"^mine-(folder|prompt)/[a-z0-9][a-z0-9-]{0,99}$")] | None = Field(
+        None,
+        description="Prefect deployment (flow/deployment); by default mine-folder/mine-folder, or "
+        "mine-prompt/mine-prompt-<prompt> for a prompt.",
+    )
+
+
+PathText = Annotated[str, Field(min_length=1, max_length=1000, pattern=TEXT_PATTERN)]
+
+
+class FolderRunIn(_RunCommon):
+    """Mine a folder of images on the machine that runs the flow (masks matched by file stem, optional)."""
+
+    folder: PathText
+    masks: PathText | None = None
+    name: Annotated[str, Field(pattern=RUN_NAME_PATTERN, description="Run name (a rerun resumes).")]
+
+
+class PromptRunIn(_RunCommon):
+    """Mine the images a text prompt finds."""
+
+    prompt: Annotated[
+        str, Field(min_length=1, max_length=200, pattern=r"^[^\x00-\x1f\x7f]*[A-Za-z0-9][^\x00-\x1f\x7f]*$")
+    ]
+    source: Literal["clip-retrieval", "wikimedia"] = "clip-retrieval"
+    num_images: Annotated[int, Field(ge=1, le=100_000)] = 200
+    name: Annotated[str, Field(pattern=RUN_NAME_PATTERN)] | None = Field(
+        None, description="Run name; by default <prompt slug>-<UTC date>, as the nightly schedules name theirs."
+    )
+
+
+RunIn = FolderRunIn | PromptRunIn
+
+
+class RunStarted(BaseModel):
+    name: str
+    launcher: str
+    status: str
+    flow_run_id: str | None
+    flow_run_name: str | None
+    url: str

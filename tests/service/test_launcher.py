@@ -1,0 +1,134 @@
+"""POST /api/runs: through a Prefect deployment over Prefect's REST API (a mock transport speaking that
+API), and in the background as a real ``flows.cli mine`` process when no Prefect server is configured."""
+
+from __future__ import annotations
+
+import json
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+
+import httpx
+import pytest
+from fastapi.testclient import TestClient
+
+from miner_core.catalogue.db import open_catalogue
+from miner_core.errors import UnknownNameError
+from miner_core.service.launcher import LAUNCHERS, LaunchContext, PrefectLauncher, resolve_launcher
+from miner_core.settings import Settings
+from tests.service.conftest import TOKEN, Mined
+
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+
+
+def fake_prefect(
+    seen: list[httpx.Request], deployments: dict[str, str], fail: int | None = None
+) -> httpx.MockTransport:
+    def handler(req: httpx.Request) -> httpx.Response:
+        seen.append(req)
+        path = req.url.path
+        if fail:
+            return httpx.Response(fail, json={"detail": "boom"})
+        if req.method == "GET" and path.startswith("/api/deployments/name/"):
+            name = path[len("/api/deployments/name/") :]
+            if name in deployments:
+                return httpx.Response(200, json={"id": deployments[name], "name": name.split("/")[1]})
+            return httpx.Response(404, json={"detail": "Deployment not found"})
+        if req.method == "POST" and path.endswith("/create_flow_run"):
+            return httpx.Response(201, json={"id": "fr-123", "name": "clever-fox", "state": {"type": "SCHEDULED"}})
+        return httpx.Response(404)
+
+    return httpx.MockTransport(handler)
+
+
+def prefect_app(tmp_path: Path, transport: httpx.BaseTransport) -> TestClient:
+    from miner_core.service.app import create_app
+
+    st = Settings(database_url=f"sqlite:///{tmp_path}/c.db", store_url=f"file://{tmp_path}/store", api_token=TOKEN,
+                  data_dir=tmp_path / "data")  # fmt: skip
+    factory = open_catalogue(st.database_url)
+    env = {"PREFECT_API_URL": "http://prefect.test:4200/api", "PREFECT_API_KEY": "pk-1"}
+    launcher = resolve_launcher(LaunchContext(st, factory, env, transport))
+    assert isinstance(launcher, PrefectLauncher)
+    return TestClient(create_app(st, factory=factory, launcher=launcher), raise_server_exceptions=False)
+
+
+def test_prefect_deployment_gets_a_flow_run(tmp_path: Path) -> None:
+    seen: list[httpx.Request] = []
+    deps = {"mine-folder/mine-folder": "dep-f", "mine-prompt/mine-prompt-chair": "dep-c"}
+    c = prefect_app(tmp_path, fake_prefect(seen, deps))
+    r = c.post("/api/runs", json={"folder": "/data/photos", "name": "photos-1", "iters": 50}, headers=AUTH)
+    assert r.status_code == 202, r.text
+    assert r.json() == {"name": "photos-1", "launcher": "prefect", "status": "scheduled", "flow_run_id": "fr-123",
+                        "flow_run_name": "clever-fox", "url": "/api/runs/photos-1"}  # fmt: skip
+    get, post = seen[-2], seen[-1]
+    assert get.url.path == "/api/deployments/name/mine-folder/mine-folder"
+    assert post.url.path == "/api/deployments/dep-f/create_flow_run" and post.headers["authorization"] == "Bearer pk-1"
+    params = json.loads(post.content)["parameters"]
+    assert params == {"path": "/data/photos", "masks": None, "name": "photos-1", "min_size": 5, "iters": 50}
+    r = c.post("/api/runs", json={"prompt": "Chair"}, headers=AUTH)
+    assert r.status_code == 202 and seen[-2].url.path == "/api/deployments/name/mine-prompt/mine-prompt-chair"
+    params = json.loads(seen[-1].content)["parameters"]
+    today = datetime.now(UTC).strftime("%Y-%m-%d")
+    assert params["prompt"] == "Chair" and params["name"] == f"chair-{today}" and params["num_images"] == 200
+    r = c.post(
+        "/api/runs", json={"prompt": "../../etc/passwd", "deployment": "mine-prompt/mine-prompt-chair"}, headers=AUTH
+    )
+    assert r.status_code == 202 and r.json()["name"] == f"etc-passwd-{today}"  # a default name is never a path
+    r = c.post("/api/runs", json={"prompt": "godzilla"}, headers=AUTH)
+    assert (
+        r.status_code == 422 and "no Prefect deployment named 'mine-prompt/mine-prompt-godzilla'" in r.json()["detail"]
+    )
+
+
+def test_prefect_down_or_refusing_is_503(tmp_path: Path) -> None:
+    def down(req: httpx.Request) -> httpx.Response:
+        raise httpx.ConnectError("refused", request=req)
+
+    for transport in (httpx.MockTransport(down), fake_prefect([], {}, fail=500)):
+        r = prefect_app(tmp_path, transport).post("/api/runs", json={"prompt": "chair"}, headers=AUTH)
+        assert r.status_code == 503 and "Prefect API" in r.json()["detail"] and "prefect.test" not in r.text
+
+
+def test_launchers_by_name() -> None:
+    assert LAUNCHERS.names() == ["prefect", "subprocess"]
+    with pytest.raises(UnknownNameError, match="valid names: prefect, subprocess"):
+        LAUNCHERS.get("celery")
+
+
+@pytest.mark.slow
+def test_background_run_without_prefect_server(mined_sqlite: Mined, tmp_path: Path) -> None:
+    """A real ``flows.cli mine`` in the background: 202 at once, the run row ``running``, then
+    ``succeeded`` with its shapes listed; a run that fails is marked ``failed``."""
+    from miner_core.service.app import create_app
+
+    w = mined_sqlite.world
+    st = Settings(database_url=f"sqlite:///{tmp_path}/c.db", store_url=f"file://{tmp_path}/store", api_token=TOKEN,
+                  data_dir=tmp_path / "data", run_launcher="subprocess", backbone="silhouette")  # fmt: skip
+    env = {k: v for k, v in mined_sqlite.env.items() if k == "PREFECT_HOME"}
+    app = create_app(st, environ={**__import__("os").environ, **env, "SHAPEMINER_BACKBONE": "silhouette"})
+    c = TestClient(app, raise_server_exceptions=False)
+    body = {"folder": str(w / "images"), "masks": str(w / "masks"), "name": "api-run", "min_size": 4, "iters": 30}
+    r = c.post("/api/runs", json=body, headers=AUTH)
+    assert r.status_code == 202, r.text
+    assert r.json()["launcher"] == "subprocess" and r.json()["name"] == "api-run"
+    assert c.get("/api/runs/api-run").json()["status"] == "running"
+    assert c.post("/api/runs", json=body, headers=AUTH).status_code == 409  # still running
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    r = c.post("/api/runs", json={"folder": str(empty), "name": "doomed"}, headers=AUTH)
+    assert r.status_code == 202
+    launcher = app.state.ctx.launcher
+    assert launcher.wait("api-run", 300) == 0
+    assert launcher.wait("doomed", 300) != 0
+    for _ in range(50):  # the watcher thread marks the failure
+        if c.get("/api/runs/doomed").json()["status"] == "failed":
+            break
+        time.sleep(0.1)
+    assert c.get("/api/runs/doomed").json()["status"] == "failed"
+    d = c.get("/api/runs/api-run").json()
+    assert d["status"] == "succeeded" and d["counts"]["images"] == 24
+    listed = c.get("/api/shapes", params={"run": "api-run"}).json()
+    assert listed["total"] == d["counts"]["shapes"] >= 1
+    log = (tmp_path / "data" / "runs" / "api-run" / "launch.log").read_text()
+    assert TOKEN not in log
