@@ -135,14 +135,17 @@ def fill_catalogue(database_url: str, store_url: str, n_shapes: int = 1000, runs
     }
 
 
-def _serve(database_url: str, store_url: str, port: int) -> None:
-    """The service in its own process (the load generator must not share its interpreter)."""
-    from miner_core.service.app import create_app
-    from miner_core.service.server import serve
-    from miner_core.settings import Settings
+WORKERS = 2  # one per core, as `shapeminer serve --workers 2` on this 2-core machine
 
-    app = create_app(Settings(database_url=database_url, store_url=store_url, run_launcher="subprocess"))
-    serve(app, "127.0.0.1", port, log_level="warning")
+
+def _serve(database_url: str, store_url: str, port: int) -> None:
+    """The service in its own process tree (the load generator must not share its interpreter): ``WORKERS``
+    uvicorn workers, each building the app from these settings in its environment."""
+    from miner_core.service.server import serve
+
+    os.environ.update({"SHAPEMINER_DATABASE_URL": database_url, "SHAPEMINER_STORE_URL": store_url,
+                       "SHAPEMINER_RUN_LAUNCHER": "subprocess"})  # fmt: skip
+    serve(None, "127.0.0.1", port, log_level="warning", workers=WORKERS)
 
 
 def _request_plan(n: int, n_shapes: int, seed: int) -> list[tuple[str, str, dict[str, Any]]]:
@@ -195,11 +198,15 @@ async def _fire(base: str, plan: list[tuple[str, str, dict[str, Any]]], concurre
 
 
 def _cpu_seconds(pid: int | None) -> float:
-    """User + system CPU seconds of process ``pid`` so far (Linux /proc; -1 elsewhere)."""
+    """User + system CPU seconds so far of process ``pid`` and its live descendants (the uvicorn workers);
+    -1 when it cannot be read."""
+    import psutil
+
     try:
-        f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-        return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
-    except (OSError, ValueError, IndexError):
+        root = psutil.Process(pid)
+        procs = [root, *root.children(recursive=True)]
+        return float(sum(p.cpu_times().user + p.cpu_times().system for p in procs))
+    except (psutil.Error, ValueError):
         return -1.0
 
 
@@ -267,7 +274,8 @@ def run_service_bench(n_shapes: int = 1000, requests: int = 2000, concurrency: i
             store_url = f"file://{tmp}/store"
             filled = fill_catalogue(db_url, store_url, n_shapes, seed=seed)
             port = free_port()
-            proc = mp.get_context("spawn").Process(target=_serve, args=(db_url, store_url, port), daemon=True)
+            # not a daemon: its uvicorn supervisor starts worker processes (terminated in the finally below)
+            proc = mp.get_context("spawn").Process(target=_serve, args=(db_url, store_url, port))
             proc.start()
             base = f"http://127.0.0.1:{port}"
             for _ in range(300):
@@ -332,8 +340,9 @@ def run_service_bench(n_shapes: int = 1000, requests: int = 2000, concurrency: i
             (ln for ln in metrics_text.splitlines() if ln.startswith("shapeminer_shapes ")), None
         ),
         "setup": (
-            f"PostgreSQL 127.0.0.1:5432 (fresh database), file store; uvicorn (1 process) on 127.0.0.1 in a "
-            f"separate process; httpx.AsyncClient, keep-alive, concurrency {concurrency}; half listings "
+            f"PostgreSQL 127.0.0.1:5432 (fresh database), file store; uvicorn ({WORKERS} worker processes) on "
+            f"127.0.0.1 in a separate process tree; httpx.AsyncClient, keep-alive, concurrency {concurrency}; "
+            "half listings "
             "(limit 50, random filters / sort / offset, cursors followed now and then), half shape details; "
             "50 warm-up requests not counted; latency measured on the client"
         ),

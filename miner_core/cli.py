@@ -584,6 +584,9 @@ def serve(
     port: Annotated[
         int | None, typer.Option(min=1, max=65535, help="TCP port (default: SHAPEMINER_SERVE_PORT, 8000).")
     ] = None,
+    workers: Annotated[
+        int | None, typer.Option(min=1, max=64, help="Worker processes (default: SHAPEMINER_SERVE_WORKERS, 1).")
+    ] = None,
 ) -> None:
     """Serve the catalogue: the JSON API (OpenAPI at /openapi.json), the gallery at /, the ops page at /ops."""
     from miner_core.service.app import create_app
@@ -593,7 +596,10 @@ def serve(
     h, p = host or st.serve_host, port or st.serve_port
     writes = "enabled" if st.api_token is not None and st.api_token.get_secret_value() else "disabled (no API token)"
     err_console.print(f"serving the catalogue on http://{h}:{p} (writes {writes})", markup=False, highlight=False)
-    run_server(create_app(st), h, p)
+    n = workers or st.serve_workers
+    # one process: build the app here, so that a bad catalogue fails before binding; several: each worker
+    # builds its own from the same environment
+    run_server(create_app(st) if n == 1 else None, h, p, workers=n)
 
 
 def main() -> None:

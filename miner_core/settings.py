@@ -67,6 +67,13 @@ class Settings(BaseSettings):
     cors_origins: str = Field("", description="Origins (comma-separated) the service allows by CORS; empty: CORS off.")
     serve_host: str = Field("127.0.0.1", description="Address `shapeminer serve` binds.")
     serve_port: int = Field(8000, ge=1, le=65535, description="TCP port `shapeminer serve` listens on.")
+    serve_workers: int = Field(
+        1,
+        ge=1,
+        le=64,
+        description="uvicorn worker processes of `shapeminer serve` (each its own interpreter and database pool; "
+        "request-latency metrics are then per worker).",
+    )
     run_launcher: str = Field(
         "auto",
         description="How POST /api/runs starts a run: auto (prefect when PREFECT_API_URL is set), prefect, subprocess.",

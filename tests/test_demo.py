@@ -20,7 +20,9 @@ from tests.test_cli import run
 def test_demo_small(tmp_path: Path) -> None:
     (tmp_path / "prefect").mkdir()
     env = {"PREFECT_HOME": str(tmp_path / "prefect"), "SHAPEMINER_DATA_DIR": str(tmp_path / "data"),
-           "SHAPEMINER_BACKBONE": "dino_vits8", "SHAPEMINER_WEIGHTS_DIR": str(tmp_path / "no-weights")}  # fmt: skip
+           "SHAPEMINER_BACKBONE": "dino_vits8", "SHAPEMINER_WEIGHTS_DIR": str(tmp_path / "no-weights"),
+           "SHAPEMINER_DATABASE_URL": f"sqlite:///{tmp_path}/catalogue.db",
+           "SHAPEMINER_STORE_URL": f"file://{tmp_path}/store"}  # fmt: skip
     out = tmp_path / "demo"
     r = run("demo", "--out", str(out), "--shapes", "2", "--views", "6", "--size", "64", "--iters", "100", env=env)
     assert r.returncode == 0, r.stderr[-3000:]

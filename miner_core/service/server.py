@@ -8,14 +8,24 @@ import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from typing import Any
 
 import uvicorn
 from fastapi import FastAPI
 
+APP_FACTORY = "miner_core.service.app:create_app"
 
-def serve(app: FastAPI, host: str, port: int, log_level: str = "info") -> None:
-    """Serve ``app`` on ``host:port`` until interrupted (uvicorn, one process, the default thread pool)."""
-    uvicorn.run(app, host=host, port=port, log_level=log_level, proxy_headers=False, server_header=False)
+
+def serve(app: FastAPI | None, host: str, port: int, log_level: str = "info", workers: int = 1) -> None:
+    """Serve on ``host:port`` until interrupted: ``app`` in this process (``workers`` 1), or ``workers``
+    uvicorn worker processes, each building the app from the environment's settings (``create_app()``), so
+    that requests are not serialised by one interpreter's lock."""
+    common: dict[str, Any] = {"host": host, "port": port, "log_level": log_level, "proxy_headers": False,
+                              "server_header": False}  # fmt: skip
+    if workers > 1:
+        uvicorn.run(APP_FACTORY, factory=True, workers=workers, **common)
+    else:
+        uvicorn.run(app if app is not None else APP_FACTORY, factory=app is None, **common)
 
 
 def free_port(host: str = "127.0.0.1") -> int:
