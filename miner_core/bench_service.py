@@ -16,6 +16,7 @@ chromium present, screenshots of the gallery, a shape page and the ops page are 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import hashlib
 import io
 import os
@@ -23,7 +24,6 @@ import shutil
 import statistics
 import tempfile
 import time
-import uuid
 from pathlib import Path
 from typing import Any
 
@@ -254,22 +254,21 @@ def run_service_bench(n_shapes: int = 1000, requests: int = 2000, concurrency: i
     import multiprocessing as mp
 
     import httpx
-    from sqlalchemy import create_engine, text
 
-    from miner_core.catalogue.db import make_engine, upgrade
+    from miner_core.catalogue.db import scratch_database
     from miner_core.service.server import free_port
 
     load_before = [round(x, 2) for x in os.getloadavg()]
-    name = f"shapeminer_bench_{uuid.uuid4().hex[:10]}"
-    admin = create_engine(PG_ADMIN_URL, isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(text(f'CREATE DATABASE "{name}"'))
-    db_url = PG_ADMIN_URL.rsplit("/", 1)[0] + f"/{name}"
     proc = None
-    try:
-        engine = make_engine(db_url)
-        upgrade(engine)
-        engine.dispose()
+    with contextlib.ExitStack() as stack:
+        db_url = stack.enter_context(scratch_database(PG_ADMIN_URL, "shapeminer_bench", migrate=True))
+
+        def stop_server() -> None:  # runs before the database is dropped (callbacks unwind last-in first)
+            if proc is not None:
+                proc.terminate()
+                proc.join(10)
+
+        stack.callback(stop_server)
         with tempfile.TemporaryDirectory() as tmp:
             store_url = f"file://{tmp}/store"
             filled = fill_catalogue(db_url, store_url, n_shapes, seed=seed)
@@ -305,13 +304,6 @@ def run_service_bench(n_shapes: int = 1000, requests: int = 2000, concurrency: i
             }  # fmt: skip
             shots = screenshots(base, screenshot_dir, 1) if screenshot_dir is not None else []
             metrics_text = httpx.get(base + "/metrics", timeout=5.0).text
-    finally:
-        if proc is not None:
-            proc.terminate()
-            proc.join(10)
-        with admin.connect() as conn:
-            conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-        admin.dispose()
     errors = [r for r in results if not r["ok"]]
     allp = _percentiles([r["seconds"] for r in results])
     kinds = {}

@@ -9,6 +9,10 @@ SQLite connections enforce foreign keys and wait up to 30 s for a writer's lock.
 
 from __future__ import annotations
 
+import re
+import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 from sqlalchemy import Engine, create_engine, event, inspect, text
@@ -26,10 +30,14 @@ class CatalogueError(ShapeMinerError):
     """The catalogue database cannot be used (unreachable, not migrated, bad URL)."""
 
 
-def make_engine(url: str, pool_size: int | None = None) -> Engine:
+def make_engine(url: str, pool_size: int | None = None, pre_ping: bool = True) -> Engine:
     """An engine for ``url``; SQLite gets foreign keys on, a 30 s busy timeout and its folder created.
     ``pool_size`` (server databases): connections kept open, as many again allowed on top (default 5 + 10);
-    a server with many request threads sets it so that no request opens a connection of its own."""
+    a server with many request threads sets it so that no request opens a connection of its own.
+    ``pre_ping``: test each pooled connection with a round trip when it is checked out (pessimistic
+    disconnect handling, the default). A latency-bound reader (the web service) turns it off and relies on
+    SQLAlchemy's optimistic handling instead: a request that meets a dead connection fails once (a 503) and
+    the whole pool is invalidated, so the next requests reconnect; connections are also recycled hourly."""
     try:
         u = make_url(url)
     except ArgumentError:
@@ -48,7 +56,7 @@ def make_engine(url: str, pool_size: int | None = None) -> Engine:
         return engine
     connect_args = {"connect_timeout": 10} if u.get_backend_name() == "postgresql" else {}
     pool = {"pool_size": pool_size, "max_overflow": pool_size} if pool_size else {}
-    return create_engine(u, pool_pre_ping=True, connect_args=connect_args, **pool)
+    return create_engine(u, pool_pre_ping=pre_ping, pool_recycle=3600, connect_args=connect_args, **pool)
 
 
 def _config(engine: Engine):  # type: ignore[no-untyped-def]
@@ -100,11 +108,13 @@ def check_reachable(engine: Engine) -> None:
         ) from None
 
 
-def open_catalogue(url: str, auto_upgrade_sqlite: bool = True, pool_size: int | None = None) -> sessionmaker[Session]:
+def open_catalogue(
+    url: str, auto_upgrade_sqlite: bool = True, pool_size: int | None = None, pre_ping: bool = True
+) -> sessionmaker[Session]:
     """A session factory on ``url`` (see the module docstring). A database behind the migrations raises
     :class:`CatalogueError` telling to run ``shapeminer db upgrade`` -- except a SQLite file, which is
-    upgraded in place when ``auto_upgrade_sqlite``. ``pool_size``: see :func:`make_engine`."""
-    engine = make_engine(url, pool_size)
+    upgraded in place when ``auto_upgrade_sqlite``. ``pool_size``, ``pre_ping``: see :func:`make_engine`."""
+    engine = make_engine(url, pool_size, pre_ping)
     check_reachable(engine)
     rev = current_revision(engine)
     if rev != head_revision():
@@ -121,3 +131,27 @@ def open_catalogue(url: str, auto_upgrade_sqlite: bool = True, pool_size: int | 
 def table_names(engine: Engine) -> list[str]:
     """The catalogue's tables present in the database (sorted, without Alembic's own)."""
     return sorted(t for t in inspect(engine).get_table_names() if t != "alembic_version")
+
+
+@contextmanager
+def scratch_database(admin_url: str, prefix: str, migrate: bool = False) -> Iterator[str]:
+    """A new, empty PostgreSQL database on the server of ``admin_url`` (a role that may create databases),
+    named ``<prefix>_<random>``, migrated to head when ``migrate``; its URL is yielded and the database is
+    dropped afterwards, connections and all. For tests and benchmarks, never for a catalogue."""
+    if not re.fullmatch(r"[a-z_][a-z0-9_]{0,40}", prefix):
+        raise CatalogueError(f"{prefix!r}: not a database name prefix (lower-case letters, digits, _)")
+    name = f"{prefix}_{uuid.uuid4().hex[:10]}"
+    admin = create_engine(make_url(admin_url), isolation_level="AUTOCOMMIT")
+    with admin.connect() as conn:
+        conn.execute(text(f'CREATE DATABASE "{name}"'))
+    url = make_url(admin_url).set(database=name).render_as_string(hide_password=False)
+    try:
+        if migrate:
+            engine = make_engine(url)
+            upgrade(engine)
+            engine.dispose()
+        yield url
+    finally:
+        with admin.connect() as conn:
+            conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+        admin.dispose()

@@ -85,16 +85,20 @@ def list_shapes(
 def shape_detail(factory: sessionmaker[Session], shape_id: int) -> dict[str, Any]:
     """Everything about one shape: its row, run, cluster, object keys, every pose with its image, and its
     reviews, newest first (three queries in one session)."""
+    # Core column selects, not ORM entities: the service's hottest read, and the rows are only read
     with factory() as s:
         row = s.execute(
-            select(Shape, Cluster.id, Cluster.label, Cluster.threshold, Cluster.size, Run.name, Run.prompt)
+            select(Shape.id, Shape.reprojection_loss, Shape.one_minus_iou, Shape.accepted, Shape.field_backend,
+                   Shape.mesh_keys, Shape.thumbnail_keys, Shape.timings, Shape.metrics, Shape.created_at,
+                   Cluster.id, Cluster.label, Cluster.threshold, Cluster.size, Run.name, Run.prompt)
             .join(Cluster, Shape.cluster_id == Cluster.id)
             .join(Run, Cluster.run_id == Run.id)
             .where(Shape.id == shape_id)
-        ).first()
+        ).first()  # fmt: skip
         if row is None:
             raise InputError(f"shape {shape_id}", "no such shape in the catalogue")
-        sh, cl_id, cl_label, cl_threshold, cl_size, run_name, run_prompt = row
+        (sid, loss, miou, accepted, backend, mesh_keys, thumbs, timings, metrics, created,
+         cl_id, cl_label, cl_threshold, cl_size, run_name, run_prompt) = row  # fmt: skip
         poses = s.execute(
             select(Pose.R, Pose.t, Pose.K, Pose.reprojection_loss, Pose.one_minus_iou, Image.source, Image.id,
                    Image.store_key, Image.width, Image.height, Image.sha256)
@@ -102,21 +106,25 @@ def shape_detail(factory: sessionmaker[Session], shape_id: int) -> dict[str, Any
             .where(Pose.shape_id == shape_id)
             .order_by(Image.id)
         ).all()  # fmt: skip
-        reviews = s.scalars(select(Review).where(Review.shape_id == shape_id).order_by(Review.id.desc())).all()
+        reviews = s.execute(
+            select(Review.id, Review.shape_id, Review.decision, Review.note, Review.created_at)
+            .where(Review.shape_id == shape_id)
+            .order_by(Review.id.desc())
+        ).all()
         return {
-            "id": sh.id,
+            "id": sid,
             "run": run_name,
             "prompt": run_prompt,
             "cluster": {"id": cl_id, "label": cl_label, "threshold": cl_threshold, "size": cl_size},
-            "reprojection_loss": sh.reprojection_loss,
-            "one_minus_iou": sh.one_minus_iou,
-            "accepted": sh.accepted,
-            "field_backend": sh.field_backend,
-            "mesh_keys": sh.mesh_keys,
-            "thumbnail_keys": sh.thumbnail_keys,
-            "timings": sh.timings,
-            "metrics": sh.metrics,
-            "created_at": sh.created_at.isoformat() if sh.created_at else None,
+            "reprojection_loss": loss,
+            "one_minus_iou": miou,
+            "accepted": accepted,
+            "field_backend": backend,
+            "mesh_keys": mesh_keys,
+            "thumbnail_keys": thumbs,
+            "timings": timings,
+            "metrics": metrics,
+            "created_at": created.isoformat() if created else None,
             "poses": [
                 {"image": src, "image_id": iid, "image_key": key, "width": w, "height": h, "sha256": sha, "R": R,
                  "t": t, "K": K, "reprojection_loss": loss, "one_minus_iou": miou}
@@ -430,7 +438,8 @@ def add_review(factory: sessionmaker[Session], shape_id: int, decision: str, not
         return review_json(rv)
 
 
-def review_json(rv: Review) -> dict[str, Any]:
+def review_json(rv: Any) -> dict[str, Any]:
+    """A review as JSON; ``rv`` is a :class:`Review` or a row with its columns by name."""
     return {"id": rv.id, "shape_id": rv.shape_id, "decision": rv.decision, "note": rv.note,
             "created_at": utc_iso(rv.created_at)}  # fmt: skip
 

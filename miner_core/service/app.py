@@ -81,7 +81,8 @@ def create_app(
     """The app over ``settings`` (default: the process's), opening its catalogue and store unless given.
     A PostgreSQL catalogue behind the migrations raises :class:`CatalogueError` (run ``db upgrade``)."""
     st = settings or get_settings()
-    factory = factory or open_catalogue(st.database_url, pool_size=DB_POOL)
+    # no pre-ping: one round trip less per request; a dead connection costs one 503 (see make_engine)
+    factory = factory or open_catalogue(st.database_url, pool_size=DB_POOL, pre_ping=False)
     store = store or open_store(st.store_url)
     if launcher is None:
         lctx = LaunchContext(st, factory) if environ is None else LaunchContext(st, factory, environ)

@@ -12,7 +12,6 @@ import json
 import os
 import subprocess
 import sys
-import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -82,24 +81,10 @@ def service_world(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="session")
 def service_pg_url() -> Iterator[str]:
     """A PostgreSQL database of the service tests alone, migrated, dropped at the end of the session."""
-    from sqlalchemy import create_engine, text
+    from miner_core.catalogue.db import scratch_database
 
-    from miner_core.catalogue.db import make_engine, upgrade
-
-    name = f"shapeminer_svc_{uuid.uuid4().hex[:10]}"
-    admin = create_engine(PG_ADMIN_URL, isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(text(f'CREATE DATABASE "{name}"'))
-    url = f"postgresql+psycopg://postgres@127.0.0.1:5432/{name}"
-    engine = make_engine(url)
-    upgrade(engine)
-    engine.dispose()
-    try:
+    with scratch_database(PG_ADMIN_URL, "shapeminer_svc", migrate=True) as url:
         yield url
-    finally:
-        with admin.connect() as conn:
-            conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-        admin.dispose()
 
 
 _MINED: dict[str, Mined] = {}

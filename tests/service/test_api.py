@@ -351,3 +351,28 @@ def test_openapi_documents_the_api(client: TestClient) -> None:
     assert limit["schema"]["maximum"] == 200
     assert "HTTPBearer" in json.dumps(spec["components"]["securitySchemes"])
     assert client.get("/docs").status_code == 404  # the docs page would load scripts from a CDN
+
+
+@pytest.mark.postgres
+def test_recovers_after_the_database_drops_its_connections(mined: Mined) -> None:
+    """No pre-ping (one round trip less per request): when PostgreSQL ends the service's connections (a
+    restart, a failover), at most one request fails, as a 503 and never a 500, and the next ones succeed."""
+    if mined.backend != "postgres":
+        pytest.skip("PostgreSQL terminates connections; a SQLite file has none")
+    from sqlalchemy import create_engine, text
+
+    from miner_core.service.app import create_app
+
+    with TestClient(create_app(mined.settings()), raise_server_exceptions=False) as c:
+        assert c.get("/api/shapes").status_code == 200  # a pooled connection now exists
+        db = mined.database_url.rsplit("/", 1)[1]
+        admin = create_engine(mined.database_url.rsplit("/", 1)[0] + "/test", isolation_level="AUTOCOMMIT")
+        with admin.connect() as conn:
+            killed = conn.execute(
+                text("SELECT count(pg_terminate_backend(pid)) FROM pg_stat_activity WHERE datname = :d "
+                     "AND pid <> pg_backend_pid()"), {"d": db},
+            ).scalar()  # fmt: skip
+        admin.dispose()
+        assert killed and killed >= 1
+        codes = [c.get("/api/shapes").status_code for _ in range(5)]
+    assert codes.count(503) <= 1 and set(codes) <= {200, 503} and codes[-1] == 200, codes
