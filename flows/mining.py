@@ -17,7 +17,6 @@ idempotent (upserts keyed by run name and content hashes), so it runs again and 
 from __future__ import annotations
 
 import contextlib
-from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -112,24 +111,15 @@ def reconstruct_task(
 ) -> dict[str, Any]:
     """One cluster end to end with the ``backbone`` the grouping used (so that a fallback is resolved once
     per run, not per cluster); a failure is recorded for the cluster, not raised (the run goes on)."""
-    from miner_core.errors import ShapeMinerError
     from miner_core.features.backbones import resolve_backbone
-    from miner_core.mining import cluster_folder
-    from miner_core.recon.cluster import reconstruct_cluster
-    from miner_core.recon.optimize import ReconConfig
+    from miner_core.mining import reconstruct_one
 
     st = Settings(**settings)
-    base = cluster_folder(Path(run_dir), cluster_id, files, Path(images_dir), Path(masks_dir))
     rb = resolve_backbone(backbone, None, st.weights_dir, st.resolved_device(), strict=st.strict)
-    fallbacks = [asdict(rb.fallback)] if rb.fallback is not None else []
-    try:
-        cfg = ReconConfig(iters=iters, seed=st.seed, device=st.device)
-        res = reconstruct_cluster(base / "images", base / "out", cfg, masks_dir=base / "masks", backbone=rb.backbone,
-                                  fallbacks=fallbacks)  # fmt: skip
-    except ShapeMinerError as e:
-        get_run_logger().warning("cluster %d not reconstructed: %s", cluster_id, e)
-        return {"error": str(e)}
-    return {"out": str(base / "out"), "report": res.report}
+    res = reconstruct_one(Path(run_dir), cluster_id, files, Path(images_dir), Path(masks_dir), st, iters, rb)
+    if "error" in res:
+        get_run_logger().warning("cluster %d not reconstructed: %s", cluster_id, res["error"])
+    return res
 
 
 @task(retries=2, retry_delay_seconds=5)

@@ -22,7 +22,7 @@ import uuid
 from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
@@ -39,13 +39,16 @@ from miner_core.catalogue.filing import (
     file_images,
 )
 from miner_core.catalogue.models import Cluster, Image, Pose, Run, Shape, utcnow
-from miner_core.errors import InputError
+from miner_core.errors import InputError, ShapeMinerError
 from miner_core.features.masks import compute_mask, resolve_masker
 from miner_core.image_io import list_images, read_rgb
 from miner_core.mesh_io import encode_mesh, load_mesh
 from miner_core.settings import Settings
 from miner_core.store.base import open_store
 from miner_core.viz import turntable_pngs
+
+if TYPE_CHECKING:
+    from miner_core.features.backbones import ResolvedBackbone
 
 
 def preflight(database_url: str, store_url: str) -> None:
@@ -270,6 +273,34 @@ def export_manifest(database_url: str, store_url: str, run_name: str, out: Path)
     return manifest
 
 
+def reconstruct_one(
+    run_dir: Path,
+    cluster_id: int,
+    files: list[str],
+    images_dir: Path,
+    masks_dir: Path,
+    settings: Settings,
+    iters: int,
+    backbone: ResolvedBackbone,
+) -> dict[str, Any]:
+    """One cluster end to end (:func:`cluster_folder`, then
+    :func:`~miner_core.recon.cluster.reconstruct_cluster` with ``backbone``'s co-part keypoints): returns
+    ``{"out": dir, "report": {...}}``, or ``{"error": reason}`` -- a failed cluster is recorded, the run
+    goes on."""
+    from miner_core.recon.cluster import reconstruct_cluster
+    from miner_core.recon.optimize import ReconConfig
+
+    base = cluster_folder(run_dir, cluster_id, files, images_dir, masks_dir)
+    fallbacks = [asdict(backbone.fallback)] if backbone.fallback is not None else []
+    cfg = ReconConfig(iters=iters, seed=settings.seed, device=settings.device)
+    try:
+        res = reconstruct_cluster(base / "images", base / "out", cfg, masks_dir=base / "masks",
+                                  backbone=backbone.backbone, fallbacks=fallbacks)  # fmt: skip
+    except ShapeMinerError as e:
+        return {"error": str(e)}
+    return {"out": str(base / "out"), "report": res.report}
+
+
 def mine_sequential(
     images_dir: Path,
     masks_dir: Path | None,
@@ -282,12 +313,9 @@ def mine_sequential(
     """The mining flow's stages one after the other in this process, without Prefect (benchmarks and
     scripts; the service runs :mod:`flows.mining`, which composes the same functions as tasks). Returns
     the run summary of :func:`file_run`."""
-    from miner_core.errors import ShapeMinerError
     from miner_core.features.backbones import resolve_backbone
     from miner_core.features.cluster import ClusterConfig
     from miner_core.features.grouping import group_folder
-    from miner_core.recon.cluster import reconstruct_cluster
-    from miner_core.recon.optimize import ReconConfig
 
     run_dir = settings.data_dir / "runs" / run_name
     preflight(settings.database_url, settings.store_url)
@@ -303,14 +331,7 @@ def mine_sequential(
     rb = resolve_backbone(g["backbone"], None, settings.weights_dir, device, strict=settings.strict)
     results: dict[int, dict[str, Any]] = {}
     for n, c in enumerate(g["clusters"]):
-        base = cluster_folder(run_dir, c["id"], c["files"], images_dir, masks_dir)
-        cfg = ReconConfig(iters=iters, seed=settings.seed, device=settings.device)
-        try:
-            res = reconstruct_cluster(base / "images", base / "out", cfg, masks_dir=base / "masks",
-                                      backbone=rb.backbone)  # fmt: skip
-            results[c["id"]] = {"out": str(base / "out"), "report": res.report}
-        except ShapeMinerError as e:
-            results[c["id"]] = {"error": str(e)}
+        results[c["id"]] = reconstruct_one(run_dir, c["id"], c["files"], images_dir, masks_dir, settings, iters, rb)
         if progress:
             progress("reconstruct", n + 1, len(g["clusters"]))
     settings_json = settings.without_secrets()
