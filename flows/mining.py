@@ -7,11 +7,12 @@ paths and small JSON, never arrays: images, masks and meshes live in the run fol
 
 Resume: the compute tasks (masks, group, reconstruct) cache on their inputs and their source code
 (``INPUTS + TASK_SOURCE``) with persisted results, and their inputs carry a fingerprint of the image and
-mask folders (names, sizes, modification times), so a rerun after a crash or ``kill -9`` takes every
-finished task from the cache (Prefect logs ``Cached``) and recomputes only the rest, while changed images
-recompute. Results persist where Prefect's result settings say (``PREFECT_RESULTS_LOCAL_STORAGE_PATH``,
-default ``$PREFECT_HOME/storage``; a shared block such as S3 for workers on several machines). Filing is
-idempotent (upserts keyed by run name and content hashes), so it runs again and adds nothing.
+mask folders (names, sizes, modification times) and of the ``miner_core`` source, so a rerun after a
+crash or ``kill -9`` takes every finished task from the cache (Prefect logs ``Cached``) and recomputes
+only the rest, while changed images or changed method code recompute. Results persist where Prefect's
+result settings say (``PREFECT_RESULTS_LOCAL_STORAGE_PATH``, default ``$PREFECT_HOME/storage``; a shared
+block such as S3 for workers on several machines). Filing is idempotent (upserts keyed by run name and
+content hashes), so it runs again and adds nothing.
 """
 
 from __future__ import annotations
@@ -145,11 +146,12 @@ def _body(images_dir: str, masks: str | None, name: str, source_kind: str, promp
           iters: int, settings: dict[str, Any], resources: dict[str, float] | None) -> dict[str, Any]:  # fmt: skip
     import dask
 
-    from miner_core.mining import folder_fingerprint
+    from miner_core.mining import code_fingerprint, folder_fingerprint
 
     run_dir = str(Path(settings["data_dir"]) / "runs" / name)
     preflight_task(settings)
-    print_ = folder_fingerprint(Path(images_dir), Path(masks) if masks else None)
+    # the cache key of every compute task: the folders' contents and the method code behind the tasks
+    print_ = f"{folder_fingerprint(Path(images_dir), Path(masks) if masks else None)}:{code_fingerprint()}"
     m = masks_task(images_dir, masks, run_dir, settings, print_)
     grouping = group_task(images_dir, m["masks"], settings, min_size, print_)
     grouping["fallbacks"] = [*m["fallbacks"], *grouping["fallbacks"]]

@@ -14,6 +14,7 @@
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -70,6 +71,19 @@ def folder_fingerprint(*folders: Path | None) -> str:
         for p in sorted(q for q in folder.rglob("*") if q.is_file()):
             st = p.stat()
             h.update(f"{p.relative_to(folder)}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+    return h.hexdigest()
+
+
+@functools.cache
+def code_fingerprint() -> str:
+    """A sha256 over the source of the installed :mod:`miner_core` (every ``.py`` file, by relative path):
+    a cache input that changes with any change to the method code, which Prefect's ``TASK_SOURCE`` (the
+    task function's own source only) would not see. Computed once per process (about 100 small files)."""
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*.py")):
+        h.update(f"{p.relative_to(root)}\0".encode())
+        h.update(p.read_bytes())
     return h.hexdigest()
 
 

@@ -127,3 +127,19 @@ def test_unwritable_store_fails_before_any_compute(tmp_path: Path) -> None:
     assert r.returncode == 1
     assert any(line.startswith("error: ") and str(blocker) in line for line in r.stderr.splitlines()), r.stderr
     assert "masks_task" not in r.stdout + r.stderr  # nothing computed
+
+
+def test_fingerprints_change_with_the_folder_and_not_otherwise(tmp_path: Path) -> None:
+    from miner_core.mining import code_fingerprint, folder_fingerprint
+
+    d = tmp_path / "images"
+    d.mkdir()
+    (d / "a.jpg").write_bytes(b"one")
+    first = folder_fingerprint(d, None)
+    assert folder_fingerprint(d, None) == first  # pure
+    (d / "b.jpg").write_bytes(b"two")
+    second = folder_fingerprint(d, None)
+    assert second != first  # a file added
+    (d / "b.jpg").write_bytes(b"three")
+    assert folder_fingerprint(d, None) != second  # rewritten (size changed)
+    assert len(code_fingerprint()) == 64 and code_fingerprint() == code_fingerprint()
