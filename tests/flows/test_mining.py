@@ -143,3 +143,15 @@ def test_fingerprints_change_with_the_folder_and_not_otherwise(tmp_path: Path) -
     (d / "b.jpg").write_bytes(b"three")
     assert folder_fingerprint(d, None) != second  # rewritten (size changed)
     assert len(code_fingerprint()) == 64 and code_fingerprint() == code_fingerprint()
+
+
+def test_importing_flows_creates_a_missing_prefect_home(tmp_path: Path) -> None:
+    import os
+    import subprocess
+    import sys
+
+    home = tmp_path / "a" / "b" / "prefect"
+    env = {**os.environ, "PREFECT_HOME": str(home)}
+    r = subprocess.run([sys.executable, "-c", "import flows"], env=env, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert home.is_dir()
