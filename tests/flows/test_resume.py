@@ -89,14 +89,14 @@ def test_kill_9_then_rerun_resumes_from_the_cache(tmp_path: Path) -> None:
                        env=env, capture_output=True, text=True, timeout=120)  # fmt: skip
     assert r.returncode == 0, r.stdout + r.stderr
 
-    storage = Path(env["PREFECT_HOME"]) / "storage"
     p = _mine(env, world, tmp_path / "crash.log")
     deadline = time.monotonic() + 400
-    # masks + group + one reconstruction persisted: kill -9 the whole process group mid-run
-    while not (storage.is_dir() and len(list(storage.iterdir())) >= 3):
+    # one reconstruction reported Completed (its result is persisted before its state is set): kill -9 the
+    # whole process group mid-run
+    while _finished((tmp_path / "crash.log").read_text(), "reconstruct_task", "Completed()") < 1:
         assert p.poll() is None, "the run ended before it could be killed:\n" + (tmp_path / "crash.log").read_text()
         assert time.monotonic() < deadline, "no reconstruction finished in time"
-        time.sleep(0.2)
+        time.sleep(0.1)
     os.killpg(p.pid, signal.SIGKILL)
     p.wait(timeout=30)
     assert p.returncode == -signal.SIGKILL
