@@ -134,6 +134,18 @@ def shape_detail(factory: sessionmaker[Session], shape_id: int) -> dict[str, Any
         }  # fmt: skip
 
 
+def run_header(run: Run) -> dict[str, Any]:
+    """The fields every view of a run starts with: name, source kind, prompt, status, start and end."""
+    return {
+        "name": run.name,
+        "source_kind": run.source_kind,
+        "prompt": run.prompt,
+        "status": run.status,
+        "started_at": run.started_at.isoformat() if run.started_at else None,
+        "ended_at": run.ended_at.isoformat() if run.ended_at else None,
+    }
+
+
 def list_runs(factory: sessionmaker[Session]) -> list[dict[str, Any]]:
     """Every run, newest first, with its image, cluster and shape counts from the rows themselves."""
     with factory() as s:
@@ -150,13 +162,8 @@ def list_runs(factory: sessionmaker[Session]) -> list[dict[str, Any]]:
         )
         return [
             {
-                "name": r.name,
-                "source_kind": r.source_kind,
-                "prompt": r.prompt,
+                **run_header(r),
                 "source": r.source,
-                "status": r.status,
-                "started_at": r.started_at.isoformat() if r.started_at else None,
-                "ended_at": r.ended_at.isoformat() if r.ended_at else None,
                 "images": int(n_img.get(r.id, 0)),
                 "clusters": int(n_cl.get(r.id, 0)),
                 "shapes": int(n_sh.get(r.id, 0)),
@@ -360,12 +367,7 @@ def run_detail(factory: sessionmaker[Session], name: str) -> dict[str, Any]:
                     stage[k] = stage.get(k, 0.0) + float(v)
         wall = (run.ended_at - run.started_at).total_seconds() if run.ended_at and run.started_at else None
         return {
-            "name": run.name,
-            "source_kind": run.source_kind,
-            "prompt": run.prompt,
-            "status": run.status,
-            "started_at": run.started_at.isoformat() if run.started_at else None,
-            "ended_at": run.ended_at.isoformat() if run.ended_at else None,
+            **run_header(run),
             "counts": {
                 "images": sum(status_counts.values()),
                 "images_ok": status_counts.get("ok", 0),

@@ -137,13 +137,18 @@ class ClusterDetail(BaseModel):
     images: list[ClusterImage]
 
 
-class RunSummary(BaseModel):
+class RunHeader(BaseModel):
+    """The fields every view of a run starts with (``queries.run_header``)."""
+
     name: str
     source_kind: str
     prompt: str | None
     status: str
     started_at: str | None
     ended_at: str | None
+
+
+class RunSummary(RunHeader):
     images: int
     clusters: int
     shapes: int
@@ -166,13 +171,7 @@ class RunTimings(BaseModel):
     reconstruction_s: dict[str, float] = Field(description="Per-stage reconstruction seconds, summed over shapes.")
 
 
-class RunDetail(BaseModel):
-    name: str
-    source_kind: str
-    prompt: str | None
-    status: str
-    started_at: str | None
-    ended_at: str | None
+class RunDetail(RunHeader):
     counts: dict[str, int]
     recorded_counts: dict[str, Any]
     timings: RunTimings
