@@ -226,8 +226,10 @@ def _anchors(inst: Any) -> NDArray[np.float64]:
 def bench_geometry(n_instances: int = 6) -> dict[str, Any]:
     """The geometry core on a fixed world (12 views, 128 px): oracle hull F1; F1 with the true cameras;
     cameras factorized from corrupted oracle keypoints (2 px noise, 20 % drops on top of occlusion, 5 %
-    outliers), then bundle adjusted (ablation: none / motion + translation / all); rotation errors;
-    seconds per cluster (grid; mlp on the first instance); peak memory."""
+    outliers) and initialised level (``prior="upright"``, the pipeline's default), then bundle adjusted
+    (ablation: none / motion + translation / all); beside them the paper's Eq. 4 cameras (orthographic
+    rotations, and the F1 after bundle adjustment from them); rotation errors; seconds per cluster (grid;
+    mlp on the first instance); peak memory."""
     from miner_core.geometry.factorization import measurement_matrix, rigid_factorization
     from miner_core.geometry.init import PerspectiveInit, initialise_cameras, refine_keypoints
     from miner_core.image_io import read_mask
@@ -269,8 +271,12 @@ def bench_geometry(n_instances: int = 6) -> dict[str, Any]:
                 row["error"] = str(e)
                 rows.append(row)
                 continue
-            init = initialise_cameras(fact, W, 128, 128)
-            row["rotation_error_factorization_deg"] = rotation_errors(fact.rotations(), R_gt[keep]).median_deg
+            paper = initialise_cameras(fact, W, 128, 128)  # Eq. 4 from the orthographic factorization
+            init = initialise_cameras(fact, W, 128, 128, prior="upright")  # the cameras used downstream
+            row["rotation_error_orthographic_deg"] = rotation_errors(fact.rotations(), R_gt[keep]).median_deg
+            row["rotation_error_factorization_deg"] = rotation_errors(
+                np.stack([c.R for c in init.cameras]), R_gt[keep]
+            ).median_deg
             refined = initialise_cameras(fact, W, 128, 128, refine=True)
             row["rotation_error_keypoint_refined_deg"] = rotation_errors(
                 np.stack([c.R for c in refined.cameras]), R_gt[keep]
@@ -278,7 +284,7 @@ def bench_geometry(n_instances: int = 6) -> dict[str, Any]:
             # diagnostic: the keypoints' own optimum, refined from the true poses (assumed focal, depth
             # rescaled to keep each image's scale, no prior): how well these keypoints can fix rotations at all
             truth_init = PerspectiveInit(
-                [_with_focal(cams[k], init.cameras[0].K) for k in keep], _anchors(inst)[good_pts], np.zeros(len(keep))
+                [_with_focal(cams[k], paper.cameras[0].K) for k in keep], _anchors(inst)[good_pts], np.zeros(len(keep))
             )
             from_truth = refine_keypoints(truth_init, W, fact.inliers, prior=0.0)
             row["rotation_error_keypoint_optimum_from_truth_deg"] = rotation_errors(
@@ -287,6 +293,7 @@ def bench_geometry(n_instances: int = 6) -> dict[str, Any]:
             row["rejected_entries"] = int(fact.rejected.sum())
             row["outliers_injected"] = int(kp.outlier[keep][:, good_pts].sum())
             ms = [masks[k] for k in keep]
+            row["f1_paper_init"] = f1_of(reconstruct(ms, paper.cameras, ReconConfig()), ms, True)
             row["f1_none"] = f1_of(reconstruct(ms, init.cameras, frozen), ms, True)
             row["f1_motion_translation"] = f1_of(
                 reconstruct(ms, init.cameras, ReconConfig(optimize_focal=False)), ms, True
@@ -318,6 +325,11 @@ def bench_geometry(n_instances: int = 6) -> dict[str, Any]:
         if ok
         else None,
         "rotation_error_ba_median_deg": float(np.median([r["rotation_error_ba_deg"] for r in ok])) if ok else None,
+        "rotation_error_orthographic_median_deg": float(np.median([r["rotation_error_orthographic_deg"] for r in ok]))
+        if ok
+        else None,
+        "f1_estimated_paper_init": mean("f1_paper_init"),
+        "ratio_paper_init_to_oracle": (mean("f1_paper_init") or 0.0) / oracle if oracle else None,
         "rotation_error_keypoint_optimum_from_truth_median_deg": float(
             np.median([r["rotation_error_keypoint_optimum_from_truth_deg"] for r in ok])
         )

@@ -208,6 +208,10 @@ def reconstruct(
     weights: Annotated[Path | None, typer.Option(help="Weights file of the backbone.")] = None,
     backend: Annotated[str, typer.Option(help="Field backend: grid | mlp.")] = "grid",
     iters: Annotated[int, typer.Option(min=1, max=100_000, help="Optimisation steps.")] = 800,
+    camera_prior: Annotated[
+        str | None,
+        typer.Option(help="Cameras from keypoints: upright (level cameras) | none (paper Eq. 4). Default: setting."),
+    ] = None,
     freeze_focal: Annotated[bool, typer.Option(help="Do not adjust focal lengths.")] = False,
     freeze_cameras: Annotated[bool, typer.Option(help="Do not adjust any camera parameter.")] = False,
     seed: Annotated[int, typer.Option(help="Seed.")] = 0,
@@ -253,6 +257,7 @@ def reconstruct(
             progress=lambda d, t, loss: update("bundle adjustment", d, t),
             backbone=bb,
             fallbacks=fallbacks,
+            camera_prior=camera_prior or _settings().camera_prior,
         )
     c = res.report["cluster"]
     console.print(

@@ -309,7 +309,8 @@ def reconstruct_one(
     cfg = ReconConfig(iters=iters, seed=settings.seed, device=settings.device)
     try:
         res = reconstruct_cluster(base / "images", base / "out", cfg, masks_dir=base / "masks",
-                                  backbone=backbone.backbone, fallbacks=fallbacks)  # fmt: skip
+                                  backbone=backbone.backbone, fallbacks=fallbacks,
+                                  camera_prior=settings.camera_prior)  # fmt: skip
     except ShapeMinerError as e:
         return {"error": str(e)}
     return {"out": str(base / "out"), "report": res.report}

@@ -60,6 +60,11 @@ class Settings(BaseSettings):
         "truth by `shapeminer bench --suite threshold` (best F0.5 of accepting shapes with F1 >= 0.5 on held-out "
         "worlds; benchmarks/threshold.md); the paper's 0.4 is on its own loss scale and accepts every shape here.",
     )
+    camera_prior: str = Field(
+        "upright",
+        description="Camera initialisation from keypoints: upright (level cameras around a common up direction; "
+        "benchmarks/geometry.md) or none (the paper's Eq. 4 from the orthographic factorization).",
+    )
     strict: bool = Field(False, description="Fail instead of falling back (backbone weights or IS-Net model missing).")
     api_token: SecretStr | None = Field(
         None, description="Bearer token of the service's write endpoints (masked in output); unset: writes disabled."
@@ -84,6 +89,15 @@ class Settings(BaseSettings):
     def _check_device(cls, v: str) -> str:
         if not _DEVICE_RE.match(v):
             raise ValueError(f"device must be auto, cpu, cuda or cuda:N, got {v!r}")
+        return v
+
+    @field_validator("camera_prior")
+    @classmethod
+    def _check_camera_prior(cls, v: str) -> str:
+        from miner_core.geometry.init import CAMERA_PRIORS
+
+        if v not in CAMERA_PRIORS:
+            raise ValueError(f"unknown camera prior {v!r}; valid: {', '.join(CAMERA_PRIORS)}")
         return v
 
     @field_validator("store_url")

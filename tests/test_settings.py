@@ -47,6 +47,13 @@ def test_validation(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("SHAPEMINER_STORE_URL", "ftp://x")
     with pytest.raises(ValidationError, match="store URL"):
         Settings()
+    monkeypatch.delenv("SHAPEMINER_STORE_URL")
+    assert Settings().camera_prior == "upright"
+    monkeypatch.setenv("SHAPEMINER_CAMERA_PRIOR", "none")
+    assert Settings().camera_prior == "none"
+    monkeypatch.setenv("SHAPEMINER_CAMERA_PRIOR", "tilted")
+    with pytest.raises(ValidationError, match="valid: none, upright"):
+        Settings()
 
 
 def test_mask_url_password() -> None:

@@ -143,7 +143,10 @@ def _fit(
         R = Wf - t[:, None, :]  # (F, P, 2)
         MtM = np.einsum("fp,fia,fib->pab", w, M, M)
         MtR = np.einsum("fp,fia,fpi->pa", w, M, R)
-        S = np.linalg.solve(MtM + 1e-12 * np.eye(3), MtR[..., None])[..., 0]
+        # a ridge relative to each point's own normal matrix: a point seen by two nearly parallel views
+        # (or down-weighted to almost nothing by the robust loss) stays solvable
+        ridge = (1e-10 * np.trace(MtM, axis1=1, axis2=2) + 1e-12)[:, None, None] * np.eye(3)
+        S = np.linalg.solve(MtM + ridge, MtR[..., None])[..., 0]
         # gauge: centre and unit RMS radius (translation and scale absorb it)
         c = S.mean(0)
         S = S - c
@@ -176,6 +179,7 @@ def rigid_factorization(
     min_outlier_px: float = 1.0,
     seed: int = 0,
     names: list[str] | None = None,
+    init_points: F64 | None = None,
 ) -> FactorizationResult:
     """Factorize keypoint tracks into scaled-orthographic cameras and 3D points (see module docstring).
 
@@ -190,6 +194,8 @@ def rigid_factorization(
         min_outlier_px: never reject residuals below this many pixels.
         seed: seed of the restarts.
         names: image names for error messages.
+        init_points: (P, 3) structure the first restart starts from (instead of the SVD of the
+            mean-filled matrix), e.g. the previous solution of an iterative perspective correction.
 
     Raises:
         InputError: fewer than 3 images or 4 points, an image with fewer than 3 keypoints, a point seen
@@ -210,7 +216,10 @@ def rigid_factorization(
     best: tuple[float, int, F64, F64, F64, F64, NDArray[np.bool_]] | None = None
     sigma0 = 0.0  # robust residual scale, fixed by the first restart so that restarts compare fairly
     for r in range(restarts):
-        S0 = Vt[:3].T.copy() if r == 0 else rng.normal(size=(P, 3))
+        if r == 0:
+            S0 = Vt[:3].T.copy() if init_points is None else np.asarray(init_points, dtype=np.float64).copy()
+        else:
+            S0 = rng.normal(size=(P, 3))
         w = visible.astype(np.float64)
         M, t, S, res = _fit(Wz, w, S0, max_iter, tol)
         if r == 0:

@@ -27,7 +27,11 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from miner_core.cameras import Camera
+from miner_core.errors import InputError
 from miner_core.geometry.factorization import F64, FactorizationResult, rotation_from_motion
+
+CAMERA_PRIORS = ("none", "upright")
+"""Camera priors of :func:`initialise_cameras`: none (paper Eq. 4) or upright (level cameras)."""
 
 
 @dataclass(frozen=True)
@@ -49,7 +53,8 @@ class PerspectiveInit:
     refined: bool = False
 
 
-def _residuals(cams: list[Camera], X: F64, W: F64, inl: NDArray[np.bool_]) -> F64:
+def perspective_residuals(cams: list[Camera], X: F64, W: F64, inl: NDArray[np.bool_]) -> F64:
+    """(F,) RMS perspective reprojection error (pixels) of each image's entries ``inl`` (F, P) of W (2F, P)."""
     F = len(cams)
     out = np.zeros(F)
     for f, c in enumerate(cams):
@@ -93,7 +98,7 @@ def ortho_to_perspective(
         else:
             T = np.array([0.0, 0.0, z])
         cams.append(Camera(R=R, t=T, K=K, width=width, height=height))
-    return PerspectiveInit(cams, X, _residuals(cams, X, W, fact.inliers))
+    return PerspectiveInit(cams, X, perspective_residuals(cams, X, W, fact.inliers))
 
 
 def refine_keypoints(
@@ -128,7 +133,7 @@ def refine_keypoints(
     tt = x[3 * F : 6 * F].reshape(F, 3)
     X = x[6 * F :].reshape(P, 3)
     new = [Camera(R=R[k], t=tt[k], K=cams[k].K, width=cams[k].width, height=cams[k].height) for k in range(F)]
-    return PerspectiveInit(new, X, _residuals(new, X, W, inliers), init.reflected, True)
+    return PerspectiveInit(new, X, perspective_residuals(new, X, W, inliers), init.reflected, True)
 
 
 def initialise_cameras(
@@ -139,9 +144,18 @@ def initialise_cameras(
     z: float = 5.0,
     refine: bool = False,
     center_from_translation: bool = True,
+    prior: str = "none",
 ) -> PerspectiveInit:
     """Perspective initialisation that settles the depth reversal: both twins are converted (and refined
-    when ``refine``); the one with the lower median perspective residual is kept."""
+    when ``refine``); the one with the lower median perspective residual is kept. With ``prior`` =
+    ``"upright"`` the cameras are level instead (:func:`miner_core.geometry.upright.upright_cameras`,
+    which settles the reversal by its own robust cost)."""
+    if prior not in CAMERA_PRIORS:
+        raise InputError("camera prior", f"unknown {prior!r}; valid: {', '.join(CAMERA_PRIORS)}")
+    if prior == "upright":
+        from miner_core.geometry.upright import upright_cameras
+
+        return upright_cameras(fact, W, width, height, z=z)
     best: PerspectiveInit | None = None
     for reflected, fx in ((False, fact), (True, fact.mirrored())):
         init = ortho_to_perspective(fx, W, width, height, z=z, center_from_translation=center_from_translation)

@@ -31,7 +31,7 @@ from PIL import Image
 from miner_core.cameras import Camera
 from miner_core.errors import InputError
 from miner_core.geometry.factorization import measurement_matrix, rigid_factorization
-from miner_core.geometry.init import initialise_cameras
+from miner_core.geometry.init import CAMERA_PRIORS, initialise_cameras
 from miner_core.image_io import IMAGE_EXTENSIONS, read_mask
 from miner_core.mesh_io import save_mesh
 from miner_core.recon.mesh import extract_mesh
@@ -142,11 +142,16 @@ def reconstruct_cluster(
     progress: Callable[[int, int, float], None] | None = None,
     backbone: Any = None,
     fallbacks: list[dict[str, Any]] | None = None,
+    camera_prior: str = "upright",
 ) -> ClusterOutputs:
     """Reconstruct one cluster and write its outputs to ``out`` (see the module docstring). ``backbone``
-    (a :class:`~miner_core.features.backbones.Backbone`) is needed when neither file is given."""
+    (a :class:`~miner_core.features.backbones.Backbone`) is needed when neither file is given.
+    ``camera_prior`` (:data:`~miner_core.geometry.init.CAMERA_PRIORS`) shapes the cameras initialised from
+    keypoints."""
     if cameras_file is not None and keypoints_file is not None:
         raise InputError("--cameras/--keypoints", "give at most one of them")
+    if camera_prior not in CAMERA_PRIORS:
+        raise InputError("--camera-prior", f"unknown {camera_prior!r}; valid: {', '.join(CAMERA_PRIORS)}")
     src = cameras_file or keypoints_file
     masks_dir = masks_dir or folder.parent / "masks"
     left_out: list[dict[str, str]] = []
@@ -221,7 +226,7 @@ def reconstruct_cluster(
             raise InputError(src, "points must be [u, v] pairs or null")
         W, vis = measurement_matrix(arr)
         fact = rigid_factorization(W, vis, names=stems, seed=cfg.seed)
-        init = initialise_cameras(fact, W, width, height, z=z)
+        init = initialise_cameras(fact, W, width, height, z=z, prior=camera_prior)
         cams = init.cameras
         init_info = {
             "source": "keypoints" if keypoints_file is not None else "copart",
@@ -230,6 +235,7 @@ def reconstruct_cluster(
             "fallbacks": fallbacks or [],
             "rejected_entries": int(fact.rejected.sum()),
             "factorization_residual_px": fact.residuals.tolist(),
+            "camera_prior": camera_prior,
             "reflected": init.reflected,
             "perspective_residual_px": init.residuals.tolist(),
         }

@@ -70,9 +70,30 @@ def test_keypoints_path(tmp_path: Path) -> None:
     )
     init = res.report["init"]
     assert init["source"] == "keypoints" and len(init["perspective_residual_px"]) == 6
+    assert init["camera_prior"] == "upright"  # the default
     assert np.median(init["factorization_residual_px"]) < 5.0  # perspective data, orthographic model
     assert res.mesh_ply.is_file()
     assert res.report["cluster"]["one_minus_iou"] < 0.5
+    paper = reconstruct_cluster(
+        sc.root / "images",
+        tmp_path / "p",
+        ReconConfig(iters=10),
+        keypoints_file=tmp_path / "kp.json",
+        camera_prior="none",
+    )
+    assert paper.report["init"]["camera_prior"] == "none"
+    r = run(
+        "reconstruct",
+        "--folder",
+        str(sc.root / "images"),
+        "--keypoints",
+        str(tmp_path / "kp.json"),
+        "--camera-prior",
+        "tilted",
+        "--out",
+        str(tmp_path / "x"),
+    )
+    assert r.returncode == 1 and "--camera-prior" in r.stderr and "valid: none, upright" in r.stderr
 
 
 def test_bad_inputs(small_world: Scene, tmp_path: Path) -> None:

@@ -1,0 +1,172 @@
+"""Upright camera initialisation: the factorization's cameras constrained to a common up direction.
+
+Beyond the paper. Photographs of objects are taken with the camera held level: every camera's x axis
+(image right) is nearly perpendicular to one world direction ``u`` (up), and its y axis (image down)
+points against it. With that prior each camera keeps only its viewing direction ``d`` (2 degrees of
+freedom) and translation; its rotation is
+
+    r3 = d,   r1 = normalise(d x u),   r2 = d x r1        (rows of the world-to-camera R, OpenCV)
+
+so that ``r2 . u < 0`` (image y points down). A cluster's 5-8 co-part keypoints do not fix a
+perspective camera with free roll (the keypoint cost has minima far from the truth); with the prior
+they mostly do. The up direction is estimated from the orthographic factorization as the direction most
+perpendicular to every camera's x axis (smallest eigenvector of ``sum_f r1_f r1_f^T``), then refined.
+
+:func:`upright_cameras` converts each depth-reversal twin of a factorization with Eq. 4, then for each
+image searches the viewing direction over a sphere grid (translation by linear least squares for each
+direction, robust reprojection cost), and refines up direction, viewing directions, translations and
+3D points jointly by a robust (soft-L1) perspective bundle adjustment with the focal length fixed. The
+twin with the lower robust cost wins. Frames: OpenCV camera, world-to-camera, pixel centres at integers.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import least_squares
+
+from miner_core.cameras import Camera
+from miner_core.errors import InputError
+from miner_core.geometry.factorization import F64, FactorizationResult
+from miner_core.geometry.init import PerspectiveInit, ortho_to_perspective, perspective_residuals
+
+
+def upright_rotation(d: F64, u: F64) -> F64:
+    """(3, 3) world-to-camera rotation of a level camera viewing along ``d`` with world up ``u``."""
+    d = np.asarray(d, dtype=np.float64) / np.linalg.norm(d)
+    r1 = np.cross(d, u)
+    n = np.linalg.norm(r1)
+    if n < 1e-9:
+        raise InputError("camera", "viewing direction parallel to the up direction: roll is undefined")
+    r1 = r1 / n
+    return np.stack([r1, np.cross(d, r1), d])
+
+
+def estimate_up(R: F64) -> F64:
+    """(3,) unit up direction of cameras (F, 3, 3): the direction most perpendicular to every camera's
+    x axis, signed so that the cameras' y axes (image down) point against it on average."""
+    r1 = np.asarray(R, dtype=np.float64)[:, 0, :]
+    _, V = np.linalg.eigh(r1.T @ r1)
+    u = V[:, 0]
+    return -u if float(np.mean(R[:, 1, :] @ u)) > 0 else u
+
+
+def sphere_directions(n: int) -> F64:
+    """(n, 3) near-uniform unit vectors (Fibonacci sphere)."""
+    i = np.arange(n) + 0.5
+    phi = np.arccos(1 - 2 * i / n)
+    th = np.pi * (1 + 5**0.5) * i
+    return np.stack([np.cos(th) * np.sin(phi), np.sin(th) * np.sin(phi), np.cos(phi)], axis=1)
+
+
+def _soft_l1(r: F64, scale: float) -> F64:
+    return np.asarray(2 * scale**2 * (np.sqrt(1 + (r / scale) ** 2) - 1))
+
+
+def resect_upright(
+    X: F64, obs: F64, u: F64, K: F64, directions: F64, loss_scale_px: float = 2.0
+) -> tuple[F64, F64, float]:
+    """Best level camera for world points ``X`` (N, 3) observed at pixels ``obs`` (N, 2), N >= 3.
+
+    Every viewing direction of ``directions`` (D, 3) is tried; for each, the translation solving the
+    projection equations ``(u - cx)(z_c) = f x_c`` (linear in t) by least squares; the direction with
+    the lowest soft-L1 reprojection cost (all points in front of the camera) wins.
+
+    Returns:
+        R (3, 3), t (3,) and the robust cost (pixels^2).
+    """
+    dirs = directions[np.abs(directions @ u) < 0.999]
+    Rs = np.stack([upright_rotation(d, u) for d in dirs])  # (D, 3, 3)
+    Y = np.einsum("rij,nj->rni", Rs, X)  # (D, N, 3) rotated points
+    f, c = np.array([K[0, 0], K[1, 1]]), K[:2, 2]
+    a = (obs - c) / f  # normalised image coordinates (N, 2)
+    N = len(X)
+    A = np.zeros((2 * N, 3))
+    A[0::2, 0] = -1.0
+    A[1::2, 1] = -1.0
+    A[0::2, 2] = a[:, 0]
+    A[1::2, 2] = a[:, 1]
+    b = (Y[..., :2] - a[None] * Y[..., 2:3]).reshape(len(Rs), 2 * N)
+    T = b @ np.linalg.pinv(A).T  # (D, 3)
+    xc = Y + T[:, None, :]
+    front = (xc[..., 2] > 1e-9).all(axis=1)
+    uv = xc[..., :2] / np.maximum(xc[..., 2:3], 1e-9) * f + c
+    cost = _soft_l1(np.linalg.norm(uv - obs[None], axis=2), loss_scale_px).sum(axis=1)
+    cost[~front] = np.inf
+    k = int(np.argmin(cost))
+    return Rs[k], T[k], float(cost[k])
+
+
+def refine_upright(
+    cameras: list[Camera], X: F64, W: F64, inliers: NDArray[np.bool_], u: F64, loss_scale_px: float = 2.0
+) -> tuple[list[Camera], F64, F64, float]:
+    """Robust (soft-L1) perspective bundle adjustment of level cameras: the up direction, each camera's
+    viewing direction and translation, and the points; focal fixed (a cluster's keypoints do not
+    determine it: a shared focal drifted to 0.5-5.7x the truth on the geometry world). Returns cameras,
+    points, up direction and the robust cost (pixels^2)."""
+    F, P = len(cameras), len(X)
+    K = cameras[0].K
+    fi, pi = np.nonzero(inliers)
+    obs = np.stack([W[2 * fi, pi], W[2 * fi + 1, pi]], axis=1)
+    x0 = np.concatenate(
+        [u, np.stack([c.R[2] for c in cameras]).ravel(), np.stack([c.t for c in cameras]).ravel(), X.ravel()]
+    )
+
+    def unpack(x: F64) -> tuple[F64, F64, F64, F64]:
+        d = x[3 : 3 + 3 * F].reshape(F, 3)
+        return x[:3] / np.linalg.norm(x[:3]), d, x[3 + 3 * F : 3 + 6 * F].reshape(F, 3), x[3 + 6 * F :].reshape(P, 3)
+
+    def fun(x: F64) -> F64:
+        uu, d, t, Xp = unpack(x)
+        R = np.stack([upright_rotation(d[k], uu) for k in range(F)])
+        xc = np.einsum("nij,nj->ni", R[fi], Xp[pi]) + t[fi]
+        uv = xc[:, :2] / xc[:, 2:3] * K[0, 0] + K[:2, 2]
+        gauge = 100.0 * np.concatenate([[np.linalg.norm(x[:3]) - 1.0], np.linalg.norm(d, axis=1) - 1.0])
+        return np.concatenate([(uv - obs).ravel(), gauge])
+
+    sol = least_squares(fun, x0, loss="soft_l1", f_scale=loss_scale_px, max_nfev=400)
+    uu, d, t, Xp = unpack(sol.x)
+    cams = [
+        Camera(R=upright_rotation(d[k], uu), t=t[k], K=cameras[k].K, width=cameras[k].width, height=cameras[k].height)
+        for k in range(F)
+    ]
+    return cams, Xp, uu, float(sol.cost)
+
+
+def upright_cameras(
+    fact: FactorizationResult,
+    W: F64,
+    width: int,
+    height: int,
+    z: float = 5.0,
+    directions: int = 1500,
+    loss_scale_px: float = 2.0,
+) -> PerspectiveInit:
+    """Level perspective cameras from a factorization (see the module docstring).
+
+    Args:
+        fact: the factorization of ``W``.
+        W: (2F, P) keypoints in pixels (u in row 2f, v in row 2f + 1).
+        width, height: image size in pixels.
+        z: the camera distance of Eq. 4 (sets the world's scale).
+        directions: viewing directions tried per image.
+        loss_scale_px: soft-L1 scale of the reprojection cost.
+    """
+    dirs = sphere_directions(directions)
+    obs_all = W.reshape(-1, 2, W.shape[1]).transpose(0, 2, 1)  # (F, P, 2)
+    best: tuple[float, PerspectiveInit] | None = None
+    for reflected, fx in ((False, fact), (True, fact.mirrored())):
+        init = ortho_to_perspective(fx, W, width, height, z=z)
+        u = estimate_up(np.stack([c.R for c in init.cameras]))
+        X = init.points
+        cams = []
+        for k, c in enumerate(init.cameras):
+            sel = fact.inliers[k]
+            R, t, _ = resect_upright(X[sel], obs_all[k][sel], u, c.K, dirs, loss_scale_px)
+            cams.append(Camera(R=R, t=t, K=c.K, width=width, height=height))
+        cams, X, u, cost = refine_upright(cams, X, W, fact.inliers, u, loss_scale_px)
+        cand = PerspectiveInit(cams, X, perspective_residuals(cams, X, W, fact.inliers), reflected, True)
+        if best is None or cost < best[0]:
+            best = (cost, cand)
+    assert best is not None
+    return best[1]
