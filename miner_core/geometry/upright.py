@@ -24,6 +24,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import least_squares
+from scipy.sparse import lil_matrix
 
 from miner_core.cameras import Camera
 from miner_core.errors import InputError
@@ -32,21 +33,23 @@ from miner_core.geometry.init import PerspectiveInit, ortho_to_perspective, pers
 
 
 def upright_rotation(d: F64, u: F64) -> F64:
-    """(3, 3) world-to-camera rotation of a level camera viewing along ``d`` with world up ``u``."""
-    d = np.asarray(d, dtype=np.float64) / np.linalg.norm(d)
+    """World-to-camera rotation(s) of level cameras viewing along ``d`` (3,) or (N, 3) with world up
+    ``u`` (3,): (3, 3) or (N, 3, 3)."""
+    d = np.asarray(d, dtype=np.float64)
+    d = d / np.linalg.norm(d, axis=-1, keepdims=True)
     r1 = np.cross(d, u)
-    n = np.linalg.norm(r1)
-    if n < 1e-9:
+    n = np.linalg.norm(r1, axis=-1, keepdims=True)
+    if np.any(n < 1e-9):
         raise InputError("camera", "viewing direction parallel to the up direction: roll is undefined")
     r1 = r1 / n
-    return np.stack([r1, np.cross(d, r1), d])
+    return np.stack([r1, np.cross(d, r1), d], axis=-2)
 
 
 def estimate_up(R: F64) -> F64:
     """(3,) unit up direction of cameras (F, 3, 3): the direction most perpendicular to every camera's
     x axis, signed so that the cameras' y axes (image down) point against it on average."""
-    r1 = np.asarray(R, dtype=np.float64)[:, 0, :]
-    _, V = np.linalg.eigh(r1.T @ r1)
+    R = np.asarray(R, dtype=np.float64)
+    _, V = np.linalg.eigh(R[:, 0, :].T @ R[:, 0, :])
     u = V[:, 0]
     return -u if float(np.mean(R[:, 1, :] @ u)) > 0 else u
 
@@ -76,7 +79,7 @@ def resect_upright(
         R (3, 3), t (3,) and the robust cost (pixels^2).
     """
     dirs = directions[np.abs(directions @ u) < 0.999]
-    Rs = np.stack([upright_rotation(d, u) for d in dirs])  # (D, 3, 3)
+    Rs = upright_rotation(dirs, u)  # (D, 3, 3)
     Y = np.einsum("rij,nj->rni", Rs, X)  # (D, N, 3) rotated points
     f, c = np.array([K[0, 0], K[1, 1]]), K[:2, 2]
     a = (obs - c) / f  # normalised image coordinates (N, 2)
@@ -105,9 +108,10 @@ def refine_upright(
     determine it: a shared focal drifted to 0.5-5.7x the truth on the geometry world). Returns cameras,
     points, up direction and the robust cost (pixels^2)."""
     F, P = len(cameras), len(X)
-    K = cameras[0].K
     fi, pi = np.nonzero(inliers)
     obs = np.stack([W[2 * fi, pi], W[2 * fi + 1, pi]], axis=1)
+    focal = np.array([[c.K[0, 0], c.K[1, 1]] for c in cameras])[fi]  # (n_obs, 2) each observation's camera
+    centre = np.array([c.K[:2, 2] for c in cameras])[fi]
     x0 = np.concatenate(
         [u, np.stack([c.R[2] for c in cameras]).ravel(), np.stack([c.t for c in cameras]).ravel(), X.ravel()]
     )
@@ -118,13 +122,28 @@ def refine_upright(
 
     def fun(x: F64) -> F64:
         uu, d, t, Xp = unpack(x)
-        R = np.stack([upright_rotation(d[k], uu) for k in range(F)])
+        R = upright_rotation(d, uu)
         xc = np.einsum("nij,nj->ni", R[fi], Xp[pi]) + t[fi]
-        uv = xc[:, :2] / xc[:, 2:3] * K[0, 0] + K[:2, 2]
+        uv = xc[:, :2] / xc[:, 2:3] * focal + centre
         gauge = 100.0 * np.concatenate([[np.linalg.norm(x[:3]) - 1.0], np.linalg.norm(d, axis=1) - 1.0])
         return np.concatenate([(uv - obs).ravel(), gauge])
 
-    sol = least_squares(fun, x0, loss="soft_l1", f_scale=loss_scale_px, max_nfev=400)
+    # Jacobian sparsity: an observation depends on the up direction, its camera and its point; a gauge
+    # row on its own vector (finite differences are then grouped, a few dozen evaluations per Jacobian)
+    n_obs = len(fi)
+    sparsity = lil_matrix((2 * n_obs + 1 + F, len(x0)), dtype=np.int8)
+    rows = np.arange(2 * n_obs)
+    obs_of = rows // 2
+    sparsity[rows[:, None], np.arange(3)[None]] = 1
+    sparsity[rows[:, None], (3 + 3 * fi[obs_of])[:, None] + np.arange(3)[None]] = 1
+    sparsity[rows[:, None], (3 + 3 * F + 3 * fi[obs_of])[:, None] + np.arange(3)[None]] = 1
+    sparsity[rows[:, None], (3 + 6 * F + 3 * pi[obs_of])[:, None] + np.arange(3)[None]] = 1
+    sparsity[2 * n_obs, :3] = 1
+    for k in range(F):
+        sparsity[2 * n_obs + 1 + k, 3 + 3 * k : 6 + 3 * k] = 1
+    sol = least_squares(
+        fun, x0, loss="soft_l1", f_scale=loss_scale_px, max_nfev=400, jac_sparsity=sparsity, x_scale="jac"
+    )
     uu, d, t, Xp = unpack(sol.x)
     cams = [
         Camera(R=upright_rotation(d[k], uu), t=t[k], K=cameras[k].K, width=cameras[k].width, height=cameras[k].height)
