@@ -94,11 +94,13 @@ class Settings(BaseSettings):
     @field_validator("camera_prior")
     @classmethod
     def _check_camera_prior(cls, v: str) -> str:
-        from miner_core.geometry.init import CAMERA_PRIORS
+        from miner_core.errors import InputError
+        from miner_core.geometry.priors import check_camera_prior
 
-        if v not in CAMERA_PRIORS:
-            raise ValueError(f"unknown camera prior {v!r}; valid: {', '.join(CAMERA_PRIORS)}")
-        return v
+        try:
+            return check_camera_prior(v)
+        except InputError as e:
+            raise ValueError(str(e)) from None
 
     @field_validator("store_url")
     @classmethod

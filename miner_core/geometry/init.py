@@ -27,11 +27,8 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from miner_core.cameras import Camera
-from miner_core.errors import InputError
 from miner_core.geometry.factorization import F64, FactorizationResult, rotation_from_motion
-
-CAMERA_PRIORS = ("none", "upright")
-"""Camera priors of :func:`initialise_cameras`: none (paper Eq. 4) or upright (level cameras)."""
+from miner_core.geometry.priors import check_camera_prior
 
 
 @dataclass(frozen=True)
@@ -150,9 +147,7 @@ def initialise_cameras(
     when ``refine``); the one with the lower median perspective residual is kept. With ``prior`` =
     ``"upright"`` the cameras are level instead (:func:`miner_core.geometry.upright.upright_cameras`,
     which settles the reversal by its own robust cost)."""
-    if prior not in CAMERA_PRIORS:
-        raise InputError("camera prior", f"unknown {prior!r}; valid: {', '.join(CAMERA_PRIORS)}")
-    if prior == "upright":
+    if check_camera_prior(prior) == "upright":
         from miner_core.geometry.upright import upright_cameras
 
         return upright_cameras(fact, W, width, height, z=z)

@@ -31,7 +31,8 @@ from PIL import Image
 from miner_core.cameras import Camera
 from miner_core.errors import InputError
 from miner_core.geometry.factorization import measurement_matrix, rigid_factorization
-from miner_core.geometry.init import CAMERA_PRIORS, initialise_cameras
+from miner_core.geometry.init import initialise_cameras
+from miner_core.geometry.priors import check_camera_prior
 from miner_core.image_io import IMAGE_EXTENSIONS, read_mask
 from miner_core.mesh_io import save_mesh
 from miner_core.recon.mesh import extract_mesh
@@ -146,12 +147,11 @@ def reconstruct_cluster(
 ) -> ClusterOutputs:
     """Reconstruct one cluster and write its outputs to ``out`` (see the module docstring). ``backbone``
     (a :class:`~miner_core.features.backbones.Backbone`) is needed when neither file is given.
-    ``camera_prior`` (:data:`~miner_core.geometry.init.CAMERA_PRIORS`) shapes the cameras initialised from
+    ``camera_prior`` (:data:`~miner_core.geometry.priors.CAMERA_PRIORS`) shapes the cameras initialised from
     keypoints."""
     if cameras_file is not None and keypoints_file is not None:
         raise InputError("--cameras/--keypoints", "give at most one of them")
-    if camera_prior not in CAMERA_PRIORS:
-        raise InputError("--camera-prior", f"unknown {camera_prior!r}; valid: {', '.join(CAMERA_PRIORS)}")
+    check_camera_prior(camera_prior, "--camera-prior")
     src = cameras_file or keypoints_file
     masks_dir = masks_dir or folder.parent / "masks"
     left_out: list[dict[str, str]] = []
