@@ -179,7 +179,6 @@ def rigid_factorization(
     min_outlier_px: float = 1.0,
     seed: int = 0,
     names: list[str] | None = None,
-    init_points: F64 | None = None,
 ) -> FactorizationResult:
     """Factorize keypoint tracks into scaled-orthographic cameras and 3D points (see module docstring).
 
@@ -194,8 +193,6 @@ def rigid_factorization(
         min_outlier_px: never reject residuals below this many pixels.
         seed: seed of the restarts.
         names: image names for error messages.
-        init_points: (P, 3) structure the first restart starts from (instead of the SVD of the
-            mean-filled matrix), e.g. the previous solution of an iterative perspective correction.
 
     Raises:
         InputError: fewer than 3 images or 4 points, an image with fewer than 3 keypoints, a point seen
@@ -216,10 +213,7 @@ def rigid_factorization(
     best: tuple[float, int, F64, F64, F64, F64, NDArray[np.bool_]] | None = None
     sigma0 = 0.0  # robust residual scale, fixed by the first restart so that restarts compare fairly
     for r in range(restarts):
-        if r == 0:
-            S0 = Vt[:3].T.copy() if init_points is None else np.asarray(init_points, dtype=np.float64).copy()
-        else:
-            S0 = rng.normal(size=(P, 3))
+        S0 = Vt[:3].T.copy() if r == 0 else rng.normal(size=(P, 3))
         w = visible.astype(np.float64)
         M, t, S, res = _fit(Wz, w, S0, max_iter, tol)
         if r == 0:

@@ -47,18 +47,6 @@ class TestExactRecovery:
         np.testing.assert_allclose(res.filled, full, atol=1e-6)
         assert rotation_errors(res.rotations(), R).median_deg < 1e-5
 
-    def test_start_from_given_structure(self) -> None:
-        """A single restart from the true structure (any similarity of it) lands on the exact solution."""
-        rng = np.random.default_rng(7)
-        S = rng.normal(size=(10, 3))
-        R = Rotation.random(8, random_state=8).as_matrix()
-        M = np.stack([60.0 * r[:2] for r in R])
-        pts = np.einsum("fij,pj->fpi", M, S) + 64.0
-        W, v = measurement_matrix(pts)
-        Q = Rotation.random(random_state=9).as_matrix()
-        res = rigid_factorization(W, v, restarts=1, init_points=2.0 * S @ Q.T + 1.0)
-        assert motion_error(res.motion, M) < 1e-6 and res.best_restart == 0
-
     def test_mirrored_twin_explains_the_data_equally(self) -> None:
         pts, vis, _, _ = synthetic_tracks(seed=3)
         W, v = measurement_matrix(np.where(vis[..., None], pts, np.nan))
