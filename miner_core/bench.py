@@ -226,8 +226,10 @@ def _anchors(inst: Any) -> NDArray[np.float64]:
 def bench_geometry(n_instances: int = 6) -> dict[str, Any]:
     """The geometry core on a fixed world (12 views, 128 px): oracle hull F1; F1 with the true cameras;
     cameras factorized from corrupted oracle keypoints (2 px noise, 20 % drops on top of occlusion, 5 %
-    outliers) and initialised level (``prior="upright"``, the pipeline's default), then bundle adjusted
-    (ablation: none / motion + translation / all); beside them the paper's Eq. 4 cameras (orthographic
+    outliers) and initialised level (``prior="upright"``, the pipeline's default), poses chosen among the
+    keypoint hypotheses by silhouette coherence, then bundle adjusted from both camera sets keeping the lower
+    converged loss, as the pipeline does (ablation from the chosen start: none / motion + translation / all;
+    seconds per cluster include the selection and both runs); beside them the paper's Eq. 4 cameras (orthographic
     rotations, and the F1 after bundle adjustment from them); rotation errors; seconds per cluster (grid;
     mlp on the first instance); peak memory."""
     from miner_core.geometry.factorization import measurement_matrix, rigid_factorization
@@ -235,6 +237,8 @@ def bench_geometry(n_instances: int = 6) -> dict[str, Any]:
     from miner_core.image_io import read_mask
     from miner_core.metrics.cameras import rotation_errors
     from miner_core.oracle import visual_hull
+    from miner_core.recon.candidates import reconstruct_best
+    from miner_core.recon.coherence import select_poses
     from miner_core.recon.mesh import extract_mesh
     from miner_core.recon.optimize import ReconConfig, reconstruct
     from miner_core.synthetic.oracle_keypoints import corrupt_keypoints
@@ -294,18 +298,32 @@ def bench_geometry(n_instances: int = 6) -> dict[str, Any]:
             row["outliers_injected"] = int(kp.outlier[keep][:, good_pts].sum())
             ms = [masks[k] for k in keep]
             row["f1_paper_init"] = f1_of(reconstruct(ms, paper.cameras, ReconConfig()), ms, True)
-            row["f1_none"] = f1_of(reconstruct(ms, init.cameras, frozen), ms, True)
-            row["f1_motion_translation"] = f1_of(
-                reconstruct(ms, init.cameras, ReconConfig(optimize_focal=False)), ms, True
-            )
+            # the pipeline: silhouette-coherence pose selection, then bundle adjustment from both camera
+            # sets, keeping the lower converged loss (timed together)
             t0 = time.perf_counter()
-            full = reconstruct(ms, init.cameras, ReconConfig())
+            sel = select_poses(ms, init, W, fact.inliers)
+            best = reconstruct_best(ms, {"keypoints": init.cameras, "silhouette": sel.cameras}, ReconConfig())
             row["seconds_grid"] = round(time.perf_counter() - t0, 1)
+            row["rotation_error_selected_deg"] = rotation_errors(
+                np.stack([c.R for c in sel.cameras]), R_gt[keep]
+            ).median_deg
+            row["coherence_keypoints"] = round(sel.coherence_before, 4)
+            row["coherence_selected"] = round(sel.coherence_after, 4)
+            row["views_changed"] = len(sel.changed)
+            row["f1_keypoints_start"] = f1_of(best.runs["keypoints"], ms, True)
+            row["f1_silhouette_start"] = f1_of(best.runs["silhouette"], ms, True)
+            row["loss_keypoints_start"] = round(best.losses["keypoints"], 4)
+            row["loss_silhouette_start"] = round(best.losses["silhouette"], 4)
+            row["chosen_start"] = best.chosen
+            full, start = best.result, best.start_cameras
             row["f1_all"] = f1_of(full, ms, True)
             row["rotation_error_ba_deg"] = rotation_errors(np.stack([c.R for c in full.cameras]), R_gt[keep]).median_deg
+            # the ablation, from the chosen start
+            row["f1_none"] = f1_of(reconstruct(ms, start, frozen), ms, True)
+            row["f1_motion_translation"] = f1_of(reconstruct(ms, start, ReconConfig(optimize_focal=False)), ms, True)
             if mlp_seconds is None:
                 t0 = time.perf_counter()
-                mres = reconstruct(ms, init.cameras, ReconConfig(backend="mlp"))
+                mres = reconstruct(ms, start, ReconConfig(backend="mlp"))
                 mlp_seconds = round(time.perf_counter() - t0, 1)
                 row["f1_all_mlp"] = f1_of(mres, ms, True)
             rows.append(row)
@@ -326,6 +344,11 @@ def bench_geometry(n_instances: int = 6) -> dict[str, Any]:
         else None,
         "rotation_error_ba_median_deg": float(np.median([r["rotation_error_ba_deg"] for r in ok])) if ok else None,
         "rotation_error_orthographic_median_deg": float(np.median([r["rotation_error_orthographic_deg"] for r in ok]))
+        if ok
+        else None,
+        "f1_estimated_keypoints_start": mean("f1_keypoints_start"),
+        "f1_estimated_silhouette_start": mean("f1_silhouette_start"),
+        "rotation_error_selected_median_deg": float(np.median([r["rotation_error_selected_deg"] for r in ok]))
         if ok
         else None,
         "f1_estimated_paper_init": mean("f1_paper_init"),

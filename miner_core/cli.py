@@ -212,6 +212,13 @@ def reconstruct(
         str | None,
         typer.Option(help="Cameras from keypoints: upright (level cameras) | none (paper Eq. 4). Default: setting."),
     ] = None,
+    pose_search: Annotated[
+        bool | None,
+        typer.Option(
+            "--pose-search/--no-pose-search",
+            help="Upright cameras: choose poses among keypoint hypotheses by silhouette coherence. Default: setting.",
+        ),
+    ] = None,
     freeze_focal: Annotated[bool, typer.Option(help="Do not adjust focal lengths.")] = False,
     freeze_cameras: Annotated[bool, typer.Option(help="Do not adjust any camera parameter.")] = False,
     seed: Annotated[int, typer.Option(help="Seed.")] = 0,
@@ -258,6 +265,7 @@ def reconstruct(
             backbone=bb,
             fallbacks=fallbacks,
             camera_prior=camera_prior or _settings().camera_prior,
+            pose_search=_settings().pose_search if pose_search is None else pose_search,
         )
     c = res.report["cluster"]
     console.print(

@@ -310,7 +310,7 @@ def reconstruct_one(
     try:
         res = reconstruct_cluster(base / "images", base / "out", cfg, masks_dir=base / "masks",
                                   backbone=backbone.backbone, fallbacks=fallbacks,
-                                  camera_prior=settings.camera_prior)  # fmt: skip
+                                  camera_prior=settings.camera_prior, pose_search=settings.pose_search)  # fmt: skip
     except ShapeMinerError as e:
         return {"error": str(e)}
     return {"out": str(base / "out"), "report": res.report}

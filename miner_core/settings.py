@@ -65,6 +65,12 @@ class Settings(BaseSettings):
         description="Camera initialisation from keypoints: upright (level cameras around a common up direction; "
         "benchmarks/geometry.md) or none (the paper's Eq. 4 from the orthographic factorization).",
     )
+    pose_search: bool = Field(
+        True,
+        description="With upright cameras from keypoints, also choose each view's pose among its keypoint "
+        "hypotheses by silhouette coherence and bundle-adjust from both camera sets, keeping the lower "
+        "converged loss (benchmarks/geometry.md; about twice the reconstruction time).",
+    )
     strict: bool = Field(False, description="Fail instead of falling back (backbone weights or IS-Net model missing).")
     api_token: SecretStr | None = Field(
         None, description="Bearer token of the service's write endpoints (masked in output); unset: writes disabled."

@@ -66,17 +66,19 @@ def _soft_l1(r: F64, scale: float) -> F64:
     return np.asarray(2 * scale**2 * (np.sqrt(1 + (r / scale) ** 2) - 1))
 
 
-def resect_upright(
+def resection_costs(
     X: F64, obs: F64, u: F64, K: F64, directions: F64, loss_scale_px: float = 2.0
-) -> tuple[F64, F64, float]:
-    """Best level camera for world points ``X`` (N, 3) observed at pixels ``obs`` (N, 2), N >= 3.
+) -> tuple[F64, F64, F64, F64]:
+    """Level cameras viewing along each of ``directions`` (D, 3) and their robust cost on world points
+    ``X`` (N, 3) observed at pixels ``obs`` (N, 2), N >= 3.
 
-    Every viewing direction of ``directions`` (D, 3) is tried; for each, the translation solving the
-    projection equations ``(u - cx)(z_c) = f x_c`` (linear in t) by least squares; the direction with
-    the lowest soft-L1 reprojection cost (all points in front of the camera) wins.
+    For each viewing direction the translation solves the projection equations ``(u - cx)(z_c) = f x_c``
+    (linear in t) by least squares; the cost is the soft-L1 reprojection cost (pixels^2), infinite when a
+    point falls behind the camera. Directions within 2.6 degrees of the up direction are skipped (roll is
+    undefined there).
 
     Returns:
-        R (3, 3), t (3,) and the robust cost (pixels^2).
+        R (D', 3, 3), t (D', 3), cost (D',) and the (D', 3) directions kept.
     """
     dirs = directions[np.abs(directions @ u) < 0.999]
     Rs = upright_rotation(dirs, u)  # (D, 3, 3)
@@ -96,6 +98,19 @@ def resect_upright(
     uv = xc[..., :2] / np.maximum(xc[..., 2:3], 1e-9) * f + c
     cost = _soft_l1(np.linalg.norm(uv - obs[None], axis=2), loss_scale_px).sum(axis=1)
     cost[~front] = np.inf
+    return Rs, T, cost, dirs
+
+
+def resect_upright(
+    X: F64, obs: F64, u: F64, K: F64, directions: F64, loss_scale_px: float = 2.0
+) -> tuple[F64, F64, float]:
+    """Best level camera for world points ``X`` (N, 3) observed at pixels ``obs`` (N, 2), N >= 3: the
+    lowest-cost viewing direction of :func:`resection_costs`.
+
+    Returns:
+        R (3, 3), t (3,) and the robust cost (pixels^2).
+    """
+    Rs, T, cost, _ = resection_costs(X, obs, u, K, directions, loss_scale_px)
     k = int(np.argmin(cost))
     return Rs[k], T[k], float(cost[k])
 

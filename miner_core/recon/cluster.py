@@ -35,6 +35,8 @@ from miner_core.geometry.init import initialise_cameras
 from miner_core.geometry.priors import check_camera_prior
 from miner_core.image_io import IMAGE_EXTENSIONS, read_mask
 from miner_core.mesh_io import save_mesh
+from miner_core.recon.candidates import reconstruct_best
+from miner_core.recon.coherence import select_poses
 from miner_core.recon.mesh import extract_mesh
 from miner_core.recon.optimize import ReconConfig, reconstruct
 from miner_core.recon.score import reprojection_error
@@ -144,11 +146,14 @@ def reconstruct_cluster(
     backbone: Any = None,
     fallbacks: list[dict[str, Any]] | None = None,
     camera_prior: str = "upright",
+    pose_search: bool = True,
 ) -> ClusterOutputs:
     """Reconstruct one cluster and write its outputs to ``out`` (see the module docstring). ``backbone``
     (a :class:`~miner_core.features.backbones.Backbone`) is needed when neither file is given.
     ``camera_prior`` (:data:`~miner_core.geometry.priors.CAMERA_PRIORS`) shapes the cameras initialised from
-    keypoints."""
+    keypoints; with ``pose_search`` and the upright prior, the views' poses are also chosen among their
+    keypoint hypotheses by silhouette coherence (:mod:`miner_core.recon.coherence`) and the bundle adjustment
+    runs from both camera sets, keeping the lower converged loss (:mod:`miner_core.recon.candidates`)."""
     if cameras_file is not None and keypoints_file is not None:
         raise InputError("--cameras/--keypoints", "give at most one of them")
     check_camera_prior(camera_prior, "--camera-prior")
@@ -189,6 +194,7 @@ def reconstruct_cluster(
         stems, masks, width, height = load_cluster(folder, masks_dir, listing, src)
         keypoints_listing = listing if keypoints_file is not None else None
     init_info: dict[str, Any] = {}
+    candidates: dict[str, list[Camera]] = {}
     if cameras_file is not None:
         cams = [
             Camera(
@@ -239,8 +245,25 @@ def reconstruct_cluster(
             "reflected": init.reflected,
             "perspective_residual_px": init.residuals.tolist(),
         }
+        if pose_search and camera_prior == "upright":
+            sel = select_poses(masks, init, W, fact.inliers)
+            candidates = {"keypoints": cams, "silhouette": sel.cameras}
+            init_info["pose_search"] = {
+                "views_changed": [stems[k] for k in sel.changed],
+                "coherence_before": sel.coherence_before,
+                "coherence_after": sel.coherence_after,
+                "hypotheses": sel.hypotheses,
+                "seconds": sel.seconds,
+            }
+        elif pose_search:
+            init_info["pose_search"] = {"skipped": f"needs the upright camera prior (got {camera_prior!r})"}
     t_init = time.perf_counter() - t0
-    res = reconstruct(masks, cams, cfg, names=stems, progress=progress)
+    if len(candidates) > 1:
+        best = reconstruct_best(masks, candidates, cfg, names=stems, progress=progress)
+        res = best.result
+        init_info["pose_search"].update({"chosen": best.chosen, "converged_loss": best.losses})
+    else:
+        res = reconstruct(masks, cams, cfg, names=stems, progress=progress)
     t1 = time.perf_counter()
     fm = extract_mesh(res.field, masks, res.cameras)
     err = reprojection_error(res.field, masks, res.cameras, fm.ious)

@@ -58,15 +58,23 @@ def field_silhouettes(field: OccupancyField, cameras: Sequence[Camera], samples:
     return out
 
 
-def reprojection_error(
-    field: OccupancyField, masks: Sequence[NDArray[np.bool_]], cameras: Sequence[Camera], mesh_ious: NDArray[np.float64]
-) -> ReprojectionError:
-    """Per-image converged BCE of the field and ``1 - IoU`` of the mesh (``mesh_ious`` from meshing)."""
+def silhouette_bce(
+    field: OccupancyField, masks: Sequence[NDArray[np.bool_]], cameras: Sequence[Camera]
+) -> NDArray[np.float64]:
+    """(F,) mean BCE over every pixel of each image between the field's silhouette and the mask: the
+    converged loss the paper filters by."""
     sils = field_silhouettes(field, cameras)
-    loss = np.array(
+    return np.array(
         [
             float(F.binary_cross_entropy(torch.tensor(s).clamp(1e-5, 1 - 1e-5), torch.tensor(m, dtype=torch.float64)))
             for s, m in zip(sils, masks, strict=True)
         ]
     )
+
+
+def reprojection_error(
+    field: OccupancyField, masks: Sequence[NDArray[np.bool_]], cameras: Sequence[Camera], mesh_ious: NDArray[np.float64]
+) -> ReprojectionError:
+    """Per-image converged BCE of the field and ``1 - IoU`` of the mesh (``mesh_ious`` from meshing)."""
+    loss = silhouette_bce(field, masks, cameras)
     return ReprojectionError(loss=loss, one_minus_iou=1.0 - np.asarray(mesh_ious, dtype=np.float64))

@@ -71,6 +71,11 @@ def test_keypoints_path(tmp_path: Path) -> None:
     init = res.report["init"]
     assert init["source"] == "keypoints" and len(init["perspective_residual_px"]) == 6
     assert init["camera_prior"] == "upright"  # the default
+    ps = init["pose_search"]  # on by default: both starts ran, the lower converged loss was kept
+    assert set(ps["converged_loss"]) == {"keypoints", "silhouette"}
+    assert ps["converged_loss"][ps["chosen"]] == min(ps["converged_loss"].values())
+    assert 0.0 <= ps["coherence_before"] <= ps["coherence_after"] <= 1.0
+    assert set(ps["views_changed"]) <= {im.file.rsplit(".", 1)[0] for im in ims}
     assert np.median(init["factorization_residual_px"]) < 5.0  # perspective data, orthographic model
     assert res.mesh_ply.is_file()
     assert res.report["cluster"]["one_minus_iou"] < 0.5
@@ -82,6 +87,15 @@ def test_keypoints_path(tmp_path: Path) -> None:
         camera_prior="none",
     )
     assert paper.report["init"]["camera_prior"] == "none"
+    assert "upright" in paper.report["init"]["pose_search"]["skipped"]  # needs level cameras: recorded, not run
+    off = reconstruct_cluster(
+        sc.root / "images",
+        tmp_path / "q",
+        ReconConfig(iters=10),
+        keypoints_file=tmp_path / "kp.json",
+        pose_search=False,
+    )
+    assert "pose_search" not in off.report["init"]
     r = run(
         "reconstruct",
         "--folder",

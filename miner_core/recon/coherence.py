@@ -1,0 +1,265 @@
+"""Silhouette-coherence pose selection: the silhouettes choose among the poses the keypoints allow.
+
+Beyond the paper. A view with 3-4 keypoints has several level poses that fit them about equally well
+(local minima of the keypoint cost over viewing directions,
+:func:`~miner_core.geometry.upright.resection_costs`), and the lowest is often 30-70 degrees off (the
+geometry bench's chair: 5 of 11 views). The silhouettes decide between them by silhouette coherence
+(Hernandez, Schmitt & Cipolla, PAMI 2007): carve a voxel hull with every view's silhouette and measure
+how much of each silhouette the hull's projection covers. With the right cameras the hull contains the
+object and covers every silhouette; a wrong camera carves away part of the object that the other views
+see, and their coverage drops. (Coverage, not IoU: IoU also rewards a wrong camera for trimming the hull's
+excess, and on a test shape rated cameras orbited 10-20 degrees above the true ones.)
+
+Coherence of a set of cameras (OpenCV, world-to-camera, pixel centres at integers): voxel centres on a
+``resolution``^3 grid over the cube of half-side ``margin`` x the object radius
+(:func:`~miner_core.recon.optimize.object_radius`) centred at the world origin, where the field's cube is
+too; a voxel is kept when it projects inside every view's silhouette dilated by ``tolerance`` x the
+median silhouette's bounding-box diagonal (at least 1 pixel; 3-4 pixels on the geometry bench) or outside
+that image (the tolerance keeps thin parts alive under cameras a few degrees off). The kept
+voxels are splatted into each view (each centre's pixel, dilated by half the voxel's projected size) and
+the score is the mean over views of the fraction of the (undilated) silhouette the splat covers, in [0, 1].
+
+:func:`select_poses` keeps, per view, the ``hypotheses`` lowest local minima of the keypoint cost at least
+``separation_deg`` apart and climbs by steepest ascent: at each move, of every view's hypotheses the one
+that raises the coherence most replaces its view's camera, until no hypothesis raises it by ``min_gain``.
+(Cyclic coordinate ascent instead moved views that were right to make up for a wrong view not yet
+replaced.)
+The bundle adjustment then starts from both sets and keeps the lower converged loss
+(:func:`~miner_core.recon.candidates.reconstruct_best`).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from scipy.ndimage import binary_dilation
+
+from miner_core.cameras import Camera, rotation_angle_deg
+from miner_core.geometry.init import PerspectiveInit
+from miner_core.geometry.upright import estimate_up, resection_costs, sphere_directions
+from miner_core.recon.optimize import object_radius
+
+F64 = NDArray[np.float64]
+
+
+class _Kernels(dict[int, NDArray[np.uint8]]):
+    """Diamond (cross-iterated) structuring elements by radius, as ``binary_dilation(iterations=r)`` uses."""
+
+    def __missing__(self, r: int) -> NDArray[np.uint8]:
+        i, j = np.mgrid[-r : r + 1, -r : r + 1]
+        self[r] = k = (np.abs(i) + np.abs(j) <= r).astype(np.uint8)
+        return k
+
+
+@dataclass(frozen=True)
+class _View:
+    keep: NDArray[np.bool_]  # (V,) voxel not carved by this view
+    pix: NDArray[np.int32]  # (V,) flat pixel index of the voxel centre, -1 outside the image
+    radius_px: int  # splat dilation
+
+
+class SilhouetteCoherence:
+    """Silhouette coherence of cameras against masks (see the module docstring).
+
+    Args:
+        masks: (H, W) bool silhouettes, one per camera, all of one size.
+        cameras: the current camera of each view.
+        resolution: voxels per side.
+        margin: the cube's half-side in object radii.
+        tolerance_px: dilation of the silhouettes used for carving, pixels (see :func:`carving_tolerance_px`).
+    """
+
+    def __init__(
+        self,
+        masks: Sequence[NDArray[np.bool_]],
+        cameras: Sequence[Camera],
+        resolution: int = 48,
+        margin: float = 1.3,
+        tolerance_px: int = 3,
+    ) -> None:
+        if len(masks) != len(cameras):
+            raise ValueError(f"{len(masks)} masks for {len(cameras)} cameras")
+        B = margin * object_radius(masks, cameras)
+        ax = (np.arange(resolution) + 0.5) / resolution * 2 * B - B
+        self.points: F64 = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), axis=-1).reshape(-1, 3)
+        self.voxel = 2 * B / resolution
+        self.masks = [np.asarray(m, dtype=bool) for m in masks]
+        self.height, self.width = self.masks[0].shape
+        self._carving = [binary_dilation(m, iterations=tolerance_px) if tolerance_px > 0 else m for m in self.masks]
+        self._areas = [int(m.sum()) for m in self.masks]
+        self._kernels: dict[int, NDArray[np.uint8]] = _Kernels()
+        self.cameras = list(cameras)
+        self._views = [self._project(k, c) for k, c in enumerate(self.cameras)]
+
+    def _project(self, k: int, cam: Camera) -> _View:
+        xc = self.points @ cam.R.T + cam.t
+        z = xc[:, 2]
+        front = z > 1e-9
+        uv = xc[:, :2] / np.where(front, z, 1.0)[:, None] * np.array([cam.K[0, 0], cam.K[1, 1]]) + cam.K[:2, 2]
+        j = np.round(uv[:, 0]).astype(np.int64)
+        i = np.round(uv[:, 1]).astype(np.int64)
+        inimg = front & (i >= 0) & (i < self.height) & (j >= 0) & (j < self.width)
+        pix = np.where(inimg, i * self.width + j, -1).astype(np.int32)
+        inside = np.zeros(len(self.points), dtype=bool)
+        inside[inimg] = self._carving[k].reshape(-1)[pix[inimg]]
+        foot = self.voxel * cam.K[0, 0] / np.median(z[front]) if front.any() else 1.0
+        return _View(keep=inside | ~inimg, pix=pix, radius_px=max(int(np.ceil(foot / 2)), 1))
+
+    def _score(self, views: Sequence[_View]) -> F64:
+        occ = np.logical_and.reduce([v.keep for v in views])
+        cover = np.zeros(len(views))
+        for k, (v, m) in enumerate(zip(views, self.masks, strict=True)):
+            p = v.pix[occ]
+            img = np.zeros(self.height * self.width, dtype=np.uint8)
+            img[p[p >= 0]] = 1
+            img = cv2.dilate(img.reshape(self.height, self.width), self._kernels[v.radius_px])
+            cover[k] = np.count_nonzero(img[m]) / max(self._areas[k], 1)
+        return cover
+
+    def view_scores(self) -> F64:
+        """(F,) fraction of each view's silhouette covered by the hull's splat."""
+        return self._score(self._views)
+
+    def score(self) -> float:
+        """Mean of :meth:`view_scores`."""
+        return float(self.view_scores().mean())
+
+    def project(self, k: int, cam: Camera) -> _View:
+        """View ``k``'s carving and splatting data under ``cam`` (for :meth:`trial` and :meth:`set_camera`)."""
+        return self._project(k, cam)
+
+    def trial(self, k: int, cam: Camera, view: _View | None = None) -> tuple[float, _View]:
+        """The score with view ``k``'s camera replaced by ``cam`` (not committed), and that view's data
+        (``view``, from :meth:`project`, saves the projection)."""
+        v = view if view is not None else self._project(k, cam)
+        views = list(self._views)
+        views[k] = v
+        return float(self._score(views).mean()), v
+
+    def set_camera(self, k: int, cam: Camera, view: _View | None = None) -> None:
+        """Commit ``cam`` as view ``k``'s camera (``view`` from :meth:`trial` saves a projection)."""
+        self.cameras[k] = cam
+        self._views[k] = view if view is not None else self._project(k, cam)
+
+
+def carving_tolerance_px(masks: Sequence[NDArray[np.bool_]], tolerance: float) -> int:
+    """``tolerance`` x the median bounding-box diagonal of the silhouettes, rounded, at least 1 pixel."""
+    diag = []
+    for m in masks:
+        ys, xs = np.nonzero(m)
+        if len(xs):
+            diag.append(np.hypot(xs.max() - xs.min() + 1, ys.max() - ys.min() + 1))
+    return max(round(tolerance * float(np.median(diag))), 1) if diag else 1
+
+
+def separated_minima(directions: F64, cost: F64, n: int, separation_deg: float) -> list[int]:
+    """Indices of the ``n`` lowest finite costs whose directions (D, 3) are pairwise at least
+    ``separation_deg`` apart (greedy non-maximum suppression, lowest cost first)."""
+    cos_sep = np.cos(np.radians(separation_deg))
+    chosen: list[int] = []
+    for i in np.argsort(cost):
+        if not np.isfinite(cost[i]) or len(chosen) >= n:
+            break
+        if not chosen or float(np.max(directions[chosen] @ directions[i])) < cos_sep:
+            chosen.append(int(i))
+    return chosen
+
+
+@dataclass(frozen=True)
+class PoseSelection:
+    """Cameras after silhouette-coherence selection.
+
+    Attributes:
+        cameras: one per view (those not in ``changed`` are the initial cameras).
+        changed: views whose rotation moved by more than 1 degree from the initial camera.
+        coherence_before, coherence_after: the cluster's silhouette coherence, in [0, 1].
+        hypotheses: (F,) hypotheses tried per view.
+        seconds: wall time.
+    """
+
+    cameras: list[Camera]
+    changed: list[int]
+    coherence_before: float
+    coherence_after: float
+    hypotheses: list[int]
+    seconds: float
+
+
+def select_poses(
+    masks: Sequence[NDArray[np.bool_]],
+    init: PerspectiveInit,
+    W: F64,
+    inliers: NDArray[np.bool_],
+    hypotheses: int = 20,
+    separation_deg: float = 10.0,
+    max_moves: int | None = None,
+    directions: int = 1500,
+    resolution: int = 48,
+    tolerance: float = 0.03,
+    loss_scale_px: float = 2.0,
+    min_gain: float = 1e-3,
+) -> PoseSelection:
+    """Choose each view's level camera among its keypoint hypotheses by silhouette coherence (see the
+    module docstring).
+
+    Args:
+        masks: (H, W) silhouettes, one per camera of ``init``.
+        init: level cameras and points (``prior="upright"``), world frame of the factorization.
+        W: (2F, P) keypoints in pixels; ``inliers`` (F, P) the entries the factorization kept.
+        hypotheses: keypoint-cost minima kept per view; ``separation_deg`` their least separation.
+        max_moves: camera replacements at most (default twice the views).
+        directions: viewing directions of the keypoint-cost grid.
+        resolution: coherence grid (voxels per side).
+        tolerance: carving tolerance, a fraction of the silhouettes' size (:func:`carving_tolerance_px`).
+        min_gain: the least rise of the coherence that moves a view (below it, voxelisation noise).
+    """
+    t0 = time.perf_counter()
+    R0 = np.stack([c.R for c in init.cameras])
+    u = estimate_up(R0)
+    if np.max(np.abs(R0[:, 0, :] @ u)) > 1e-6:
+        raise ValueError("select_poses needs level cameras (initialise them with prior='upright')")
+    tol = carving_tolerance_px(masks, tolerance)
+    coh = SilhouetteCoherence(masks, init.cameras, resolution=resolution, tolerance_px=tol)
+    before = coh.score()
+    grid = sphere_directions(directions)
+    obs_all = W.reshape(-1, 2, W.shape[1]).transpose(0, 2, 1)  # (F, P, 2)
+    hyps: list[list[tuple[Camera, _View]]] = []
+    for k, c in enumerate(init.cameras):
+        sel = inliers[k]
+        if sel.sum() < 3:
+            hyps.append([])
+            continue
+        Rs, T, cost, dirs = resection_costs(init.points[sel], obs_all[k][sel], u, c.K, grid, loss_scale_px)
+        cams = [
+            Camera(R=Rs[i], t=T[i], K=c.K, width=c.width, height=c.height)
+            for i in separated_minima(dirs, cost, hypotheses, separation_deg)
+        ]
+        hyps.append([(h, coh.project(k, h)) for h in cams])  # projected once, tried at every move
+    score = before
+    for _ in range(max_moves if max_moves is not None else 2 * len(init.cameras)):
+        best: tuple[float, int, Camera, _View] | None = None
+        for k in range(len(init.cameras)):
+            for cam, view in hyps[k]:
+                s, _ = coh.trial(k, cam, view)
+                if s > score + min_gain and (best is None or s > best[0]):
+                    best = (s, k, cam, view)
+        if best is None:
+            break
+        score = best[0]
+        coh.set_camera(best[1], best[2], best[3])
+    changed = [
+        k for k, (a, b) in enumerate(zip(coh.cameras, init.cameras, strict=True)) if rotation_angle_deg(a.R, b.R) > 1.0
+    ]
+    return PoseSelection(
+        cameras=list(coh.cameras),
+        changed=changed,
+        coherence_before=before,
+        coherence_after=coh.score(),
+        hypotheses=[len(h) for h in hyps],
+        seconds=time.perf_counter() - t0,
+    )
