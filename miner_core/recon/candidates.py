@@ -76,7 +76,7 @@ def reconstruct_best(
         res = reconstruct(masks, cams, cfg, names=names, progress=step if progress else None)
         results[name] = (res, float(silhouette_bce(res.field, masks, res.cameras).mean()))
     losses = {name: results[alias.get(name, name)][1] for name in candidates}
-    best = min(results, key=lambda n: (results[n][1], list(results).index(n)))
+    best = min(results, key=lambda n: results[n][1])  # the first of equal losses
     return BestReconstruction(
         result=results[best][0],
         chosen=best,

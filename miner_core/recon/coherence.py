@@ -37,7 +37,6 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 from numpy.typing import NDArray
-from scipy.ndimage import binary_dilation
 
 from miner_core.cameras import Camera, rotation_angle_deg
 from miner_core.geometry.init import PerspectiveInit
@@ -48,7 +47,8 @@ F64 = NDArray[np.float64]
 
 
 class _Kernels(dict[int, NDArray[np.uint8]]):
-    """Diamond (cross-iterated) structuring elements by radius, as ``binary_dilation(iterations=r)`` uses."""
+    """Diamond structuring elements by radius (``scipy.ndimage.binary_dilation(iterations=r)``'s shape;
+    radius 0 leaves a mask as it is)."""
 
     def __missing__(self, r: int) -> NDArray[np.uint8]:
         i, j = np.mgrid[-r : r + 1, -r : r + 1]
@@ -90,9 +90,9 @@ class SilhouetteCoherence:
         self.voxel = 2 * B / resolution
         self.masks = [np.asarray(m, dtype=bool) for m in masks]
         self.height, self.width = self.masks[0].shape
-        self._carving = [binary_dilation(m, iterations=tolerance_px) if tolerance_px > 0 else m for m in self.masks]
-        self._areas = [int(m.sum()) for m in self.masks]
         self._kernels: dict[int, NDArray[np.uint8]] = _Kernels()
+        self._carving = [cv2.dilate(m.astype(np.uint8), self._kernels[tolerance_px]) > 0 for m in self.masks]
+        self._areas = [int(m.sum()) for m in self.masks]
         self.cameras = list(cameras)
         self._views = [self._project(k, c) for k, c in enumerate(self.cameras)]
 
