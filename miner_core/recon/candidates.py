@@ -30,6 +30,7 @@ class BestReconstruction:
         chosen: the name of the candidate it started from.
         start_cameras: that candidate's initial cameras.
         losses: converged loss of every candidate, by name (a duplicate shares its twin's).
+        image_losses: (F,) the kept reconstruction's converged loss per image (``losses[chosen]`` is their mean).
         runs: every candidate's reconstruction, by name (a duplicate shares its twin's).
         seconds: wall time of all runs.
     """
@@ -38,6 +39,7 @@ class BestReconstruction:
     chosen: str
     start_cameras: list[Camera]
     losses: dict[str, float]
+    image_losses: NDArray[np.float64]
     runs: dict[str, ReconResult]
     seconds: float
 
@@ -66,7 +68,7 @@ def reconstruct_best(
             runs.append((name, list(cams)))
         else:
             alias[name] = twin
-    results: dict[str, tuple[ReconResult, float]] = {}
+    results: dict[str, tuple[ReconResult, NDArray[np.float64]]] = {}
     for r, (name, cams) in enumerate(runs):
 
         def step(i: int, n: int, loss: float, r: int = r) -> None:
@@ -74,14 +76,15 @@ def reconstruct_best(
                 progress(r * n + i, len(runs) * n, loss)
 
         res = reconstruct(masks, cams, cfg, names=names, progress=step if progress else None)
-        results[name] = (res, float(silhouette_bce(res.field, masks, res.cameras).mean()))
-    losses = {name: results[alias.get(name, name)][1] for name in candidates}
-    best = min(results, key=lambda n: results[n][1])  # the first of equal losses
+        results[name] = (res, silhouette_bce(res.field, masks, res.cameras))
+    losses = {name: float(results[alias.get(name, name)][1].mean()) for name in candidates}
+    best = min(results, key=lambda n: losses[n])  # the first of equal losses
     return BestReconstruction(
         result=results[best][0],
         chosen=best,
         start_cameras=next(c for n, c in runs if n == best),
         losses=losses,
+        image_losses=results[best][1],
         runs={name: results[alias.get(name, name)][0] for name in candidates},
         seconds=sum(res.seconds for res, _ in results.values()),
     )

@@ -258,15 +258,16 @@ def reconstruct_cluster(
         elif pose_search:
             init_info["pose_search"] = {"skipped": f"needs the upright camera prior (got {camera_prior!r})"}
     t_init = time.perf_counter() - t0
+    image_loss = None
     if len(candidates) > 1:
         best = reconstruct_best(masks, candidates, cfg, names=stems, progress=progress)
-        res = best.result
+        res, image_loss = best.result, best.image_losses
         init_info["pose_search"].update({"chosen": best.chosen, "converged_loss": best.losses})
     else:
         res = reconstruct(masks, cams, cfg, names=stems, progress=progress)
     t1 = time.perf_counter()
     fm = extract_mesh(res.field, masks, res.cameras)
-    err = reprojection_error(res.field, masks, res.cameras, fm.ious)
+    err = reprojection_error(res.field, masks, res.cameras, fm.ious, loss=image_loss)
     t_mesh = time.perf_counter() - t1
     out.mkdir(parents=True, exist_ok=True)
     ply = save_mesh(fm.mesh, out / "mesh.ply")

@@ -94,9 +94,10 @@ class SilhouetteCoherence:
         self._carving = [cv2.dilate(m.astype(np.uint8), self._kernels[tolerance_px]) > 0 for m in self.masks]
         self._areas = [int(m.sum()) for m in self.masks]
         self.cameras = list(cameras)
-        self._views = [self._project(k, c) for k, c in enumerate(self.cameras)]
+        self._views = [self.project(k, c) for k, c in enumerate(self.cameras)]
 
-    def _project(self, k: int, cam: Camera) -> _View:
+    def project(self, k: int, cam: Camera) -> _View:
+        """View ``k``'s carving and splatting data under ``cam`` (for :meth:`trial` and :meth:`set_camera`)."""
         xc = self.points @ cam.R.T + cam.t
         z = xc[:, 2]
         front = z > 1e-9
@@ -129,14 +130,10 @@ class SilhouetteCoherence:
         """Mean of :meth:`view_scores`."""
         return float(self.view_scores().mean())
 
-    def project(self, k: int, cam: Camera) -> _View:
-        """View ``k``'s carving and splatting data under ``cam`` (for :meth:`trial` and :meth:`set_camera`)."""
-        return self._project(k, cam)
-
     def trial(self, k: int, cam: Camera, view: _View | None = None) -> tuple[float, _View]:
         """The score with view ``k``'s camera replaced by ``cam`` (not committed), and that view's data
         (``view``, from :meth:`project`, saves the projection)."""
-        v = view if view is not None else self._project(k, cam)
+        v = view if view is not None else self.project(k, cam)
         views = list(self._views)
         views[k] = v
         return float(self._score(views).mean()), v
@@ -144,7 +141,7 @@ class SilhouetteCoherence:
     def set_camera(self, k: int, cam: Camera, view: _View | None = None) -> None:
         """Commit ``cam`` as view ``k``'s camera (``view`` from :meth:`trial` saves a projection)."""
         self.cameras[k] = cam
-        self._views[k] = view if view is not None else self._project(k, cam)
+        self._views[k] = view if view is not None else self.project(k, cam)
 
 
 def carving_tolerance_px(masks: Sequence[NDArray[np.bool_]], tolerance: float) -> int:

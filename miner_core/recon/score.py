@@ -73,8 +73,14 @@ def silhouette_bce(
 
 
 def reprojection_error(
-    field: OccupancyField, masks: Sequence[NDArray[np.bool_]], cameras: Sequence[Camera], mesh_ious: NDArray[np.float64]
+    field: OccupancyField,
+    masks: Sequence[NDArray[np.bool_]],
+    cameras: Sequence[Camera],
+    mesh_ious: NDArray[np.float64],
+    loss: NDArray[np.float64] | None = None,
 ) -> ReprojectionError:
-    """Per-image converged BCE of the field and ``1 - IoU`` of the mesh (``mesh_ious`` from meshing)."""
-    loss = silhouette_bce(field, masks, cameras)
+    """Per-image converged BCE of the field and ``1 - IoU`` of the mesh (``mesh_ious`` from meshing);
+    ``loss``, when given, is that BCE already computed by :func:`silhouette_bce` for this field."""
+    if loss is None:
+        loss = silhouette_bce(field, masks, cameras)
     return ReprojectionError(loss=loss, one_minus_iou=1.0 - np.asarray(mesh_ious, dtype=np.float64))

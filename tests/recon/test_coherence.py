@@ -14,6 +14,7 @@ from miner_core.metrics.cameras import rotation_errors
 from miner_core.recon.candidates import reconstruct_best
 from miner_core.recon.coherence import SilhouetteCoherence, select_poses, separated_minima
 from miner_core.recon.optimize import ReconConfig
+from miner_core.recon.score import silhouette_bce
 from miner_core.render import silhouette
 from tests.geometry.test_upright import level_cameras
 from tests.recon.test_reconstruct import face_views, ring
@@ -122,6 +123,8 @@ def test_reconstruct_best_keeps_the_lower_converged_loss() -> None:
                             progress=lambda i, n, loss: steps.append((i, n)))  # fmt: skip
     assert best.chosen == "true" and best.start_cameras == cams
     assert best.losses["true"] < best.losses["wrong"]
+    np.testing.assert_allclose(best.image_losses, silhouette_bce(best.result.field, masks, best.result.cameras))
+    assert best.image_losses.mean() == best.losses["true"]
     assert best.losses["again"] == best.losses["true"] and best.runs["again"] is best.runs["true"]  # ran once
     assert steps[-1] == (2 * 150, 2 * 150)  # two runs reported one after another
     with pytest.raises(ValueError, match="no candidate"):
