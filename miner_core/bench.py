@@ -226,21 +226,23 @@ def _anchors(inst: Any) -> NDArray[np.float64]:
 def bench_geometry(n_instances: int = 6) -> dict[str, Any]:
     """The geometry core on a fixed world (12 views, 128 px): oracle hull F1; F1 with the true cameras;
     cameras factorized from corrupted oracle keypoints (2 px noise, 20 % drops on top of occlusion, 5 %
-    outliers) and initialised level (``prior="upright"``, the pipeline's default), poses chosen among the
-    keypoint hypotheses by silhouette coherence, then bundle adjusted from both camera sets keeping the lower
-    converged loss, as the pipeline does (ablation from the chosen start: none / motion + translation / all;
-    seconds per cluster include the selection and both runs); beside them the paper's Eq. 4 cameras (orthographic
-    rotations, and the F1 after bundle adjustment from them); rotation errors; seconds per cluster (grid;
-    mlp on the first instance); peak memory."""
+    outliers) and initialised level (``prior="upright"``, the pipeline's default), then the pipeline's pose
+    search (:func:`~miner_core.recon.pose_search.search_poses`: the depth-reversal twin and each view's pose
+    among its keypoint hypotheses by silhouette coherence, bundle adjustment from both camera sets keeping the
+    lower converged loss, one alternation of selection and bundle adjustment); the ablation from the kept
+    start: none / motion + translation / all; seconds per cluster include the whole search. Beside them the
+    paper's Eq. 4 cameras (orthographic rotations, and the F1 after bundle adjustment from them); rotation
+    errors (perspective cameras as they are, orthographic ones up to the depth reversal); seconds per
+    cluster (grid; mlp on the first instance); peak memory."""
     from miner_core.geometry.factorization import measurement_matrix, rigid_factorization
     from miner_core.geometry.init import PerspectiveInit, initialise_cameras, refine_keypoints
+    from miner_core.geometry.upright import upright_twins
     from miner_core.image_io import read_mask
     from miner_core.metrics.cameras import rotation_errors
     from miner_core.oracle import visual_hull
-    from miner_core.recon.candidates import reconstruct_best
-    from miner_core.recon.coherence import select_poses
     from miner_core.recon.mesh import extract_mesh
     from miner_core.recon.optimize import ReconConfig, reconstruct
+    from miner_core.recon.pose_search import search_poses
     from miner_core.synthetic.oracle_keypoints import corrupt_keypoints
 
     rows: list[dict[str, Any]] = []
@@ -251,6 +253,11 @@ def bench_geometry(n_instances: int = 6) -> dict[str, Any]:
         for inst in chosen:
             ims = scene.images_of(inst.id)
             gt = load_mesh(scene.path(inst.mesh))
+
+            def rot_err(cameras: list[Camera], keep: list[int], ims: Any = ims) -> float:
+                R_true = np.stack([scene.camera(ims[k]).R for k in keep])
+                return rotation_errors(np.stack([c.R for c in cameras]), R_true, allow_reflection=False).median_deg
+
             masks = [read_mask(scene.path(i.mask)) for i in ims]
             cams = [scene.camera(i) for i in ims]
             R_gt = np.stack([c.R for c in cams])
@@ -276,48 +283,47 @@ def bench_geometry(n_instances: int = 6) -> dict[str, Any]:
                 rows.append(row)
                 continue
             paper = initialise_cameras(fact, W, 128, 128)  # Eq. 4 from the orthographic factorization
-            init = initialise_cameras(fact, W, 128, 128, prior="upright")  # the cameras used downstream
+            twins = upright_twins(fact, W, 128, 128)  # level cameras of both depth-reversal twins
+            # the orthographic rotations are up to the depth reversal; perspective cameras are compared as
+            # they are (a reflected set of perspective cameras is wrong, and the silhouettes show it)
             row["rotation_error_orthographic_deg"] = rotation_errors(fact.rotations(), R_gt[keep]).median_deg
-            row["rotation_error_factorization_deg"] = rotation_errors(
-                np.stack([c.R for c in init.cameras]), R_gt[keep]
-            ).median_deg
             refined = initialise_cameras(fact, W, 128, 128, refine=True)
-            row["rotation_error_keypoint_refined_deg"] = rotation_errors(
-                np.stack([c.R for c in refined.cameras]), R_gt[keep]
-            ).median_deg
+            row["rotation_error_keypoint_refined_deg"] = rot_err(refined.cameras, keep)
             # diagnostic: the keypoints' own optimum, refined from the true poses (assumed focal, depth
             # rescaled to keep each image's scale, no prior): how well these keypoints can fix rotations at all
             truth_init = PerspectiveInit(
                 [_with_focal(cams[k], paper.cameras[0].K) for k in keep], _anchors(inst)[good_pts], np.zeros(len(keep))
             )
             from_truth = refine_keypoints(truth_init, W, fact.inliers, prior=0.0)
-            row["rotation_error_keypoint_optimum_from_truth_deg"] = rotation_errors(
-                np.stack([c.R for c in from_truth.cameras]), R_gt[keep]
-            ).median_deg
+            row["rotation_error_keypoint_optimum_from_truth_deg"] = rot_err(from_truth.cameras, keep)
             row["rejected_entries"] = int(fact.rejected.sum())
             row["outliers_injected"] = int(kp.outlier[keep][:, good_pts].sum())
             ms = [masks[k] for k in keep]
             row["f1_paper_init"] = f1_of(reconstruct(ms, paper.cameras, ReconConfig()), ms, True)
-            # the pipeline: silhouette-coherence pose selection, then bundle adjustment from both camera
-            # sets, keeping the lower converged loss (timed together)
+            # the pipeline (timed): the depth-reversal twin and the poses by silhouette coherence, bundle
+            # adjustment from both camera sets keeping the lower converged loss, one alternation
             t0 = time.perf_counter()
-            sel = select_poses(ms, init, W, fact.inliers)
-            best = reconstruct_best(ms, {"keypoints": init.cameras, "silhouette": sel.cameras}, ReconConfig())
+            found = search_poses(ms, [tw for _, tw in twins], W, fact.inliers, ReconConfig())
             row["seconds_grid"] = round(time.perf_counter() - t0, 1)
-            row["rotation_error_selected_deg"] = rotation_errors(
-                np.stack([c.R for c in sel.cameras]), R_gt[keep]
-            ).median_deg
+            init, sel, best = found.init, found.selection, found.best
+            by_cost = min(twins, key=lambda ct: ct[0])[1]
+            row["twin_by_keypoint_cost"] = "reversed" if by_cost.reflected else "direct"
+            row["twin_kept"] = "reversed" if init.reflected else "direct"
+            row["twin_coherence"] = {k: round(v, 4) for k, v in found.coherence.items()}
+            row["rotation_error_keypoint_cost_twin_deg"] = rot_err(by_cost.cameras, keep)
+            row["rotation_error_factorization_deg"] = rot_err(init.cameras, keep)
+            row["rotation_error_selected_deg"] = rot_err(sel.cameras, keep)
             row["coherence_keypoints"] = round(sel.coherence_before, 4)
             row["coherence_selected"] = round(sel.coherence_after, 4)
             row["views_changed"] = len(sel.changed)
-            row["f1_keypoints_start"] = f1_of(best.runs["keypoints"], ms, True)
-            row["f1_silhouette_start"] = f1_of(best.runs["silhouette"], ms, True)
-            row["loss_keypoints_start"] = round(best.losses["keypoints"], 4)
-            row["loss_silhouette_start"] = round(best.losses["silhouette"], 4)
+            row["views_changed_reselection"] = [len(r.selection.changed) for r in found.rounds]
+            for name, run in best.runs.items():
+                row[f"f1_{name}_start"] = f1_of(run, ms, True)
+                row[f"loss_{name}_start"] = round(best.losses[name], 4)
             row["chosen_start"] = best.chosen
             full, start = best.result, best.start_cameras
             row["f1_all"] = f1_of(full, ms, True)
-            row["rotation_error_ba_deg"] = rotation_errors(np.stack([c.R for c in full.cameras]), R_gt[keep]).median_deg
+            row["rotation_error_ba_deg"] = rot_err(full.cameras, keep)
             # the ablation, from the chosen start
             row["f1_none"] = f1_of(reconstruct(ms, start, frozen), ms, True)
             row["f1_motion_translation"] = f1_of(reconstruct(ms, start, ReconConfig(optimize_focal=False)), ms, True)
@@ -348,6 +354,12 @@ def bench_geometry(n_instances: int = 6) -> dict[str, Any]:
         else None,
         "f1_estimated_keypoints_start": mean("f1_keypoints_start"),
         "f1_estimated_silhouette_start": mean("f1_silhouette_start"),
+        "twins_reversed_by_coherence": sum(r["twin_kept"] != r["twin_by_keypoint_cost"] for r in ok),
+        "rotation_error_keypoint_cost_twin_median_deg": float(
+            np.median([r["rotation_error_keypoint_cost_twin_deg"] for r in ok])
+        )
+        if ok
+        else None,
         "rotation_error_selected_median_deg": float(np.median([r["rotation_error_selected_deg"] for r in ok]))
         if ok
         else None,

@@ -16,7 +16,8 @@ perpendicular to every camera's x axis (smallest eigenvector of ``sum_f r1_f r1_
 image searches the viewing direction over a sphere grid (translation by linear least squares for each
 direction, robust reprojection cost), and refines up direction, viewing directions, translations and
 3D points jointly by a robust (soft-L1) perspective bundle adjustment with the focal length fixed. The
-twin with the lower robust cost wins. Frames: OpenCV camera, world-to-camera, pixel centres at integers.
+twin with the lower robust cost wins (:func:`upright_cameras`; :func:`upright_twins` returns both).
+Frames: OpenCV camera, world-to-camera, pixel centres at integers.
 """
 
 from __future__ import annotations
@@ -167,7 +168,7 @@ def refine_upright(
     return cams, Xp, uu, float(sol.cost)
 
 
-def upright_cameras(
+def upright_twins(
     fact: FactorizationResult,
     W: F64,
     width: int,
@@ -175,8 +176,14 @@ def upright_cameras(
     z: float = 5.0,
     directions: int = 1500,
     loss_scale_px: float = 2.0,
-) -> PerspectiveInit:
-    """Level perspective cameras from a factorization (see the module docstring).
+) -> list[tuple[float, PerspectiveInit]]:
+    """Level perspective cameras from each depth-reversal twin of a factorization (see the module
+    docstring): ``[(robust cost, init)]`` for the factorization as it is, then for its mirrored twin.
+
+    The twins' level cameras look at the object from opposite sides of the plane normal to the up
+    direction (one set from above, the other from below), so their keypoint costs often differ by little;
+    :func:`upright_cameras` keeps the cheaper, and the silhouettes can settle it better
+    (:func:`miner_core.recon.pose_search.search_poses`).
 
     Args:
         fact: the factorization of ``W``.
@@ -188,7 +195,7 @@ def upright_cameras(
     """
     dirs = sphere_directions(directions)
     obs_all = W.reshape(-1, 2, W.shape[1]).transpose(0, 2, 1)  # (F, P, 2)
-    best: tuple[float, PerspectiveInit] | None = None
+    out: list[tuple[float, PerspectiveInit]] = []
     for reflected, fx in ((False, fact), (True, fact.mirrored())):
         init = ortho_to_perspective(fx, W, width, height, z=z)
         u = estimate_up(np.stack([c.R for c in init.cameras]))
@@ -199,8 +206,20 @@ def upright_cameras(
             R, t, _ = resect_upright(X[sel], obs_all[k][sel], u, c.K, dirs, loss_scale_px)
             cams.append(Camera(R=R, t=t, K=c.K, width=width, height=height))
         cams, X, u, cost = refine_upright(cams, X, W, fact.inliers, u, loss_scale_px)
-        cand = PerspectiveInit(cams, X, perspective_residuals(cams, X, W, fact.inliers), reflected, True)
-        if best is None or cost < best[0]:
-            best = (cost, cand)
-    assert best is not None
-    return best[1]
+        out.append((cost, PerspectiveInit(cams, X, perspective_residuals(cams, X, W, fact.inliers), reflected, True)))
+    return out
+
+
+def upright_cameras(
+    fact: FactorizationResult,
+    W: F64,
+    width: int,
+    height: int,
+    z: float = 5.0,
+    directions: int = 1500,
+    loss_scale_px: float = 2.0,
+) -> PerspectiveInit:
+    """Level perspective cameras from a factorization: of :func:`upright_twins`, the twin with the lower
+    robust keypoint cost (the first of equal costs)."""
+    twins = upright_twins(fact, W, width, height, z=z, directions=directions, loss_scale_px=loss_scale_px)
+    return min(twins, key=lambda ct: ct[0])[1]

@@ -6,7 +6,14 @@ principal point fixed at ``((W - 1) / 2, (H - 1) / 2)``.
 
 Rotation parameterisation (paper Eq. 4 / Zhou et al. 2019): two free 3-vectors ``a1, a2`` (the first
 two rows of R at initialisation) become ``r1 = a1 / |a1|``, ``r2 = GS(a2)``, ``r3 = r1 x r2``; the
-optimiser moves ``a1, a2`` freely and R stays a rotation. Focal lengths are optimised in log space.
+optimiser moves ``a1, a2`` freely and R stays a rotation.
+
+Focal lengths are optimised in log space at a fixed image scale (a dolly zoom): the translation applied is
+``(t_x, t_y, t_z * f / f0)`` for the free parameter ``t`` and initial focal ``f0``, so a change of focal
+alone moves the camera along its optical axis and leaves the world origin's pixel and the image scale there
+(``f / z``) unchanged; the focal's gradient sees only the change of perspective. (With ``t`` and ``f``
+free separately, the silhouettes barely tell focal from distance at 128 px and the focal drifted away from
+the truth: on the geometry bench, to 106-151 px against 123-239 px, and optimising it lowered the F1.)
 """
 
 from __future__ import annotations
@@ -63,7 +70,8 @@ def pixel_rays(uv: Tensor, R: Tensor, t: Tensor, focal: Tensor, center: Tensor) 
 
 
 class CameraParams(nn.Module):
-    """Per-image camera parameters being bundle-adjusted: rotation (two rows), translation, log focal.
+    """Per-image camera parameters being bundle-adjusted: rotation (two rows), translation, log focal
+    (at a fixed image scale, see the module docstring).
 
     Args:
         cameras: initial cameras (OpenCV, world-to-camera); all of one image size.
@@ -85,6 +93,8 @@ class CameraParams(nn.Module):
         )
         focal = np.array([np.sqrt(c.K[0, 0] * c.K[1, 1]) for c in cameras])
         self.log_focal = nn.Parameter(torch.tensor(np.log(focal), dtype=torch.float32), requires_grad=optimize_focal)
+        self.log_focal0: Tensor
+        self.register_buffer("log_focal0", self.log_focal.detach().clone())
         center = np.stack([c.K[:2, 2] for c in cameras])
         self.center: Tensor
         self.register_buffer("center", torch.tensor(center, dtype=torch.float32))
@@ -98,15 +108,20 @@ class CameraParams(nn.Module):
         """(N,) current focal lengths in pixels."""
         return self.log_focal.exp()
 
+    def translations(self) -> Tensor:
+        """(N, 3) current translations ``(t_x, t_y, t_z * f / f0)`` (the world origin in each camera's frame)."""
+        zoom = (self.log_focal - self.log_focal0).exp()
+        return torch.cat([self.trans[:, :2], self.trans[:, 2:] * zoom[:, None]], dim=1)
+
     def rays(self, image: Tensor, uv: Tensor) -> tuple[Tensor, Tensor]:
         """World rays of pixels ``uv`` (B, 2) in images ``image`` (B,) (see :func:`pixel_rays`)."""
         R = self.rotations()[image]
-        return pixel_rays(uv, R, self.trans[image], self.focal()[image], self.center[image])
+        return pixel_rays(uv, R, self.translations()[image], self.focal()[image], self.center[image])
 
     def to_cameras(self) -> list[Camera]:
         """The current parameters as :class:`~miner_core.cameras.Camera` objects (float64)."""
         R = self.rotations().detach().double().cpu().numpy()
-        t = self.trans.detach().double().cpu().numpy()
+        t = self.translations().detach().double().cpu().numpy()
         f = self.focal().detach().double().cpu().numpy()
         c = self.center.detach().double().cpu().numpy()
         out = []

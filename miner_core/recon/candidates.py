@@ -88,3 +88,20 @@ def reconstruct_best(
         runs={name: results[alias.get(name, name)][0] for name in candidates},
         seconds=sum(res.seconds for res, _ in results.values()),
     )
+
+
+def keep_lower(a: BestReconstruction, b: BestReconstruction) -> BestReconstruction:
+    """Two sets of runs as one: every candidate's loss and run, the kept one the lower loss of the two
+    kept ones (``a``'s on a tie). Candidate names must differ."""
+    if set(a.losses) & set(b.losses):
+        raise ValueError(f"candidate names repeat: {sorted(set(a.losses) & set(b.losses))}")
+    win = b if b.losses[b.chosen] < a.losses[a.chosen] else a
+    return BestReconstruction(
+        result=win.result,
+        chosen=win.chosen,
+        start_cameras=win.start_cameras,
+        losses={**a.losses, **b.losses},
+        image_losses=win.image_losses,
+        runs={**a.runs, **b.runs},
+        seconds=a.seconds + b.seconds,
+    )

@@ -33,12 +33,12 @@ from miner_core.errors import InputError
 from miner_core.geometry.factorization import measurement_matrix, rigid_factorization
 from miner_core.geometry.init import initialise_cameras
 from miner_core.geometry.priors import check_camera_prior
+from miner_core.geometry.upright import upright_twins
 from miner_core.image_io import IMAGE_EXTENSIONS, read_mask
 from miner_core.mesh_io import save_mesh
-from miner_core.recon.candidates import reconstruct_best
-from miner_core.recon.coherence import select_poses
 from miner_core.recon.mesh import extract_mesh
 from miner_core.recon.optimize import ReconConfig, reconstruct
+from miner_core.recon.pose_search import pose_search_report, search_poses
 from miner_core.recon.score import reprojection_error
 
 
@@ -151,9 +151,9 @@ def reconstruct_cluster(
     """Reconstruct one cluster and write its outputs to ``out`` (see the module docstring). ``backbone``
     (a :class:`~miner_core.features.backbones.Backbone`) is needed when neither file is given.
     ``camera_prior`` (:data:`~miner_core.geometry.priors.CAMERA_PRIORS`) shapes the cameras initialised from
-    keypoints; with ``pose_search`` and the upright prior, the views' poses are also chosen among their
-    keypoint hypotheses by silhouette coherence (:mod:`miner_core.recon.coherence`) and the bundle adjustment
-    runs from both camera sets, keeping the lower converged loss (:mod:`miner_core.recon.candidates`)."""
+    keypoints; with ``pose_search`` and the upright prior, the silhouettes also settle the depth reversal and
+    choose the views' poses among their keypoint hypotheses, alternated with the bundle adjustment
+    (:mod:`miner_core.recon.pose_search`)."""
     if cameras_file is not None and keypoints_file is not None:
         raise InputError("--cameras/--keypoints", "give at most one of them")
     check_camera_prior(camera_prior, "--camera-prior")
@@ -194,7 +194,7 @@ def reconstruct_cluster(
         stems, masks, width, height = load_cluster(folder, masks_dir, listing, src)
         keypoints_listing = listing if keypoints_file is not None else None
     init_info: dict[str, Any] = {}
-    candidates: dict[str, list[Camera]] = {}
+    search_here = False
     if cameras_file is not None:
         cams = [
             Camera(
@@ -232,7 +232,12 @@ def reconstruct_cluster(
             raise InputError(src, "points must be [u, v] pairs or null")
         W, vis = measurement_matrix(arr)
         fact = rigid_factorization(W, vis, names=stems, seed=cfg.seed)
-        init = initialise_cameras(fact, W, width, height, z=z, prior=camera_prior)
+        search_here = pose_search and camera_prior == "upright"
+        if search_here:
+            twins = upright_twins(fact, W, width, height, z=z)
+            init = min(twins, key=lambda ct: ct[0])[1]  # what initialise_cameras(prior="upright") gives
+        else:
+            init = initialise_cameras(fact, W, width, height, z=z, prior=camera_prior)
         cams = init.cameras
         init_info = {
             "source": "keypoints" if keypoints_file is not None else "copart",
@@ -245,24 +250,19 @@ def reconstruct_cluster(
             "reflected": init.reflected,
             "perspective_residual_px": init.residuals.tolist(),
         }
-        if pose_search and camera_prior == "upright":
-            sel = select_poses(masks, init, W, fact.inliers)
-            candidates = {"keypoints": cams, "silhouette": sel.cameras}
-            init_info["pose_search"] = {
-                "views_changed": [stems[k] for k in sel.changed],
-                "coherence_before": sel.coherence_before,
-                "coherence_after": sel.coherence_after,
-                "hypotheses": sel.hypotheses,
-                "seconds": sel.seconds,
-            }
-        elif pose_search:
+        if pose_search and not search_here:
             init_info["pose_search"] = {"skipped": f"needs the upright camera prior (got {camera_prior!r})"}
     t_init = time.perf_counter() - t0
     image_loss = None
-    if len(candidates) > 1:
-        best = reconstruct_best(masks, candidates, cfg, names=stems, progress=progress)
-        res, image_loss = best.result, best.image_losses
-        init_info["pose_search"].update({"chosen": best.chosen, "converged_loss": best.losses})
+    if search_here:
+        found = search_poses(masks, [tw for _, tw in twins], W, fact.inliers, cfg, names=stems, progress=progress)
+        res, image_loss = found.best.result, found.best.image_losses
+        init_info["pose_search"] = {
+            **pose_search_report(found, stems),
+            "twin_by_keypoint_cost": "reversed" if init.reflected else "direct",
+        }
+        init_info["reflected"] = found.init.reflected  # the twin the reconstruction started from
+        init_info["perspective_residual_px"] = found.init.residuals.tolist()
     else:
         res = reconstruct(masks, cams, cfg, names=stems, progress=progress)
     t1 = time.perf_counter()

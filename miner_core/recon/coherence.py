@@ -25,7 +25,8 @@ that raises the coherence most replaces its view's camera, until no hypothesis r
 (Cyclic coordinate ascent instead moved views that were right to make up for a wrong view not yet
 replaced.)
 The bundle adjustment then starts from both sets and keeps the lower converged loss
-(:func:`~miner_core.recon.candidates.reconstruct_best`).
+(:func:`~miner_core.recon.candidates.reconstruct_best`); :mod:`miner_core.recon.pose_search` chains the
+two and alternates them.
 """
 
 from __future__ import annotations
@@ -172,8 +173,8 @@ class PoseSelection:
     """Cameras after silhouette-coherence selection.
 
     Attributes:
-        cameras: one per view (those not in ``changed`` are the initial cameras).
-        changed: views whose rotation moved by more than 1 degree from the initial camera.
+        cameras: one per view (those not in ``changed`` are the starting cameras).
+        changed: views whose rotation moved by more than 1 degree from the starting camera.
         coherence_before, coherence_after: the cluster's silhouette coherence, in [0, 1].
         hypotheses: (F,) hypotheses tried per view.
         seconds: wall time.
@@ -200,6 +201,7 @@ def select_poses(
     tolerance: float = 0.03,
     loss_scale_px: float = 2.0,
     min_gain: float = 1e-3,
+    start: Sequence[Camera] | None = None,
 ) -> PoseSelection:
     """Choose each view's level camera among its keypoint hypotheses by silhouette coherence (see the
     module docstring).
@@ -214,6 +216,8 @@ def select_poses(
         resolution: coherence grid (voxels per side).
         tolerance: carving tolerance, a fraction of the silhouettes' size (:func:`carving_tolerance_px`).
         min_gain: the least rise of the coherence that moves a view (below it, voxelisation noise).
+        start: the cameras the ascent starts from (default ``init``'s), e.g. bundle-adjusted ones in the
+            frame of ``init``; the hypotheses still come from ``init``'s points and up direction.
     """
     t0 = time.perf_counter()
     R0 = np.stack([c.R for c in init.cameras])
@@ -221,7 +225,8 @@ def select_poses(
     if np.max(np.abs(R0[:, 0, :] @ u)) > 1e-6:
         raise ValueError("select_poses needs level cameras (initialise them with prior='upright')")
     tol = carving_tolerance_px(masks, tolerance)
-    coh = SilhouetteCoherence(masks, init.cameras, resolution=resolution, tolerance_px=tol)
+    base = list(start) if start is not None else list(init.cameras)
+    coh = SilhouetteCoherence(masks, base, resolution=resolution, tolerance_px=tol)
     before = coh.score()
     grid = sphere_directions(directions)
     obs_all = W.reshape(-1, 2, W.shape[1]).transpose(0, 2, 1)  # (F, P, 2)
@@ -249,9 +254,7 @@ def select_poses(
             break
         score = best[0]
         coh.set_camera(best[1], best[2], best[3])
-    changed = [
-        k for k, (a, b) in enumerate(zip(coh.cameras, init.cameras, strict=True)) if rotation_angle_deg(a.R, b.R) > 1.0
-    ]
+    changed = [k for k, (a, b) in enumerate(zip(coh.cameras, base, strict=True)) if rotation_angle_deg(a.R, b.R) > 1.0]
     return PoseSelection(
         cameras=list(coh.cameras),
         changed=changed,

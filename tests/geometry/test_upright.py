@@ -11,7 +11,13 @@ from miner_core.cameras import Camera, intrinsics, look_at
 from miner_core.errors import InputError
 from miner_core.geometry.factorization import measurement_matrix, rigid_factorization
 from miner_core.geometry.init import initialise_cameras
-from miner_core.geometry.upright import estimate_up, resect_upright, sphere_directions, upright_rotation
+from miner_core.geometry.upright import (
+    estimate_up,
+    resect_upright,
+    sphere_directions,
+    upright_rotation,
+    upright_twins,
+)
 from miner_core.metrics.cameras import rotation_errors
 
 
@@ -95,6 +101,22 @@ class TestUprightInit:
         assert np.median(up_init.residuals) < 0.05  # pixels
         paper = initialise_cameras(fact, W, 128, 128)
         assert rotation_errors(np.stack([c.R for c in paper.cameras]), R_gt).median_deg > 1.0
+        # both depth-reversal twins: the true cameras (compared as they are, no reflection) look down at
+        # the points; the other twin's level cameras look up at them, from the other side
+        twins = upright_twins(fact, W, 128, 128)
+        assert [tw.reflected for _, tw in twins] == [False, True]
+        direct = [
+            rotation_errors(np.stack([c.R for c in tw.cameras]), R_gt, allow_reflection=False).median_deg
+            for _, tw in twins
+        ]
+        right = int(np.argmin(direct))
+        assert direct[right] < 0.5 and direct[1 - right] > 10.0
+        for k, (_, tw) in enumerate(twins):
+            Rs = np.stack([c.R for c in tw.cameras])
+            looking_down = float(np.mean(Rs[:, 2] @ estimate_up(Rs))) < 0  # viewing direction . up
+            assert looking_down == (k == right)
+        assert twins[right][0] < twins[1 - right][0]  # noiseless: the keypoints tell the twins apart too
+        assert up_init is not None and up_init.reflected == twins[right][1].reflected
 
     def test_unknown_prior_names_the_valid_ones(self) -> None:
         W = np.zeros((6, 4))

@@ -53,6 +53,30 @@ def test_backprojected_point_lies_on_its_ray_at_its_depth() -> None:
     np.testing.assert_allclose(back.numpy(), X, atol=1e-5)
 
 
+def test_focal_change_keeps_the_origin_pixel_and_image_scale() -> None:
+    """Focal at fixed image scale: doubling f alone doubles the origin's depth (the camera moves along its
+    axis), keeps the origin's pixel and the scale f / z there, and moves other points only by the change of
+    perspective (closed form)."""
+    R, t = look_at(np.array([1.0, 1.5, -3.0]), np.array([0.1, 0.0, 0.05]))
+    cam = Camera(R, t, intrinsics(80.0, 64, 64), 64, 64)
+    params = CameraParams([cam])
+    with torch.no_grad():
+        params.log_focal += np.log(2.0)
+    new = params.to_cameras()[0]
+    assert new.K[0, 0] == pytest.approx(160.0, rel=1e-6)
+    np.testing.assert_allclose(new.t, [t[0], t[1], 2 * t[2]], rtol=1e-6)
+    np.testing.assert_allclose(new.R, cam.R, atol=1e-6)
+    origin = np.zeros((1, 3))
+    np.testing.assert_allclose(new.project(origin).uv, cam.project(origin).uv, atol=1e-4)
+    X = np.array([[0.3, -0.2, 0.1]])
+    xc = R @ X[0] + t
+    expect = 160.0 * xc[:2] / (xc[2] + t[2]) + cam.K[:2, 2]  # depth + t_z, focal 2 f
+    np.testing.assert_allclose(new.project(X).uv[0], expect, atol=1e-3)
+    o, d = params.rays(torch.tensor([0]), torch.tensor(new.project(X).uv, dtype=torch.float32))
+    back = o.detach().double() + torch.tensor(new.project(X).depth)[:, None] * d.detach().double()
+    np.testing.assert_allclose(back.numpy(), X, atol=1e-5)  # rays use the same translation
+
+
 def test_pixel_centre_convention() -> None:
     """Pixel (row i, col j) is sampled at (u, v) = (j, i): the centre pixel of an odd image looks along +z."""
     cam = Camera(np.eye(3), np.zeros(3), intrinsics(50.0, 33, 33), 33, 33)
