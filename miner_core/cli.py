@@ -216,7 +216,8 @@ def reconstruct(
         bool | None,
         typer.Option(
             "--pose-search/--no-pose-search",
-            help="Upright cameras: choose poses among keypoint hypotheses by silhouette coherence. Default: setting.",
+            help="Upright cameras: the silhouettes settle the depth reversal and the poses among keypoint "
+            "hypotheses, alternated with bundle adjustment. Default: setting.",
         ),
     ] = None,
     freeze_focal: Annotated[bool, typer.Option(help="Do not adjust focal lengths.")] = False,

@@ -67,9 +67,9 @@ class Settings(BaseSettings):
     )
     pose_search: bool = Field(
         True,
-        description="With upright cameras from keypoints, also choose each view's pose among its keypoint "
-        "hypotheses by silhouette coherence and bundle-adjust from both camera sets, keeping the lower "
-        "converged loss (benchmarks/geometry.md; about twice the reconstruction time).",
+        description="With upright cameras from keypoints, also let the silhouettes (coherence) settle the depth "
+        "reversal and choose each view's pose among its keypoint hypotheses, alternated with bundle adjustment "
+        "that keeps the lowest converged loss (benchmarks/geometry.md; about three reconstructions' time).",
     )
     strict: bool = Field(False, description="Fail instead of falling back (backbone weights or IS-Net model missing).")
     api_token: SecretStr | None = Field(
