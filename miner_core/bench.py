@@ -204,12 +204,14 @@ def run_suite(suite: str, out_dir: Path = Path("benchmarks"), json_path: Path | 
     return result
 
 
-def _geometry_world(tmp: Path) -> Scene:
+def _geometry_world(tmp: Path, seed: int = 101) -> Scene:
+    """The geometry bench's world (seed 101); the perturbed-camera acceptance uses another seed, a world
+    nothing was tuned on."""
     generate_world(
-        SynthConfig(shapes=10, views=12, size=128, seed=101, families=["chair", "sofa", "stool", "table", "shelf"]),
-        tmp / "geo",
+        SynthConfig(shapes=10, views=12, size=128, seed=seed, families=["chair", "sofa", "stool", "table", "shelf"]),
+        tmp / f"geo{seed}",
     )
-    return load_scene(tmp / "geo")
+    return load_scene(tmp / f"geo{seed}")
 
 
 def _with_focal(cam: Camera, K: NDArray[np.float64]) -> Camera:
@@ -391,11 +393,14 @@ def bench_geometry(n_instances: int = 6) -> dict[str, Any]:
     }
 
 
+HELD_OUT_SEED = 307  # no test, demo or bench tunes on this world
+
+
 @SUITES.register("perturbed")
 def bench_perturbed(n_instances: int = 6, rotation_deg: float = 15.0, focal: float = 0.25) -> dict[str, Any]:
     """Bundle adjustment from the true cameras perturbed by ``rotation_deg`` (R' = dR R) and focal lengths
-    scaled within +-``focal``, on the geometry world (12 views, 128 px): F1 after CPD against the visual
-    hull from the true cameras."""
+    scaled within +-``focal``, on a held-out world made like the geometry world (seed ``HELD_OUT_SEED``,
+    12 views, 128 px): F1 after CPD against the visual hull from the true cameras."""
     from miner_core.demo import perturb_cameras
     from miner_core.image_io import read_mask
     from miner_core.oracle import visual_hull
@@ -404,7 +409,7 @@ def bench_perturbed(n_instances: int = 6, rotation_deg: float = 15.0, focal: flo
 
     rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as tmp:
-        scene = _geometry_world(Path(tmp))
+        scene = _geometry_world(Path(tmp), seed=HELD_OUT_SEED)
         for inst in scene.truth.instances[:n_instances]:
             ims = scene.images_of(inst.id)
             gt = load_mesh(scene.path(inst.mesh))

@@ -14,6 +14,8 @@ alone moves the camera along its optical axis and leaves the world origin's pixe
 (``f / z``) unchanged; the focal's gradient sees only the change of perspective. (With ``t`` and ``f``
 free separately, the silhouettes barely tell focal from distance at 128 px and the focal drifted away from
 the truth: on the geometry bench, to 106-151 px against 123-239 px, and optimising it lowered the F1.)
+The price: an initial focal that is wrong in scale is now corrected only through ``t_z``, more slowly (the
+perturbed-camera bench, focal off by up to 25 %: 0.92 of the oracle's F1 against 0.96).
 """
 
 from __future__ import annotations
