@@ -238,7 +238,7 @@ def bench_geometry(n_instances: int = 6) -> dict[str, Any]:
     cluster (grid; mlp on the first instance); peak memory."""
     from miner_core.geometry.factorization import measurement_matrix, rigid_factorization
     from miner_core.geometry.init import PerspectiveInit, initialise_cameras, refine_keypoints
-    from miner_core.geometry.upright import upright_twins
+    from miner_core.geometry.upright import cheapest_twin, upright_twins
     from miner_core.image_io import read_mask
     from miner_core.metrics.cameras import rotation_errors
     from miner_core.oracle import visual_hull
@@ -255,14 +255,12 @@ def bench_geometry(n_instances: int = 6) -> dict[str, Any]:
         for inst in chosen:
             ims = scene.images_of(inst.id)
             gt = load_mesh(scene.path(inst.mesh))
-
-            def rot_err(cameras: list[Camera], keep: list[int], ims: Any = ims) -> float:
-                R_true = np.stack([scene.camera(ims[k]).R for k in keep])
-                return rotation_errors(np.stack([c.R for c in cameras]), R_true, allow_reflection=False).median_deg
-
             masks = [read_mask(scene.path(i.mask)) for i in ims]
             cams = [scene.camera(i) for i in ims]
             R_gt = np.stack([c.R for c in cams])
+
+            def rot_err(cameras: list[Camera], keep: list[int], R_gt: NDArray[np.float64] = R_gt) -> float:
+                return rotation_errors(np.stack([c.R for c in cameras]), R_gt[keep], allow_reflection=False).median_deg
 
             def f1_of(field_res: Any, ms: list[Any], align: bool, gt: trimesh.Trimesh = gt) -> float:
                 fm = extract_mesh(field_res.field, ms, field_res.cameras)
@@ -308,7 +306,7 @@ def bench_geometry(n_instances: int = 6) -> dict[str, Any]:
             found = search_poses(ms, [tw for _, tw in twins], W, fact.inliers, ReconConfig())
             row["seconds_grid"] = round(time.perf_counter() - t0, 1)
             init, sel, best = found.init, found.selection, found.best
-            by_cost = min(twins, key=lambda ct: ct[0])[1]
+            by_cost = cheapest_twin(twins)
             row["twin_by_keypoint_cost"] = "reversed" if by_cost.reflected else "direct"
             row["twin_kept"] = "reversed" if init.reflected else "direct"
             row["twin_coherence"] = {k: round(v, 4) for k, v in found.coherence.items()}

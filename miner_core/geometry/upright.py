@@ -219,7 +219,12 @@ def upright_cameras(
     directions: int = 1500,
     loss_scale_px: float = 2.0,
 ) -> PerspectiveInit:
-    """Level perspective cameras from a factorization: of :func:`upright_twins`, the twin with the lower
-    robust keypoint cost (the first of equal costs)."""
-    twins = upright_twins(fact, W, width, height, z=z, directions=directions, loss_scale_px=loss_scale_px)
+    """Level perspective cameras from a factorization: of :func:`upright_twins`, the cheapest
+    (:func:`cheapest_twin`)."""
+    return cheapest_twin(upright_twins(fact, W, width, height, z=z, directions=directions, loss_scale_px=loss_scale_px))
+
+
+def cheapest_twin(twins: list[tuple[float, PerspectiveInit]]) -> PerspectiveInit:
+    """Of :func:`upright_twins`' ``[(robust cost, init)]``, the init with the lower keypoint cost (the first
+    of equal costs)."""
     return min(twins, key=lambda ct: ct[0])[1]

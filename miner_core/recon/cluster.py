@@ -33,7 +33,7 @@ from miner_core.errors import InputError
 from miner_core.geometry.factorization import measurement_matrix, rigid_factorization
 from miner_core.geometry.init import initialise_cameras
 from miner_core.geometry.priors import check_camera_prior
-from miner_core.geometry.upright import upright_twins
+from miner_core.geometry.upright import cheapest_twin, upright_twins
 from miner_core.image_io import IMAGE_EXTENSIONS, read_mask
 from miner_core.mesh_io import save_mesh
 from miner_core.recon.mesh import extract_mesh
@@ -235,7 +235,7 @@ def reconstruct_cluster(
         search_here = pose_search and camera_prior == "upright"
         if search_here:
             twins = upright_twins(fact, W, width, height, z=z)
-            init = min(twins, key=lambda ct: ct[0])[1]  # what initialise_cameras(prior="upright") gives
+            init = cheapest_twin(twins)  # what initialise_cameras(prior="upright") gives
         else:
             init = initialise_cameras(fact, W, width, height, z=z, prior=camera_prior)
         cams = init.cameras
