@@ -48,7 +48,6 @@ services:
     env_file: ../deploy/shapeminer.env.example
     environment:
       PREFECT_API_URL: http://prefect:4200/api
-    volumes: [weights:/weights]
     depends_on: [prefect, db, minio, migrate]
 
   api:
@@ -64,4 +63,3 @@ volumes:
   catalogue: {}
   prefect: {}
   objects: {}
-  weights: {}

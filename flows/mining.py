@@ -71,7 +71,7 @@ def masks_task(
         return {"masks": masks_dir, "refused": [], "fallbacks": []}
     st = Settings(**settings)
     folder, refused, fallbacks = prepare_masks(
-        Path(images_dir), Path(run_dir), st.mask_method, {"model": st.isnet_model, "device": "cpu"}, st.strict
+        Path(images_dir), Path(run_dir), st.mask_method, st.mask_options(), st.strict
     )
     return {"masks": str(folder), "refused": refused, "fallbacks": fallbacks}
 

@@ -184,6 +184,7 @@ def run_suite(suite: str, out_dir: Path = Path("benchmarks"), json_path: Path | 
     """Run a suite and write ``<out_dir>/<suite>.json`` (or ``json_path``) and ``<out_dir>/<suite>.md``."""
     import miner_core.bench_acquire
     import miner_core.bench_features
+    import miner_core.bench_real
     import miner_core.bench_service
     import miner_core.bench_threshold  # noqa: F401  (register their suites)
 

@@ -120,15 +120,58 @@ def check_masks(s: Settings) -> Check:
 
     if s.mask_method not in MASKERS:
         return Check("masks", FAIL, str(UnknownNameError("mask method", s.mask_method, MASKERS.names())))
+    then = "runs will fail (strict)" if s.strict else "runs fall back to grabcut"
     if s.mask_method == "isnet" and not s.isnet_model.is_file():
-        then = "runs will fail (strict)" if s.strict else "runs fall back to grabcut"
         return Check("masks", WARN, f"IS-Net model not found at {s.isnet_model} (set SHAPEMINER_ISNET_MODEL); {then}")
-    return Check("masks", OK, f"{s.mask_method}" + (f": {s.isnet_model}" if s.mask_method == "isnet" else ""))
+    if s.mask_method == "isnet":
+        return Check("masks", OK, f"isnet: {s.isnet_model}")
+    pretrained = getattr(MASKERS.get(s.mask_method), "pretrained", None)
+    if pretrained is not None:
+        from miner_core.pretrained import MODELS, installed_path
+
+        path = installed_path(pretrained, s.weights_dir)
+        if not path.is_file():
+            return Check(
+                "masks",
+                WARN,
+                f"{s.mask_method}: not installed at {path} (`shapeminer models fetch {pretrained}`); {then}",
+            )
+        return Check("masks", OK, f"{s.mask_method} ({MODELS.get(pretrained).licence}): {path}")
+    return Check("masks", OK, s.mask_method)
+
+
+def check_models(s: Settings) -> list[Check]:
+    """One line per registered pretrained model: installed or not, its licence and digest. A missing default
+    model is a warning (the run falls back); a missing optional one is fine."""
+    from miner_core.pretrained import list_models
+
+    out = []
+    for row in list_models(s.weights_dir):
+        tag = "default" if row.default else ("opt-in" if row.opt_in else "optional")
+        if row.installed:
+            out.append(Check(f"model {row.name}", OK, f"installed, {tag}; {row.licence}; sha256 {row.sha256[:12]}"))
+        else:
+            status = WARN if row.default else OK
+            out.append(
+                Check(
+                    f"model {row.name}",
+                    status,
+                    f"not installed ({tag}; {row.licence}): `shapeminer models fetch {row.name}`",
+                )
+            )
+    return out
 
 
 def run_checks(s: Settings) -> list[Check]:
     """All checks, in report order."""
-    return [check_database(s.database_url), check_store(s), check_device(s), check_weights(s), check_masks(s)]
+    return [
+        check_database(s.database_url),
+        check_store(s),
+        check_device(s),
+        check_weights(s),
+        check_masks(s),
+        *check_models(s),
+    ]
 
 
 def settings_source(name: str) -> str:

@@ -1,4 +1,8 @@
-"""Reading images and masks from disk, with errors that name the file."""
+"""Reading images and masks from disk, with errors that name the file.
+
+Images are decoded by Pillow into upright 8-bit RGB whatever their mode (grayscale, CMYK, palette, 16-bit,
+alpha) and EXIF orientation (:func:`to_rgb`, shared with the downloader); too-small photos are refused.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 from numpy.typing import NDArray
+from PIL import Image, ImageOps
 
 from miner_core.errors import InputError
 
@@ -22,13 +27,57 @@ def read_mask(path: Path) -> NDArray[np.bool_]:
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".webp", ".bmp", ".tif", ".tiff")
 
 
-def read_rgb(path: Path) -> NDArray[np.uint8]:
-    """Read an image file as (H, W, 3) uint8 RGB; raises InputError naming the file when it cannot be decoded."""
-    data = np.fromfile(str(path), dtype=np.uint8) if Path(path).is_file() else None
-    img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data is not None and data.size else None
-    if img is None:
+MIN_SIDE = 32  # a photo with a shorter side is skipped with its reason: nothing to segment or match
+
+
+def to_rgb(im: Image.Image) -> Image.Image:
+    """A decoded Pillow image as 8-bit RGB, upright: the EXIF orientation applied; grayscale, CMYK and palette
+    converted; 16- and 32-bit integer and float images scaled from their own range (Pillow's plain convert
+    would clip them to 255); transparency composited on white."""
+    im = ImageOps.exif_transpose(im) or im
+    if im.mode in ("I;16", "I;16B", "I;16L", "I;16N", "I", "F"):
+        a = np.asarray(im, dtype=np.float64)
+        hi = 65535.0 if im.mode.startswith("I;16") else max(float(a.max()), 1.0)
+        if im.mode in ("I", "F") and a.max() <= 1.0:  # float images in [0, 1]
+            hi = 1.0
+        im = Image.fromarray(np.clip(np.round(a / hi * 255.0), 0, 255).astype(np.uint8), "L")
+    if im.mode in ("RGBA", "LA", "PA") or (im.mode == "P" and "transparency" in im.info):
+        rgba = im.convert("RGBA")
+        bg = Image.new("RGBA", rgba.size, (255, 255, 255, 255))
+        return Image.alpha_composite(bg, rgba).convert("RGB")
+    return im.convert("RGB")
+
+
+def read_rgb(path: Path, min_side: int = MIN_SIDE) -> NDArray[np.uint8]:
+    """Read an image file as (H, W, 3) uint8 RGB, upright (:func:`to_rgb`: EXIF orientation, any mode or bit
+    depth); raises InputError naming the file when it cannot be decoded or its shorter side is under
+    ``min_side`` pixels."""
+    path = Path(path)
+    if not path.is_file() or path.stat().st_size == 0:
         raise InputError(path, "missing, empty or not a decodable image")
-    return np.asarray(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
+    try:
+        with Image.open(path) as opened:
+            opened.seek(0)  # the first frame of an animation
+            opened.load()
+            rgb = np.asarray(to_rgb(opened), dtype=np.uint8)
+    except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as e:
+        raise InputError(path, f"not a decodable image ({type(e).__name__}: {e})") from None
+    if min(rgb.shape[:2]) < min_side:
+        raise InputError(path, f"too small: {rgb.shape[1]}x{rgb.shape[0]} px (minimum side {min_side})")
+    return rgb
+
+
+def image_size(path: Path) -> tuple[int, int]:
+    """(width, height) of an image file as :func:`read_rgb` returns it (after the EXIF orientation), read
+    from the header."""
+    try:
+        with Image.open(path) as im:
+            w, h = im.size
+            if im.getexif().get(0x0112, 1) in (5, 6, 7, 8):  # transposed or rotated by 90 degrees
+                w, h = h, w
+    except (OSError, ValueError, SyntaxError) as e:
+        raise InputError(path, f"not a decodable image ({type(e).__name__}: {e})") from None
+    return w, h
 
 
 def list_images(folder: Path) -> list[Path]:

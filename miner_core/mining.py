@@ -310,7 +310,8 @@ def reconstruct_one(
     try:
         res = reconstruct_cluster(base / "images", base / "out", cfg, masks_dir=base / "masks",
                                   backbone=backbone.backbone, fallbacks=fallbacks,
-                                  camera_prior=settings.camera_prior, pose_search=settings.pose_search)  # fmt: skip
+                                  camera_prior=settings.camera_prior, pose_search=settings.pose_search,
+                                  max_side=settings.recon_max_side)  # fmt: skip
     except ShapeMinerError as e:
         return {"error": str(e)}
     return {"out": str(base / "out"), "report": res.report}
@@ -336,7 +337,7 @@ def mine_sequential(
     preflight(settings.database_url, settings.store_url)
     fallbacks: list[dict[str, Any]] = []
     if masks_dir is None:
-        mask_opts = {"model": settings.isnet_model, "device": "cpu"}
+        mask_opts = settings.mask_options()
         masks_dir, _, fallbacks = prepare_masks(images_dir, run_dir, settings.mask_method, mask_opts, settings.strict)
     device = settings.resolved_device()
     g = group_folder(images_dir, mask_dir=masks_dir, backbone=settings.backbone, weights_dir=settings.weights_dir,

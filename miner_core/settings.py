@@ -37,11 +37,27 @@ class Settings(BaseSettings):
     s3_region: str | None = Field(None, description="S3 region name.")
     s3_access_key_id: str | None = Field(None, description="S3 access key; the standard AWS chain when unset.")
     s3_secret_access_key: SecretStr | None = Field(None, description="S3 secret key (masked in output).")
-    backbone: str = Field("dino_vits8", description="Feature backbone by registry name.")
-    weights_dir: Path = Field(DEFAULT_DATA_DIR / "weights", description="Local folder searched for weights.")
+    backbone: str = Field(
+        "dinov2_vits14_focus",
+        description="Feature backbone by registry name (default: the DINOv2-initialised ViT-S/14 that "
+        "`shapeminer models fetch` installs; the silhouette stand-in, logged and recorded, when it is missing).",
+    )
+    weights_dir: Path = Field(
+        DEFAULT_DATA_DIR / "weights", description="Folder of installed models (`shapeminer models fetch`)."
+    )
+    model_cache: Path | None = Field(
+        None,
+        description="Per-user download cache of pretrained models, reused after a digest check "
+        "(default: $XDG_CACHE_HOME/shapeminer/models or ~/.cache/shapeminer/models).",
+    )
     device: str = Field("auto", description="Torch device: auto, cpu, cuda or cuda:N.")
     seed: int = Field(0, description="Seed of every random choice in a run.")
-    mask_method: str = Field("isnet", description="Foreground masks: provided | isnet | saliency | grabcut.")
+    mask_method: str = Field(
+        "u2net",  # miner_core.features.masks.DEFAULT_MASK_METHOD
+        description="Foreground masks: u2net | u2netp | isnet | isnet-medium | isnet-small (AGPL-3.0, opt-in) | "
+        "saliency | grabcut | provided. u2net was chosen by IoU on real photos and a synthetic world "
+        "(benchmarks/real.md); grabcut, logged and recorded, when its model is missing.",
+    )
     isnet_model: Path = Field(
         DEFAULT_DATA_DIR / "weights" / "isnet-general-use.onnx", description="IS-Net ONNX model file."
     )
@@ -70,6 +86,13 @@ class Settings(BaseSettings):
         description="With upright cameras from keypoints, also let the silhouettes (coherence) settle the depth "
         "reversal and choose each view's pose among its keypoint hypotheses, alternated with bundle adjustment "
         "that keeps the lowest converged loss (benchmarks/geometry.md; about three reconstructions' time).",
+    )
+    recon_max_side: int = Field(
+        160,
+        ge=16,
+        le=4096,
+        description="Resize policy of reconstruction: masks (and cameras, keypoints) are resized so that the longer "
+        "side is at most this many pixels (aspect kept); cameras are written in each image's own pixel frame.",
     )
     strict: bool = Field(False, description="Fail instead of falling back (backbone weights or IS-Net model missing).")
     api_token: SecretStr | None = Field(
@@ -125,6 +148,18 @@ class Settings(BaseSettings):
         must read the secrets from its own environment instead of getting a mask or a null over them."""
         secret = {k for k, f in type(self).model_fields.items() if SecretStr in (f.annotation, *get_args(f.annotation))}
         return self.model_dump(mode="json", exclude=secret)
+
+    def mask_options(self, device: str = "cpu") -> dict[str, Any]:
+        """What every mask method may need: the IS-Net file, the weights folder, the device."""
+        return {"model": self.isnet_model, "weights_dir": self.weights_dir, "device": device}
+
+    def model_cache_dir(self) -> Path:
+        """The pretrained-model download cache (:func:`miner_core.pretrained.default_cache_dir` when unset)."""
+        if self.model_cache is not None:
+            return self.model_cache
+        from miner_core.pretrained import default_cache_dir
+
+        return default_cache_dir()
 
     def resolved_device(self) -> str:
         """The torch device string to use: ``auto`` becomes ``cuda`` when CUDA is present, else ``cpu``."""

@@ -13,7 +13,9 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from PIL import Image, ImageOps
+from PIL import Image
+
+from miner_core.image_io import to_rgb
 
 MAGIC = {
     "jpeg": (b"\xff\xd8\xff",),
@@ -69,13 +71,7 @@ def decode(data: bytes, min_side: int = 64, max_pixels: int = 40_000_000, max_si
         raise Refused(f"cannot decode {fmt.upper()} ({type(e).__name__}: {e})") from None
     rotated = opened.getexif().get(0x0112, 1) not in (0, 1)
     unchanged = fmt == "jpeg" and opened.mode == "RGB" and not rotated
-    im: Image.Image = ImageOps.exif_transpose(opened) or opened
-    if im.mode in ("RGBA", "LA") or (im.mode == "P" and "transparency" in im.info):
-        rgba = im.convert("RGBA")
-        bg = Image.new("RGBA", rgba.size, (255, 255, 255, 255))
-        im = Image.alpha_composite(bg, rgba).convert("RGB")
-    else:
-        im = im.convert("RGB")
+    im = to_rgb(opened)
     if min(im.size) < min_side:
         raise Refused(f"too small: {im.size[0]}x{im.size[1]} (minimum side {min_side})")
     if max_side is not None and max(im.size) > max_side:

@@ -173,6 +173,16 @@ class ClusterKeypoints:
 
 
 @torch.inference_mode()
+def fitting_stride(stride: int, patch: int, size: int) -> int:
+    """``stride`` when it divides both the patch and ``size - patch``; else the divisor of the patch that
+    does, nearest to ``stride`` in ratio (the larger on a tie): DINO's stride 4 of patch 8 becomes 7 for a
+    patch of 14 at 224 px (a 31 x 31 grid, as dense as 4 of 8 relative to the patch)."""
+    fits = [s for s in range(1, patch + 1) if patch % s == 0 and (size - patch) % s == 0]
+    if stride in fits:
+        return stride
+    return min(fits, key=lambda s: (abs(np.log(s / stride)), -s))
+
+
 def keypoints_from_backbone(
     images: Sequence[NDArray[np.uint8]],
     backbone: Backbone,
@@ -184,16 +194,10 @@ def keypoints_from_backbone(
     the images are masked first (the paper masks LAION images with IS-Net before part segmentation)."""
     cfg = cfg or CopartConfig()
     size, patch = backbone.image_size, backbone.patch_size
-    stride = cfg.stride or patch
-    if patch % stride or (size - patch) % stride:
-        log.warning(
-            "stride %d does not fit %s (patch %d, input %d px); using the patch size",
-            stride,
-            backbone.name,
-            patch,
-            size,
-        )
-        stride = patch
+    stride = fitting_stride(cfg.stride or patch, patch, size)
+    if stride != (cfg.stride or patch):
+        log.info("stride %s does not fit %s (patch %d, input %d px); using %d", cfg.stride, backbone.name, patch,
+                 size, stride)  # fmt: skip
     prepared = [resize_crop(img, size) for img in images]
     pmasks: list[NDArray[np.bool_] | None] = (
         [resize_crop(m, size, nearest=True) for m in masks] if masks is not None else [None] * len(images)

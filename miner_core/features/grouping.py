@@ -18,7 +18,7 @@ from miner_core.features.backbones import Backbone, Fallback, resolve_backbone
 from miner_core.features.cluster import ClusterConfig, ClusteringResult, cluster_embeddings
 from miner_core.features.collection import Collection, load_collection
 from miner_core.features.embed import Embeddings, embed_collection
-from miner_core.features.masks import resolve_masker
+from miner_core.features.masks import DEFAULT_MASK_METHOD, resolve_masker
 
 Progress = Callable[[str, int, int], None]
 
@@ -68,12 +68,13 @@ def collection_for(
     progress: Progress | None = None,
 ) -> tuple[Collection, list[Fallback]]:
     """Read ``folder`` with the masks ``backbone`` needs: from ``mask_dir``; else from ``mask_method`` when
-    given; else, for the stand-in (which reads silhouettes), from ``isnet`` (falling back to ``grabcut``,
+    given; else, for the stand-in (which reads silhouettes), from ``u2net`` (falling back to ``grabcut``,
     recorded); else unmasked."""
     fallbacks: list[Fallback] = []
     masker = None
     if mask_dir is None and (mask_method is not None or backbone.name == "silhouette"):
-        rm = resolve_masker(mask_method or "isnet", strict=strict, backbone=backbone, **(mask_options or {}))
+        method = mask_method or DEFAULT_MASK_METHOD
+        rm = resolve_masker(method, strict=strict, backbone=backbone, **(mask_options or {}))
         masker = rm.masker
         if rm.fallback is not None:
             fallbacks.append(rm.fallback)
@@ -104,7 +105,7 @@ def group_folder(
     With ``embeddings`` (an .npz of :class:`~miner_core.features.embed.Embeddings`), nothing is embedded.
     Otherwise the backbone is resolved (falling back to the stand-in, recorded, unless ``strict``); masks
     come from ``mask_dir``, else from ``mask_method`` when given, else -- for the stand-in, which needs
-    silhouettes -- from the mask method ``isnet`` (falling back to ``grabcut``, recorded).
+    silhouettes -- from the mask method ``u2net`` (falling back to ``grabcut``, recorded).
     """
     cfg = cluster or ClusterConfig()
     fallbacks: list[Fallback] = []

@@ -1,5 +1,12 @@
-"""Foreground masks (registry ``MASKERS``): provided, isnet, saliency, grabcut.
+"""Foreground masks (registry ``MASKERS``): provided, u2net, u2netp, isnet, isnet-medium, isnet-small,
+saliency, grabcut.
 
+  - ``u2net`` / ``u2netp`` (default ``u2net``): U^2-Net (Qin et al., Pattern Recognition 2020) as rembg
+    distributes it (Apache-2.0), installed by ``shapeminer models fetch``; rembg's preprocessing (the image
+    divided by its maximum, ImageNet mean and std, resized to 320 x 320), the fused map min-max normalised,
+    resized back and thresholded at 0.5.
+  - ``isnet-medium`` / ``isnet-small``: IS-Net as IMG.LY's ``@imgly/background-removal-data`` ships it
+    (AGPL-3.0: opt-in), with the IS-Net preprocessing below.
   - ``provided``: a folder of masks matched by file stem (``<stem>.png``, object = nonzero).
   - ``isnet``: IS-Net (Qin et al., "Highly Accurate Dichotomous Image Segmentation", ECCV 2022) as ONNX
     through onnxruntime. The model file is ``isnet-general-use.onnx`` as distributed by the rembg project
@@ -30,6 +37,7 @@ from miner_core.errors import InputError, WeightsMissingError
 from miner_core.image_io import masks_by_stem, read_mask
 from miner_core.registry import Registry
 
+DEFAULT_MASK_METHOD = "u2net"  # chosen by IoU on real photos and a synthetic world (benchmarks/real.md)
 MIN_FRACTION = 0.005
 MAX_FRACTION = 0.95
 
@@ -159,21 +167,30 @@ class SaliencyMasks:
         return _grabcut(image, init, self.iterations, None)
 
 
-@MASKERS.register("isnet")
-class ISNetMasks:
-    """IS-Net through onnxruntime (see the module docstring for the model file and preprocessing)."""
+class OnnxSaliencyMasks:
+    """A salient-object model run as ONNX through onnxruntime: the image resized to ``input_size`` square,
+    divided by its maximum, minus ``mean``, divided by ``std`` (rembg's preprocessing), NCHW float32 in; the
+    first output's first channel (the fused map) min-max normalised, resized back (bilinear) and thresholded.
 
-    name = "isnet"
-    input_size = 1024
-    mean = (0.485, 0.456, 0.406)
-    std = (1.0, 1.0, 1.0)
+    Subclasses set the model's name, size and normalisation; the model file is ``model`` when given, else
+    ``<weights_dir>/<the registry file name>`` (:mod:`miner_core.pretrained`; ``shapeminer models fetch``).
+    """
 
-    def __init__(self, model: Path | None = None, device: str = "cpu", threshold: float = 0.5, **_: Any) -> None:
-        if model is None or not Path(model).is_file():
-            raise WeightsMissingError(
-                f"IS-Net model not found at {model}: download isnet-general-use.onnx (rembg releases, from the "
-                "DIS project) and set SHAPEMINER_ISNET_MODEL to its path"
-            )
+    name = "onnx"
+    input_size = 320
+    mean: tuple[float, float, float] = (0.485, 0.456, 0.406)
+    std: tuple[float, float, float] = (0.229, 0.224, 0.225)
+    pretrained: str | None = None  # the miner_core.pretrained entry whose file it runs
+
+    def __init__(
+        self,
+        model: Path | None = None,
+        device: str = "cpu",
+        threshold: float = 0.5,
+        weights_dir: Path | None = None,
+        **_: Any,
+    ) -> None:
+        model = self._model_file(model, weights_dir)
         import onnxruntime as ort
 
         providers = (
@@ -184,8 +201,23 @@ class ISNetMasks:
             self.session = ort.InferenceSession(str(model), providers=[p for p in providers if p in available])
         except Exception as e:  # onnxruntime raises its own exception types for a bad file
             raise InputError(model, f"not a loadable ONNX model ({e})") from None
+        self.model_file = Path(model)
         self.input_name = self.session.get_inputs()[0].name
         self.threshold = threshold
+
+    def _model_file(self, model: Path | None, weights_dir: Path | None) -> Path:
+        if self.pretrained is not None and weights_dir is not None:
+            from miner_core.pretrained import installed_path
+
+            found = installed_path(self.pretrained, Path(weights_dir))
+            if found.is_file():
+                return found
+            raise WeightsMissingError(
+                f"{self.name} model not found at {found}: run `shapeminer models fetch {self.pretrained}`"
+            )
+        if model is None or not Path(model).is_file():
+            raise WeightsMissingError(f"{self.name} model not found at {model}")
+        return Path(model)
 
     def predict(self, image: NDArray[np.uint8]) -> NDArray[np.float32]:
         """(H, W, 3) uint8 RGB -> (H, W) float32 foreground probability in [0, 1]."""
@@ -201,6 +233,58 @@ class ISNetMasks:
 
     def __call__(self, image: NDArray[np.uint8], file: str) -> NDArray[np.bool_]:
         return np.asarray(self.predict(image) > self.threshold)
+
+
+@MASKERS.register("isnet")
+class ISNetMasks(OnnxSaliencyMasks):
+    """IS-Net from the file ``model`` (the setting ``SHAPEMINER_ISNET_MODEL``; module docstring)."""
+
+    name = "isnet"
+    input_size = 1024
+    std = (1.0, 1.0, 1.0)
+
+    def _model_file(self, model: Path | None, weights_dir: Path | None) -> Path:
+        if model is None or not Path(model).is_file():
+            raise WeightsMissingError(
+                f"IS-Net model not found at {model}: download isnet-general-use.onnx (rembg releases, from the "
+                "DIS project) and set SHAPEMINER_ISNET_MODEL to its path, or use `shapeminer models fetch` for "
+                "u2net / u2netp"
+            )
+        return Path(model)
+
+
+@MASKERS.register("u2net")
+class U2NetMasks(OnnxSaliencyMasks):
+    """U^2-Net (Qin et al. 2020), rembg's ``u2net.onnx``: 320 x 320, ImageNet mean and std."""
+
+    name = "u2net"
+    pretrained = "u2net"
+
+
+@MASKERS.register("u2netp")
+class U2NetpMasks(OnnxSaliencyMasks):
+    """U^2-Netp, the small U^2-Net, rembg's ``u2netp.onnx``: 320 x 320, ImageNet mean and std."""
+
+    name = "u2netp"
+    pretrained = "u2netp"
+
+
+@MASKERS.register("isnet-medium")
+class ISNetMediumMasks(OnnxSaliencyMasks):
+    """IS-Net as IMG.LY ships it (``medium``; AGPL-3.0, opt-in), with the IS-Net preprocessing."""
+
+    name = "isnet-medium"
+    pretrained = "isnet-medium"
+    input_size = 1024
+    std = (1.0, 1.0, 1.0)
+
+
+@MASKERS.register("isnet-small")
+class ISNetSmallMasks(ISNetMediumMasks):
+    """IS-Net as IMG.LY ships it (``small``; AGPL-3.0, opt-in), with the IS-Net preprocessing."""
+
+    name = "isnet-small"
+    pretrained = "isnet-small"
 
 
 def make_masker(name: str, **options: Any) -> Masker:

@@ -24,17 +24,24 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
-from PIL import Image
 
 from miner_core.cameras import Camera
 from miner_core.errors import InputError
 from miner_core.geometry.factorization import measurement_matrix, rigid_factorization
+from miner_core.geometry.frame import (
+    pixel_scale_matrix,
+    rescale_camera,
+    shift_cameras,
+    silhouette_centre,
+    working_size,
+)
 from miner_core.geometry.init import initialise_cameras
 from miner_core.geometry.priors import check_camera_prior
 from miner_core.geometry.upright import cheapest_twin, upright_twins
-from miner_core.image_io import IMAGE_EXTENSIONS, read_mask
+from miner_core.image_io import IMAGE_EXTENSIONS, image_size, read_mask
 from miner_core.mesh_io import save_mesh
 from miner_core.recon.mesh import extract_mesh
 from miner_core.recon.optimize import ReconConfig, reconstruct
@@ -98,8 +105,7 @@ def load_cluster(
             raise InputError(src, 'every image entry needs a "file"')
         stem = Path(str(entry["file"])).stem
         img_path = _find(folder, stem, IMAGE_EXTENSIONS, "image")
-        with Image.open(img_path) as im:
-            wh = im.size
+        wh = image_size(img_path)
         if size is None:
             size = wh
         elif wh != size:
@@ -147,13 +153,17 @@ def reconstruct_cluster(
     fallbacks: list[dict[str, Any]] | None = None,
     camera_prior: str = "upright",
     pose_search: bool = True,
+    max_side: int | None = 160,
 ) -> ClusterOutputs:
     """Reconstruct one cluster and write its outputs to ``out`` (see the module docstring). ``backbone``
     (a :class:`~miner_core.features.backbones.Backbone`) is needed when neither file is given.
     ``camera_prior`` (:data:`~miner_core.geometry.priors.CAMERA_PRIORS`) shapes the cameras initialised from
     keypoints; with ``pose_search`` and the upright prior, the silhouettes also settle the depth reversal and
     choose the views' poses among their keypoint hypotheses, alternated with the bundle adjustment
-    (:mod:`miner_core.recon.pose_search`)."""
+    (:mod:`miner_core.recon.pose_search`). Resize policy: the reconstruction works on the masks resized so
+    that the longer side is at most ``max_side`` pixels (None: as they are; cameras and keypoints are mapped
+    with :func:`~miner_core.geometry.frame.pixel_scale_matrix`), and writes cameras in each image's own pixel
+    frame."""
     if cameras_file is not None and keypoints_file is not None:
         raise InputError("--cameras/--keypoints", "give at most one of them")
     check_camera_prior(camera_prior, "--camera-prior")
@@ -195,18 +205,32 @@ def reconstruct_cluster(
         keypoints_listing = listing if keypoints_file is not None else None
     init_info: dict[str, Any] = {}
     search_here = False
+    centre: NDArray[np.float64] | None = None
+    full_w, full_h = width, height
+    width, height = working_size(full_w, full_h, max_side)
+    to_work = pixel_scale_matrix(width / full_w, height / full_h)
+    if (width, height) != (full_w, full_h):
+        masks = [
+            np.asarray(cv2.resize(m.astype(np.float32), (width, height), interpolation=cv2.INTER_AREA) >= 0.5)
+            for m in masks
+        ]
     if cameras_file is not None:
         cams = [
             Camera(
                 R=_matrix(e, "R", (3, 3), src),
                 t=_matrix(e, "t", (3,), src),
-                K=_matrix(e, "K", (3, 3), src),
+                K=to_work @ _matrix(e, "K", (3, 3), src),
                 width=width,
                 height=height,
             )
             for e in listing["images"]
         ]
         init_info["source"] = "cameras"
+        # the field is a cube around the world origin: put the origin where the cameras look at the object
+        # (a calibration rig's origin may lie at the object's foot or beside it); written back undone
+        centre = silhouette_centre(masks, cams)
+        cams = shift_cameras(cams, centre)
+        init_info["recentred_origin"] = centre.tolist()
     else:
         assert keypoints_listing is not None
         rows = []
@@ -230,6 +254,7 @@ def reconstruct_cluster(
         arr = np.asarray(rows, dtype=np.float64)
         if arr.ndim != 3 or arr.shape[2] != 2:
             raise InputError(src, "points must be [u, v] pairs or null")
+        arr = arr * to_work[[0, 1], [0, 1]] + to_work[:2, 2]  # into the working pixel frame
         W, vis = measurement_matrix(arr)
         fact = rigid_factorization(W, vis, names=stems, seed=cfg.seed)
         search_here = pose_search and camera_prior == "upright"
@@ -269,12 +294,18 @@ def reconstruct_cluster(
     fm = extract_mesh(res.field, masks, res.cameras)
     err = reprojection_error(res.field, masks, res.cameras, fm.ious, loss=image_loss)
     t_mesh = time.perf_counter() - t1
+    mesh, out_cams = fm.mesh, res.cameras
+    if centre is not None:  # back into the frame of the given cameras
+        mesh = mesh.copy()
+        mesh.apply_translation(centre)
+        out_cams = shift_cameras(res.cameras, -centre)
+    out_cams = [rescale_camera(c, full_w, full_h) for c in out_cams]  # each image's own pixel frame
     out.mkdir(parents=True, exist_ok=True)
-    ply = save_mesh(fm.mesh, out / "mesh.ply")
-    glb = save_mesh(fm.mesh, out / "mesh.glb")
+    ply = save_mesh(mesh, out / "mesh.ply")
+    glb = save_mesh(mesh, out / "mesh.glb")
     cams_json = out / "cameras.json"
     cams_json.write_text(
-        json.dumps({"images": [{"file": s, **c.to_json()} for s, c in zip(stems, res.cameras, strict=True)]}, indent=1)
+        json.dumps({"images": [{"file": s, **c.to_json()} for s, c in zip(stems, out_cams, strict=True)]}, indent=1)
     )
     report = {
         "images": [
@@ -289,6 +320,8 @@ def reconstruct_cluster(
         },
         "init": init_info,
         "timings_s": {"init": t_init, "optimise": res.seconds, "mesh_and_score": t_mesh},
+        "working_size": [width, height],
+        "image_size": [full_w, full_h],
         "device": res.device,
         "settings": asdict(cfg),
     }

@@ -112,7 +112,7 @@ def test_cluster_falls_back_and_records(world: Path, tmp_path: Path) -> None:
     assert r.returncode == 0, r.stderr
     data = json.loads(out.read_text())
     used = {(f["component"], f["requested"], f["used"]) for f in data["fallbacks"]}
-    assert used == {("backbone", "dino_vitb16", "silhouette"), ("masks", "isnet", "grabcut")}
+    assert used == {("backbone", "dino_vitb16", "silhouette"), ("masks", "u2net", "grabcut")}
     assert "warning" in r.stderr
 
 

@@ -154,15 +154,17 @@ class TestISNet:
 
 
 def test_mask_registry() -> None:
-    assert MASKERS.names() == ["grabcut", "isnet", "provided", "saliency"]
-    with pytest.raises(UnknownNameError, match="valid names: grabcut, isnet, provided, saliency"):
-        make_masker("u2net")
+    names = ["grabcut", "isnet", "isnet-medium", "isnet-small", "provided", "saliency", "u2net", "u2netp"]
+    assert MASKERS.names() == names
+    with pytest.raises(UnknownNameError, match="valid names: " + ", ".join(names)):
+        make_masker("rembg")
 
 
 class TestBackboneRegistry:
     def test_names(self) -> None:
         assert BACKBONES.names() == sorted(
-            ["dino_vits8", "dino_vits16", "dino_vitb8", "dino_vitb16", "dinov2_vits14", "dinov2_vitb14", "silhouette"]
+            ["dino_vits8", "dino_vits16", "dino_vitb8", "dino_vitb16", "dinov2_vits14", "dinov2_vitb14",
+             "dinov2_vits14_focus", "silhouette"]
         )
         with pytest.raises(UnknownNameError, match="silhouette"):
             resolve_backbone("resnet50")
