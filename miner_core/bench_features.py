@@ -4,7 +4,9 @@ Figures: clustering NMI / ARI on a seeded synthetic world with the weights-free 
 without augmentation pooling, at several thresholds (the layout of the paper's Table 3) and with the
 automatic sweep; the oracle ablations (co-part keypoints from part-mask features; clustering of a known
 mixture); clustering seconds and peak memory for 1k, 10k and 100k embeddings of 1152 dimensions (each in
-its own process, so that peak memory is that size's own); embedding throughput on CPU.
+its own process, so that peak memory is that size's own); embedding throughput on CPU. The same table,
+co-part keypoint recovery (true part anchors within 5 % of the image) and throughput for the DINOv2-
+initialised backbone when it is installed (``shapeminer models fetch``), beside the stand-in's.
 """
 
 from __future__ import annotations
@@ -65,11 +67,12 @@ def _world(tmp: Path, seed: int) -> Any:
     return load_scene(tmp / f"w{seed}")
 
 
-def _clustering_table(scene: Any) -> dict[str, Any]:
+def _clustering_table(scene: Any, backbone: Any = None) -> dict[str, Any]:
     from miner_core.features.collection import load_collection
     from miner_core.features.embed import embed_collection
     from miner_core.features.standin import SilhouetteBackbone
 
+    backbone = backbone if backbone is not None else SilhouetteBackbone()
     col = load_collection(scene.root / "images", scene.root / "masks")
     truth = {Path(im.file).name: im.instance for im in scene.truth.images}
     y = [truth[n] for n in col.names]
@@ -77,7 +80,7 @@ def _clustering_table(scene: Any) -> dict[str, Any]:
     seconds: dict[str, float] = {}
     for aug in (0, 10):
         t0 = time.perf_counter()
-        emb = embed_collection(col, SilhouetteBackbone(), aug, seed=0)
+        emb = embed_collection(col, backbone, aug, seed=0)
         seconds[f"augmentations_{aug}"] = round(time.perf_counter() - t0, 2)
         key = "with_augmentation" if aug else "without_augmentation"
         table = {}
@@ -121,19 +124,52 @@ def _copart_oracle(scene: Any, fixed_k: bool, patch: int, stride: int) -> dict[s
     return {"share_within_5pct": round(hits / max(total, 1), 4), "visible_parts": total, "instances": per}
 
 
+def _copart_backbone(scene: Any, backbone: Any) -> dict[str, Any]:
+    """Co-part keypoints from a real backbone on each instance's images (true masks): the share of visible
+    true part anchors with a keypoint within 5 % of the image size (the oracle's figure, same scorer)."""
+    from miner_core.features.copart import keypoints_from_backbone
+    from miner_core.image_io import read_mask, read_rgb
+    from miner_core.synthetic.oracle_features import keypoint_recovery
+
+    hits, total, per = 0.0, 0, []
+    t0 = time.perf_counter()
+    n_img = 0
+    for inst in scene.truth.instances:
+        ims = scene.images_of(inst.id)
+        kp = keypoints_from_backbone([read_rgb(scene.path(i.file)) for i in ims], backbone,
+                                     [read_mask(scene.path(i.mask)) for i in ims])  # fmt: skip
+        n_img += len(ims)
+        share, n = keypoint_recovery(kp.points, scene, ims, tolerance=0.05 * scene.size)
+        hits += share * n
+        total += n
+        per.append({"instance": inst.id, "family": inst.family, "share": round(share, 3),
+                    "segments": kp.copart.n_segments})  # fmt: skip
+    return {"share_within_5pct": round(hits / max(total, 1), 4), "visible_parts": total, "instances": per,
+            "seconds_per_image": round((time.perf_counter() - t0) / max(n_img, 1), 3)}  # fmt: skip
+
+
 @SUITES.register("features")
 def bench_features() -> dict[str, Any]:
     """See the module docstring."""
     import torch
 
+    from miner_core.errors import WeightsMissingError
     from miner_core.features.embed import embed_arrays
     from miner_core.features.standin import SilhouetteBackbone
-    from miner_core.features.vit import SPECS, ViTBackbone
+    from miner_core.features.vit import SPECS, ViTBackbone, load_backbone
+    from miner_core.settings import get_settings
     from miner_core.synthetic.oracle_features import mixture_embeddings
 
+    try:
+        dinov2: Any = load_backbone("dinov2_vits14_focus", weights_dir=get_settings().weights_dir, allow_download=False)
+    except WeightsMissingError:
+        dinov2 = None
     with tempfile.TemporaryDirectory() as tmp:
         scene = _world(Path(tmp), seed=21)
         table = _clustering_table(scene)
+        dtable = _clustering_table(scene, dinov2) if dinov2 is not None else None
+        dcopart = _copart_backbone(scene, dinov2) if dinov2 is not None else None
+        scopart = _copart_backbone(scene, SilhouetteBackbone())
         # the co-part oracle on two grids of the 128 px images: 2 px cells (the algorithm, nearly free of
         # grid quantisation) and 4 px cells at stride 2 (what ViT-S/8 at stride 4 gives on a 224 px input)
         copart_k = _copart_oracle(scene, True, 2, 1)
@@ -149,7 +185,10 @@ def bench_features() -> dict[str, Any]:
     masks = [np.pad(np.ones((150, 120), bool), ((37, 37), (52, 52))) for _ in range(8)]
     vit = ViTBackbone(SPECS["dino_vits8"]).eval()
     through: dict[str, Any] = {"device": "cpu", "threads": torch.get_num_threads()}
-    for name, bb, n_aug in (("silhouette", SilhouetteBackbone(), 10), ("dino_vits8", vit, 1)):
+    timed: list[tuple[str, Any, int]] = [("silhouette", SilhouetteBackbone(), 10), ("dino_vits8", vit, 1)]
+    if dinov2 is not None:
+        timed.append(("dinov2_vits14_focus", dinov2, 10))
+    for name, bb, n_aug in timed:
         t0 = time.perf_counter()
         embed_arrays(imgs, bb, n_aug, masks, batch_size=8)
         dt = time.perf_counter() - t0
@@ -166,11 +205,20 @@ def bench_features() -> dict[str, Any]:
         "cluster_seconds": {str(r["n"]): r["seconds"] for r in scale},
         "cluster_peak_rss_mib": {str(r["n"]): r["peak_rss_mib"] for r in scale},
         "embedding": through,
+        "dinov2_nmi_auto_with_augmentation": dtable["with_augmentation"]["auto"]["nmi"] if dtable else None,
+        "dinov2_nmi_auto_without_augmentation": dtable["without_augmentation"]["auto"]["nmi"] if dtable else None,
+        "standin_copart_share_within_5pct": scopart["share_within_5pct"],
+        "dinov2_copart_share_within_5pct": dcopart["share_within_5pct"] if dcopart else None,
+        "dinov2_copart_seconds_per_image": dcopart["seconds_per_image"] if dcopart else None,
         "peak_rss_mib": round(_peak_rss_mib(), 1),
     }
     return {
         "summary": summary,
         "table3": {k: table[k] for k in ("without_augmentation", "with_augmentation")},
+        "table3_dinov2": {k: dtable[k] for k in ("without_augmentation", "with_augmentation")} if dtable else None,
+        "embedding_seconds_dinov2": dtable["embedding_seconds"] if dtable else None,
+        "copart_dinov2": dcopart,
+        "copart_standin": scopart,
         "embedding_seconds": table["embedding_seconds"],
         "world": {"images": table["images"], "instances": table["instances"], "seed": 21},
         "copart_oracle": {
