@@ -140,6 +140,28 @@ def _rotation_error(cams_json: Path, stems: list[str], truth: dict[str, Camera])
     }
 
 
+def track_residuals(points: NDArray[np.float64], cameras: list[Camera]) -> list[dict[str, Any]]:
+    """How consistent keypoint tracks are with a rigid object: each track ``points[:, k]`` (F, K, 2; NaN =
+    unseen) seen in 3 or more views is triangulated from the true ``cameras`` (linear DLT), and its
+    reprojection residuals (pixels) are summarised. A rigid 3D point gives about a pixel."""
+    rows = []
+    for k in range(points.shape[1]):
+        seen = np.nonzero(np.isfinite(points[:, k]).all(1))[0]
+        if len(seen) < 3:
+            continue
+        A = []
+        for f in seen:
+            P = cameras[f].K @ np.hstack([cameras[f].R, cameras[f].t[:, None]])
+            u, v = points[f, k]
+            A += [u * P[2] - P[0], v * P[2] - P[1]]
+        X = np.linalg.svd(np.asarray(A))[2][-1]
+        X = X[:3] / X[3]
+        r = [float(np.linalg.norm(cameras[f].project(X[None]).uv[0] - points[f, k])) for f in seen]
+        rows.append({"track": k, "views": len(seen), "median_px": round(float(np.median(r)), 2),
+                     "max_px": round(float(np.max(r)), 2)})  # fmt: skip
+    return rows
+
+
 @SUITES.register("real")
 def bench_real(backbone: str = "dinov2_vits14_focus", iters: int = 800) -> dict[str, Any]:
     """The real-photo suite (module docstring)."""
@@ -187,6 +209,11 @@ def bench_real(backbone: str = "dinov2_vits14_focus", iters: int = 800) -> dict[
                                  backbone=rb.backbone, camera_prior=st.camera_prior, pose_search=st.pose_search,
                                  max_side=st.recon_max_side)  # fmt: skip
         init = rc.report["init"]
+        from miner_core.features.copart import keypoints_from_backbone
+        from miner_core.image_io import read_rgb
+
+        kp = keypoints_from_backbone([read_rgb(p) for p in images], rb.backbone, masks)
+        tracks = track_residuals(kp.points, cams)
         used = [Path(e["file"]).stem for e in rc.report["images"]]
         out["no_cameras"] = {
             "backbone": rb.backbone.name,
@@ -194,6 +221,8 @@ def bench_real(backbone: str = "dinov2_vits14_focus", iters: int = 800) -> dict[
             **_f1(load_mesh(rc.mesh_ply), hull, align=True),
             "rotation_error": _rotation_error(rc.cameras_json, used, truth),
             "views_used": len(used),
+            "keypoint_tracks_under_true_cameras": tracks,
+            "keypoint_track_median_residual_px": float(np.median([t["median_px"] for t in tracks])) if tracks else None,
             "left_out": init.get("left_out", []),
             "reprojection_loss": rc.report["cluster"]["reprojection_loss"],
             "seconds": round(time.perf_counter() - t0, 1),
@@ -212,6 +241,7 @@ def bench_real(backbone: str = "dinov2_vits14_focus", iters: int = 800) -> dict[
         "ratio_no_cameras_to_hull": out["no_cameras"]["f1"] / max(hull_self, 1e-9),
         "f1_hull_vs_itself_aligned": hull_self,
         "rotation_error_no_cameras_median_deg": out["no_cameras"]["rotation_error"]["median_deg"],
+        "copart_track_median_residual_px": out["no_cameras"]["keypoint_track_median_residual_px"],
         "backbone": out["no_cameras"]["backbone"],
         "peak_rss_mib": round(_peak_rss_mib(), 1),
     }

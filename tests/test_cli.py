@@ -103,6 +103,8 @@ def test_doctor(tmp_path: Path) -> None:
     r = run("doctor", env=env)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "sekrit" not in r.stdout and "database" in r.stdout and "reachable" in r.stdout
-    assert "dino_deitsmall8_pretrain.pth" in r.stdout  # says which file to put where
+    out = " ".join(r.stdout.split())  # rich wraps long lines
+    assert "shapeminer models fetch dinov2_vits14_focus" in out  # says what to do
+    assert "model isnet-medium" in out and "AGPL-3.0" in out  # every model with its licence
     r = run("doctor", env={**env, "SHAPEMINER_DATABASE_URL": "postgresql+psycopg://postgres@127.0.0.1:1/test"})
     assert r.returncode == 1 and "FAIL database" in r.stdout

@@ -72,11 +72,15 @@ def test_s3_endpoint_down() -> None:
 
 def test_weights(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch"))
-    missing = check_weights(Settings(weights_dir=tmp_path))
+    missing = check_weights(Settings(weights_dir=tmp_path))  # the default: installed by `models fetch`
     assert missing.status == WARN
-    assert "dino_deitsmall8_pretrain.pth" in missing.detail and str(tmp_path) in missing.detail
-    (tmp_path / "dino_deitsmall8_pretrain.pth").write_bytes(b"x")
+    assert "shapeminer models fetch dinov2_vits14_focus" in missing.detail and str(tmp_path) in missing.detail
+    (tmp_path / "dinov2_vits14_focus.pth").write_bytes(b"x")
     assert check_weights(Settings(weights_dir=tmp_path)).status == OK
+    official = check_weights(Settings(weights_dir=tmp_path, backbone="dino_vits8"))
+    assert official.status == WARN and "dino_deitsmall8_pretrain.pth" in official.detail
+    (tmp_path / "dino_deitsmall8_pretrain.pth").write_bytes(b"x")
+    assert check_weights(Settings(weights_dir=tmp_path, backbone="dino_vits8")).status == OK
     hub = tmp_path / "torch" / "hub" / "checkpoints"
     hub.mkdir(parents=True)
     (hub / "dinov2_vits14_pretrain.pth").write_bytes(b"x")
@@ -89,15 +93,35 @@ def test_weights(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 def test_masks(tmp_path: Path) -> None:
-    missing = check_masks(Settings(isnet_model=tmp_path / "isnet.onnx"))
+    missing = check_masks(Settings(mask_method="isnet", isnet_model=tmp_path / "isnet.onnx"))
     assert missing.status == WARN and "isnet.onnx" in missing.detail and "grabcut" in missing.detail
     (tmp_path / "isnet.onnx").write_bytes(b"x")
-    assert check_masks(Settings(isnet_model=tmp_path / "isnet.onnx")).status == OK
+    assert check_masks(Settings(mask_method="isnet", isnet_model=tmp_path / "isnet.onnx")).status == OK
     assert check_masks(Settings(mask_method="grabcut")).status == OK
-    unknown = check_masks(Settings(mask_method="u2net"))
-    assert unknown.status == FAIL and "provided" in unknown.detail
+    unknown = check_masks(Settings(mask_method="rembg"))
+    assert unknown.status == FAIL and "provided" in unknown.detail and "u2net" in unknown.detail
+    # the default (u2net) is a registered model: missing until `models fetch`, then named with its licence
+    default = check_masks(Settings(weights_dir=tmp_path))
+    assert default.status == WARN and "shapeminer models fetch u2net" in default.detail
+    (tmp_path / "u2net.onnx").write_bytes(b"x")
+    ok = check_masks(Settings(weights_dir=tmp_path))
+    assert ok.status == OK and "Apache-2.0" in ok.detail
+
+
+def test_models_listed_with_licences(tmp_path: Path) -> None:
+    from miner_core.doctor import check_models
+    from miner_core.pretrained import MODELS
+
+    checks = {c.name: c for c in check_models(Settings(weights_dir=tmp_path))}
+    assert set(checks) == {f"model {n}" for n in MODELS.names()}
+    assert checks["model u2net"].status == WARN  # a missing default
+    assert checks["model isnet-medium"].status == OK and "AGPL-3.0" in checks["model isnet-medium"].detail
+    assert "opt-in" in checks["model isnet-medium"].detail
 
 
 def test_run_checks_order(tmp_path: Path) -> None:
     s = Settings(database_url=f"sqlite:///{tmp_path}/c.db", store_url=f"file://{tmp_path}/s", device="cpu")
-    assert [c.name for c in run_checks(s)] == ["database", "store", "device", "backbone", "masks"]
+    from miner_core.pretrained import MODELS
+
+    models = [f"model {n}" for n in MODELS.names()]
+    assert [c.name for c in run_checks(s)] == ["database", "store", "device", "backbone", "masks", *models]

@@ -18,7 +18,8 @@ def test_defaults_are_embedded(monkeypatch: pytest.MonkeyPatch) -> None:
     assert s.database_url == "sqlite:///shapeminer-data/catalogue.db"
     assert s.store_url == "file://shapeminer-data/store"
     assert s.weights_dir == Path("shapeminer-data/weights")
-    assert s.device == "auto" and s.backbone == "dino_vits8" and s.s3_endpoint_url is None
+    assert s.device == "auto" and s.backbone == "dinov2_vits14_focus" and s.s3_endpoint_url is None
+    assert s.mask_method == "u2net" and s.recon_max_side == 160 and s.model_cache is None
 
 
 def test_env_prefix(monkeypatch: pytest.MonkeyPatch) -> None:
