@@ -26,7 +26,9 @@ def test_demo_small(tmp_path: Path) -> None:
     out = tmp_path / "demo"
     r = run("demo", "--out", str(out), "--shapes", "2", "--views", "6", "--size", "64", "--iters", "100", env=env)
     assert r.returncode == 0, r.stderr[-3000:]
-    assert "stand-in `silhouette` is in use" in r.stdout and "dino_deitsmall8_pretrain.pth" in r.stdout
+    out_text = " ".join(r.stdout.split())
+    assert "stand-in `silhouette` is in use" in out_text and "shapeminer models fetch" in out_text
+    assert "masks: the world's true silhouettes (provided)" in out_text
     summary = json.loads((out / "summary.json").read_text())
     manifest = json.loads((out / "manifest.json").read_text())
     scene = load_scene(out / "world")
