@@ -33,7 +33,14 @@ from sklearn.cluster import KMeans
 from miner_core.errors import InputError
 from miner_core.features.backbones import Backbone
 from miner_core.features.grid import cell_centres
-from miner_core.features.preprocess import resize_crop, to_original, to_tensor
+from miner_core.features.preprocess import (
+    box_to_original,
+    crop_box,
+    object_box,
+    resize_crop,
+    to_original,
+    to_tensor,
+)
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +59,12 @@ class CopartConfig:
         n_keep: segments kept (the keypoints per image).
         min_cells: fewest cells of a segment in an image for it to give a keypoint there.
         layer, facet, stride: which dense features of the backbone (DINO ViT-S/8: last layer, key, stride 4).
+        object_crop: with masks, each image enters the backbone as the square around its silhouette (plus
+            ``crop_margin`` of its size each side, padded where it leaves the photo) instead of the centre crop
+            of the whole photo: a small object in a large or non-square photo keeps its patches, and no part
+            of it is cropped away. None (default): on for the ViTs, off for the silhouette stand-in (chosen on
+            world seed 11, 6 x 8 views at 128 px: parts recovered within 5 % 0.341 -> 0.416 for
+            dinov2_vits14_focus, 0.422 -> 0.335 for the stand-in, whose descriptors read the whole frame).
         seed: k-means seed.
     """
 
@@ -66,6 +79,8 @@ class CopartConfig:
     layer: int = -1
     facet: str = "key"
     stride: int | None = 4
+    object_crop: bool | None = None
+    crop_margin: float = 0.1
     seed: int = 0
 
 
@@ -198,10 +213,17 @@ def keypoints_from_backbone(
     if stride != (cfg.stride or patch):
         log.info("stride %s does not fit %s (patch %d, input %d px); using %d", cfg.stride, backbone.name, patch,
                  size, stride)  # fmt: skip
-    prepared = [resize_crop(img, size) for img in images]
-    pmasks: list[NDArray[np.bool_] | None] = (
-        [resize_crop(m, size, nearest=True) for m in masks] if masks is not None else [None] * len(images)
-    )
+    crop = cfg.object_crop if cfg.object_crop is not None else backbone.name != "silhouette"
+    boxes = [object_box(m, cfg.crop_margin) for m in masks] if masks is not None and crop else None
+    if boxes is not None:
+        assert masks is not None
+        prepared = [crop_box(img, bx, size) for img, bx in zip(images, boxes, strict=True)]
+        pmasks: list[NDArray[np.bool_] | None] = [
+            crop_box(m, bx, size, nearest=True) for m, bx in zip(masks, boxes, strict=True)
+        ]
+    else:
+        prepared = [resize_crop(img, size) for img in images]
+        pmasks = [resize_crop(m, size, nearest=True) for m in masks] if masks is not None else [None] * len(images)
     feats, sals = [], []
     for b in range(0, len(prepared), batch_size):
         x = to_tensor(prepared[b : b + batch_size], pmasks[b : b + batch_size])
@@ -212,5 +234,9 @@ def keypoints_from_backbone(
     for i, img in enumerate(images):
         vis = np.isfinite(res.points[i]).all(1)
         if vis.any():
-            pts[i, vis] = to_original(res.points[i, vis], img.shape[0], img.shape[1], size)
+            pts[i, vis] = (
+                box_to_original(res.points[i, vis], boxes[i], size)
+                if boxes is not None
+                else to_original(res.points[i, vis], img.shape[0], img.shape[1], size)
+            )
     return ClusterKeypoints(pts, res)

@@ -85,3 +85,49 @@ def to_original(uv: NDArray[np.float64], height: int, width: int, size: int) -> 
     out[:, 0] = (out[:, 0] + x0 + 0.5) / sx - 0.5
     out[:, 1] = (out[:, 1] + y0 + 0.5) / sy - 0.5
     return out
+
+
+def object_box(mask: NDArray[np.bool_], margin: float = 0.1) -> tuple[int, int, int]:
+    """A square box around the silhouette: ``(left, top, side)`` in pixels (the box covers pixel columns
+    ``left .. left + side - 1``; it may reach outside the image), centred on the silhouette's bounding box,
+    its side the longer side of that box plus ``margin`` of it on each side. The whole image's square for an
+    empty mask."""
+    ys, xs = np.nonzero(mask)
+    h, w = mask.shape
+    if len(xs) == 0:
+        side = max(h, w)
+        return (w - side) // 2, (h - side) // 2, side
+    bw, bh = int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1)
+    side = max(2, round(max(bw, bh) * (1 + 2 * margin)))
+    cx, cy = (xs.min() + xs.max() + 1) / 2.0, (ys.min() + ys.max() + 1) / 2.0
+    return round(cx - side / 2), round(cy - side / 2), side
+
+
+def crop_box(img: NDArray, box: tuple[int, int, int], size: int, nearest: bool = False) -> NDArray:
+    """The square ``box`` (:func:`object_box`) of ``img`` (H, W[, C]) resized to (size, size[, C]); outside the
+    image it is filled with the ImageNet mean colour (images) or False (boolean masks)."""
+    left, top, side = box
+    h, w = img.shape[:2]
+    fill: object = False if img.dtype == bool else MEAN_RGB_U8
+    out = np.empty((side, side, *img.shape[2:]), dtype=img.dtype)
+    out[...] = fill
+    y0, x0 = max(top, 0), max(left, 0)
+    y1, x1 = min(top + side, h), min(left + side, w)
+    if y1 > y0 and x1 > x0:
+        out[y0 - top : y1 - top, x0 - left : x1 - left] = img[y0:y1, x0:x1]
+    if side == size:
+        return out
+    interp = cv2.INTER_NEAREST if nearest else (cv2.INTER_AREA if side > size else cv2.INTER_LINEAR)
+    src = out.astype(np.uint8) if img.dtype == bool else out
+    r = cv2.resize(src, (size, size), interpolation=interp)
+    return r.astype(bool) if img.dtype == bool else r
+
+
+def box_to_original(uv: NDArray[np.float64], box: tuple[int, int, int], size: int) -> NDArray[np.float64]:
+    """(N, 2) model-input pixel coordinates of :func:`crop_box` -> (N, 2) original pixel coordinates (pixel
+    centres at integers in both): ``x = left + (u + 0.5) * side / size - 0.5``."""
+    left, top, side = box
+    out = np.asarray(uv, dtype=np.float64).copy()
+    out[:, 0] = left + (out[:, 0] + 0.5) * side / size - 0.5
+    out[:, 1] = top + (out[:, 1] + 0.5) * side / size - 0.5
+    return out
