@@ -72,3 +72,25 @@ def test_docker_files_match_the_package() -> None:
             assert (ROOT / "docker" / build["context"] / build["dockerfile"]).is_file()
         for env_file in [svc["env_file"]] if isinstance(svc.get("env_file"), str) else svc.get("env_file", []):
             assert (ROOT / "docker" / env_file).is_file()
+
+
+def test_images_and_install_fetch_the_default_models() -> None:
+    """Both images fetch the default models at build time into the weights folder the env example names; the
+    Makefile's install does the same through the per-user cache."""
+    env = dict(
+        ln.split("=", 1)
+        for ln in (ROOT / "deploy" / "shapeminer.env.example").read_text().splitlines()
+        if ln.strip() and not ln.startswith("#")
+    )
+    from miner_core.settings import Settings
+
+    defaults = Settings.model_fields
+    assert env["SHAPEMINER_BACKBONE"] == defaults["backbone"].default
+    assert env["SHAPEMINER_MASK_METHOD"] == defaults["mask_method"].default
+    for name in ("Dockerfile.cpu", "Dockerfile.gpu"):
+        text = (ROOT / "docker" / name).read_text()
+        assert f"ENV SHAPEMINER_WEIGHTS_DIR={env['SHAPEMINER_WEIGHTS_DIR']}" in text, name
+        assert re.search(r"^RUN .*shapeminer models fetch", text, flags=re.M), name
+    make = (ROOT / "Makefile").read_text()
+    assert re.search(r"^install: .*\bmodels\b", make, flags=re.M)
+    assert re.search(r"^\t\$\(BIN\)/shapeminer models fetch --keep-going$", make, flags=re.M)
