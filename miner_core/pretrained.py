@@ -340,7 +340,7 @@ def _convert_dinov2(onnx_file: Path, dst: Path) -> dict[str, Any]:
 
 @dataclass(frozen=True)
 class Installed:
-    """An installed model: its file, manifest and whether the file still matches the manifest's digest."""
+    """An installed model: its file and its provenance manifest (empty when the manifest is missing)."""
 
     name: str
     path: Path
