@@ -160,6 +160,9 @@ def bench_features() -> dict[str, Any]:
     from miner_core.settings import get_settings
     from miner_core.synthetic.oracle_features import mixture_embeddings
 
+    # the scale runs first: a child process starts with its parent's peak resident size on Linux, so they must
+    # be spawned before any backbone is loaded
+    scale = [_child(n) for n in (1000, 10000, 100000)]
     try:
         dinov2: Any = load_backbone("dinov2_vits14_focus", weights_dir=get_settings().weights_dir, allow_download=False)
     except WeightsMissingError:
@@ -178,7 +181,6 @@ def bench_features() -> dict[str, Any]:
     mix = mixture_embeddings(600, 1152, 30, noise=0.6, seed=0)
     mres = cluster_embeddings(mix.embeddings, ClusterConfig(min_size=5, standardize=False))
     mix_nmi = clustering_scores(mix.labels.tolist(), [int(c) if c >= 0 else None for c in mres.labels]).nmi
-    scale = [_child(n) for n in (1000, 10000, 100000)]
     # embedding throughput: forward passes per second at 224 px (random ViT-S/8 weights: speed only)
     rng = np.random.default_rng(0)
     imgs = [rng.integers(0, 255, size=(224, 224, 3), dtype=np.uint8) for _ in range(8)]
