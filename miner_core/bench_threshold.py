@@ -30,23 +30,29 @@ PAPER_THRESHOLD = 0.4
 
 
 def threshold_rows(seeds: tuple[int, ...], tmp: Path, shapes: int = 8, views: int = 10, size: int = 96,
-                   iters: int = 800) -> list[dict[str, Any]]:  # fmt: skip
-    """One row per mined shape of the worlds of ``seeds``: its loss, F1, cluster size and purity."""
+                   iters: int = 800, backbone: str | None = None) -> list[dict[str, Any]]:  # fmt: skip
+    """One row per mined shape of the worlds of ``seeds``: its loss, F1, cluster size and purity. ``backbone``:
+    the settings' default (the models of ``shapeminer models fetch``, from this process's weights folder)."""
+    from miner_core.settings import get_settings
+
+    here = get_settings()
     rows = []
     for seed in seeds:
         world = tmp / f"world_{seed}"
         generate_world(SynthConfig(shapes=shapes, views=views, size=size, seed=seed, texture_mode="mixed",
                                    junk=0.05, occluders=0.15, watermarks=0.1), world)  # fmt: skip
         st = Settings(data_dir=tmp / f"data_{seed}", database_url=f"sqlite:///{tmp}/cat_{seed}.db",
-                      store_url=f"file://{tmp}/store_{seed}", backbone="silhouette", accept_max_loss=1e9,
-                      seed=0)  # fmt: skip
+                      store_url=f"file://{tmp}/store_{seed}", backbone=backbone or here.backbone,
+                      weights_dir=here.weights_dir, accept_max_loss=1e9, seed=0)  # fmt: skip
         mine_sequential(world / "images", world / "masks", f"threshold-{seed}", st, min_size=5, iters=iters)
         manifest = export_manifest(st.database_url, st.store_url, f"threshold-{seed}", tmp / f"manifest_{seed}.json")
         score = score_manifest(manifest, load_scene(world))
+        used = next((f["used"] for f in manifest["run"]["fallbacks"] if f.get("component") == "backbone"), st.backbone)
         for c in score.clusters:
             if c.f1 is not None and c.reprojection_error is not None:
                 rows.append({"seed": seed, "cluster": c.cluster, "size": c.size, "purity": round(c.purity, 3),
-                             "family": c.family, "reprojection_loss": c.reprojection_error, "f1": c.f1})  # fmt: skip
+                             "family": c.family, "reprojection_loss": c.reprojection_error, "f1": c.f1,
+                             "backbone": used})  # fmt: skip
     return rows
 
 
@@ -64,6 +70,7 @@ def threshold_suite(out_dir: Path = Path("benchmarks")) -> dict[str, Any]:
     return {
         "summary": {
             "worlds": len(SEEDS),
+            "backbone": ", ".join(sorted({r["backbone"] for r in rows})),
             "shapes": len(rows),
             "good_shapes": choice.n_good,
             "chosen_threshold": choice.threshold,
