@@ -2,7 +2,7 @@
 
 Held-out synthetic worlds (seeds the tests and the demo do not use; mixed textures, occluders, watermarks
 and junk images, so that some clusters are impure and some reconstructions poor) are mined with the
-flow's stages (:func:`miner_core.mining.mine_sequential`, stand-in backbone, the world's masks, every shape
+flow's stages (:func:`miner_core.mining.mine_sequential`, the default backbone, the world's masks, every shape
 kept), exported as manifests and scored against the truth (:mod:`miner_core.run_scoring`). A shape is good
 when its F1@0.05 is at least 0.5; the threshold of best F0.5 is chosen
 (:func:`~miner_core.run_scoring.choose_accept_threshold`) and compared with the paper's 0.4. Writes the
