@@ -70,7 +70,7 @@ class Settings(BaseSettings):
     knn_endpoint: str = Field("https://knn.laion.ai/knn-service", description="clip-retrieval kNN service.")
     dask_address: str | None = Field(None, description="Dask scheduler for the mining tasks (tcp://host:8786).")
     accept_max_loss: float = Field(
-        0.0514,
+        0.0677,
         gt=0,
         description="A shape is accepted when its converged reprojection loss is at most this. Chosen on ground "
         "truth by `shapeminer bench --suite threshold` (best F0.5 of accepting shapes with F1 >= 0.5 on held-out "
