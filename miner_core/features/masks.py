@@ -172,8 +172,9 @@ class OnnxSaliencyMasks:
     divided by its maximum, minus ``mean``, divided by ``std`` (rembg's preprocessing), NCHW float32 in; the
     first output's first channel (the fused map) min-max normalised, resized back (bilinear) and thresholded.
 
-    Subclasses set the model's name, size and normalisation; the model file is ``model`` when given, else
-    ``<weights_dir>/<the registry file name>`` (:mod:`miner_core.pretrained`; ``shapeminer models fetch``).
+    Subclasses set the model's name, size and normalisation. A subclass with a ``pretrained`` entry runs
+    ``<weights_dir>/<that entry's file>`` (:mod:`miner_core.pretrained`; ``shapeminer models fetch``) when
+    ``weights_dir`` is given; otherwise (and for ``isnet``) the file ``model``.
     """
 
     name = "onnx"
