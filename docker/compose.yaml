@@ -1,7 +1,8 @@
 # The whole service on one host: `docker compose -f docker/compose.yaml up` (see docker/README.md first).
 # Prefect server on its own PostgreSQL database (separate from the catalogue's), the catalogue on
 # PostgreSQL, MinIO as the S3-compatible store, a CPU worker and the catalogue service (API, gallery and
-# ops page on :8000).
+# ops page on :8000), Prometheus (:9090) scraping the service's /metrics and evaluating the alerts of
+# deploy/prometheus, and Grafana (:3000) with the data source and the dashboard of deploy/grafana.
 #
 # Closed by default:
 # - every published port binds 127.0.0.1 unless the operator opts in with SHAPEMINER_PUBLISH_ADDR (the
@@ -158,7 +159,57 @@ services:
       timeout: 10s
       retries: 10
 
+  # scrapes api:8000/metrics every 15 s and evaluates deploy/prometheus/alerts.yml (docker/README.md); the
+  # folder is mounted read-only where prometheus.yml finds its rule file (`rule_files: [alerts.yml]`)
+  prometheus:
+    image: prom/prometheus:v2.55.1
+    command:
+      - --config.file=/etc/prometheus/prometheus.yml
+      - --storage.tsdb.path=/prometheus
+      - --storage.tsdb.retention.time=30d
+      - --web.console.libraries=/usr/share/prometheus/console_libraries
+      - --web.console.templates=/usr/share/prometheus/consoles
+    # no auth of its own (its admin and lifecycle APIs stay off): published on loopback by default (below),
+    # like every port; open SHAPEMINER_PUBLISH_ADDR only behind a firewall or a proxy with auth
+    ports: ["${SHAPEMINER_PUBLISH_ADDR:-127.0.0.1}:9090:9090"]
+    volumes:
+      - ../deploy/prometheus:/etc/prometheus:ro
+      - prometheus:/prometheus
+    depends_on:
+      api: {condition: service_healthy}
+    healthcheck:
+      test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:9090/-/ready"]  # busybox wget, no curl
+      interval: 10s
+      timeout: 5s
+      retries: 10
+
+  # the Prometheus data source and the "Shape Miner operations" dashboard, provisioned read-only; sign-in
+  # required (admin / GRAFANA_ADMIN_PASSWORD), no anonymous access, no sign-up
+  grafana:
+    image: grafana/grafana:11.3.1
+    environment:
+      # the admin's password when the volume is first created (later: `grafana cli admin reset-admin-password`)
+      GF_SECURITY_ADMIN_PASSWORD: "${GRAFANA_ADMIN_PASSWORD:?set GRAFANA_ADMIN_PASSWORD (docker/README.md)}"
+      GF_AUTH_ANONYMOUS_ENABLED: "false"
+      GF_USERS_ALLOW_SIGN_UP: "false"
+      GF_ANALYTICS_REPORTING_ENABLED: "false"
+      GF_ANALYTICS_CHECK_FOR_UPDATES: "false"
+    ports: ["${SHAPEMINER_PUBLISH_ADDR:-127.0.0.1}:3000:3000"]
+    volumes:
+      - ../deploy/grafana/provisioning:/etc/grafana/provisioning:ro
+      - ../deploy/grafana/dashboards:/var/lib/grafana/dashboards:ro
+      - grafana:/var/lib/grafana
+    depends_on:
+      prometheus: {condition: service_healthy}
+    healthcheck:
+      test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:3000/api/health"]
+      interval: 10s
+      timeout: 5s
+      retries: 10
+
 volumes:
   catalogue: {}
   prefect: {}
   objects: {}
+  prometheus: {}
+  grafana: {}

@@ -6,7 +6,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Annotated
 
@@ -18,6 +20,30 @@ from miner_core.cli import _progress, _settings, app, console, err_console, main
 from miner_core.errors import ShapeMinerError
 
 __all__ = ["app", "main"]
+
+
+@contextlib.contextmanager
+def queued(name: str, kind: str, prompt: str | None, source: str | None) -> Iterator[None]:
+    """The run ``queued`` in the catalogue from the command's start (the ephemeral Prefect API takes seconds to
+    come up before the flow starts), so that its duration is the command's wall time; when the command fails
+    before the flow started, the run is recorded failed with why instead of staying queued."""
+    from miner_core.catalogue.db import open_catalogue
+    from miner_core.catalogue.lifecycle import queue_run, record_failure
+    from miner_core.catalogue.models import Run
+    from miner_core.run_names import check_run_name
+    from miner_core.settings import get_settings
+
+    check_run_name(name)
+    factory = open_catalogue(get_settings().database_url)
+    queue_run(factory, name, kind, prompt=prompt, source=source)
+    try:
+        yield
+    except BaseException as e:
+        with factory() as s:
+            still_queued = s.query(Run.status).filter(Run.name == name).scalar() == "queued"
+        if still_queued:
+            record_failure(factory, name, "start", f"{type(e).__name__}: {e}"[:2000])
+        raise
 
 
 @app.command()
@@ -42,7 +68,7 @@ def mine(
     if (folder is None) == (prompt is None):
         raise typer.BadParameter("give exactly one of --folder, --prompt", param_hint="--folder/--prompt")
     from flows.mining import gpu_resources, mine_folder, mine_prompt, with_runner
-    from miner_core.run_names import slug
+    from miner_core.run_names import default_run_name, slug
     from miner_core.settings import get_settings
 
     address = dask or get_settings().dask_address
@@ -55,11 +81,14 @@ def mine(
         if not folder.is_dir():
             raise ShapeMinerError(f"{folder}: not a folder")
         name = name or slug(folder.resolve().name) or "folder-run"
-        summary = with_runner(mine_folder, address)(str(folder.resolve()), str(masks.resolve()) if masks else None,
-                              name, min_size, iters, resources)  # fmt: skip
+        with queued(name, "folder", None, str(folder.resolve())):
+            summary = with_runner(mine_folder, address)(str(folder.resolve()), str(masks.resolve()) if masks else None,
+                                  name, min_size, iters, resources)  # fmt: skip
     else:
         assert prompt is not None
-        summary = with_runner(mine_prompt, address)(prompt, source, num_images, name, min_size, iters, resources)
+        name = name or default_run_name(prompt)
+        with queued(name, "prompt", prompt, None):
+            summary = with_runner(mine_prompt, address)(prompt, source, num_images, name, min_size, iters, resources)
     console.print_json(json.dumps(summary))
 
 
@@ -87,7 +116,8 @@ def demo(
     with _progress() as update:
         scene = demo_world(target / "world", shapes, views, size, seed, junk, progress=update)
     err_console.print(f"mining {len(scene.truth.images)} images through the flow (run {name}) ...")
-    summary = mine_folder(str(scene.root / "images"), str(scene.root / "masks"), name, min(5, views), iters)
+    with queued(name, "folder", None, str(scene.root / "images")):
+        summary = mine_folder(str(scene.root / "images"), str(scene.root / "masks"), name, min(5, views), iters)
     manifest = export_manifest(st.database_url, st.store_url, name, target / "manifest.json")
     with _progress() as update:
         rep = demo_report(manifest, scene, target, st.accept_max_loss, progress=update)

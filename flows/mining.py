@@ -19,8 +19,9 @@ from __future__ import annotations
 
 import contextlib
 import json
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from prefect import flow, get_run_logger, task
 from prefect.cache_policies import INPUTS, TASK_SOURCE
@@ -29,6 +30,9 @@ from miner_core.errors import ShapeMinerError
 from miner_core.run_names import default_run_name
 from miner_core.run_names import run_dir as run_dir_of
 from miner_core.settings import Settings, get_settings
+
+if TYPE_CHECKING:
+    from miner_core.catalogue.lifecycle import RunTracker
 
 CACHE = INPUTS + TASK_SOURCE
 
@@ -61,6 +65,8 @@ def acquire_task(
     from miner_core.acquire.guard import HostGuard
     from miner_core.acquire.mix import MixedSearch, parse_source_mix
     from miner_core.atomic import atomic_path
+    from miner_core.catalogue.db import open_catalogue
+    from miner_core.catalogue.lifecycle import RunTracker
     from miner_core.mining import fail_run
     from miner_core.store.base import open_store
 
@@ -69,7 +75,10 @@ def acquire_task(
     search = MixedSearch(parse_source_mix(source or st.prompt_source, num_images))
     cfg = DownloadConfig(concurrency=st.download_concurrency, per_host=st.download_per_host, contact=st.contact)
     guard = HostGuard(st.download_allow_hosts.split(","))
-    rep = acquire(search.items(prompt, st), out, out / "report.json", guard, open_store(st.store_url), cfg)
+    track = RunTracker(open_catalogue(st.database_url), run_name)
+    progress = track.callback("acquire")
+    rep = acquire(search.items(prompt, st), out, out / "report.json", guard, open_store(st.store_url), cfg,
+                  progress=lambda done, counts: progress(done, max(done, num_images)))  # fmt: skip
     by_source = rep.counts_by_source()
     yields = search.yields(by_source)
     with atomic_path(out / "acquisition.json") as tmp:  # whole or not at all: filing reads it
@@ -95,30 +104,37 @@ def preflight_task(settings: dict[str, Any]) -> None:
 
 @task(cache_policy=CACHE, persist_result=True)
 def masks_task(
-    images_dir: str, masks_dir: str | None, run_dir: str, settings: dict[str, Any], fingerprint: str
+    images_dir: str, masks_dir: str | None, run_dir: str, settings: dict[str, Any], fingerprint: str, run_name: str
 ) -> dict[str, Any]:
-    """The mask folder: the provided one, or masks computed with the configured method. ``fingerprint``
-    (of the folders) is only a cache input."""
+    """The mask folder: the provided one, or masks computed with the configured method (progress written to
+    run ``run_name``). ``fingerprint`` (of the folders) is only a cache input."""
+    from miner_core.catalogue.db import open_catalogue
+    from miner_core.catalogue.lifecycle import RunTracker
     from miner_core.mining import prepare_masks
 
     if masks_dir is not None:
         return {"masks": masks_dir, "refused": [], "fallbacks": []}
     st = Settings.from_params(settings)
+    progress = RunTracker(open_catalogue(st.database_url), run_name).callback("masks")
     folder, refused, fallbacks = prepare_masks(
-        Path(images_dir), Path(run_dir), st.mask_method, st.mask_options(), st.strict
+        Path(images_dir), Path(run_dir), st.mask_method, st.mask_options(), st.strict, progress=progress
     )
     return {"masks": str(folder), "refused": refused, "fallbacks": fallbacks}
 
 
 @task(cache_policy=CACHE, persist_result=True)
 def group_task(
-    images_dir: str, masks_dir: str, settings: dict[str, Any], min_size: int, fingerprint: str
+    images_dir: str, masks_dir: str, settings: dict[str, Any], min_size: int, fingerprint: str, run_name: str
 ) -> dict[str, Any]:
-    """Embeddings and clusters of the run's images (JSON of :class:`~miner_core.features.grouping.Grouping`)."""
+    """Embeddings and clusters of the run's images (JSON of :class:`~miner_core.features.grouping.Grouping`);
+    the embedding's progress written to run ``run_name``."""
+    from miner_core.catalogue.db import open_catalogue
+    from miner_core.catalogue.lifecycle import RunTracker
     from miner_core.features.cluster import ClusterConfig
     from miner_core.features.grouping import group_folder
 
     st = Settings.from_params(settings)
+    embedded = RunTracker(open_catalogue(st.database_url), run_name).callback("group")
     g = group_folder(
         Path(images_dir),
         mask_dir=Path(masks_dir),
@@ -128,6 +144,7 @@ def group_task(
         strict=st.strict,
         cluster=ClusterConfig(min_size=min_size),
         seed=st.seed,
+        progress=lambda stage, done, total: embedded(done, total) if stage == "embed" else None,
     )
     return g.to_json()
 
@@ -176,30 +193,86 @@ def _settings_json() -> dict[str, Any]:
     return get_settings().without_secrets()
 
 
-def _body(images_dir: str, masks: str | None, name: str, source_kind: str, prompt: str | None, min_size: int,
-          iters: int, settings: dict[str, Any], resources: dict[str, float] | None) -> dict[str, Any]:  # fmt: skip
-    import dask
+def _count_images(folder: str) -> int | None:
+    """How many images ``folder`` holds (None when it cannot be listed: the masks task then says why)."""
+    from miner_core.image_io import list_images
 
-    from miner_core.mining import code_fingerprint, folder_fingerprint
+    try:
+        return len(list_images(Path(folder)))
+    except ShapeMinerError:
+        return None
+
+
+@contextlib.contextmanager
+def _lifecycle(
+    settings: dict[str, Any], name: str, source_kind: str, prompt: str | None, source: str | None
+) -> Iterator[RunTracker]:
+    """The run's row from the flow's first second (:func:`~miner_core.catalogue.lifecycle.start_run`: status
+    ``running``, the flow run's id), its heartbeat while the flow runs, and on an exception the run ``failed``
+    at the stage in progress with the reason (a stage that recorded its own failure keeps it)."""
+    from prefect.runtime import flow_run
+
+    from miner_core import __version__
+    from miner_core.catalogue.db import open_catalogue
+    from miner_core.catalogue.lifecycle import Heartbeat, RunTracker, record_failure, start_run
+
+    st = Settings.from_params(settings)
+    factory = open_catalogue(st.database_url)
+    start_run(factory, name, source_kind, prompt=prompt, source=source, settings=settings,
+              versions={"shapeminer": __version__}, flow_run_id=flow_run.id)  # fmt: skip
+    track = RunTracker(factory, name)
+    with Heartbeat(factory, name, st.heartbeat_s):
+        try:
+            yield track
+        except AcquisitionFailed:
+            raise  # recorded with each source's answer by the acquisition task
+        except BaseException as e:
+            reason = f"{type(e).__name__}: {e}"[:2000]
+            with contextlib.suppress(Exception):  # the flow's own error is the one to raise
+                record_failure(factory, name, track.current or "start", reason)
+            raise
+
+
+def _body(images_dir: str, masks: str | None, name: str, source_kind: str, prompt: str | None, min_size: int,
+          iters: int, settings: dict[str, Any], resources: dict[str, float] | None,
+          track: RunTracker) -> dict[str, Any]:  # fmt: skip
+    import dask
+    from prefect.futures import as_completed
+
+    from miner_core.mining import cluster_timings, code_fingerprint, folder_fingerprint
 
     run_dir = str(run_dir_of(settings["data_dir"], name))
     preflight_task(settings)
     # the cache key of every compute task: the folders' contents and the method code behind the tasks
     print_ = f"{folder_fingerprint(Path(images_dir), Path(masks) if masks else None)}:{code_fingerprint()}"
-    m = masks_task(images_dir, masks, run_dir, settings, print_)
-    grouping = group_task(images_dir, m["masks"], settings, min_size, print_)
+    n_images = _count_images(images_dir)
+    track.begin("masks", total=n_images)
+    m = masks_task(images_dir, masks, run_dir, settings, print_, name)
+    track.end("masks", done=(n_images or 0) - len(m["refused"]), refused=len(m["refused"]))
+    track.begin("group", total=n_images)
+    grouping = group_task(images_dir, m["masks"], settings, min_size, print_, name)
     grouping["fallbacks"] = [*m["fallbacks"], *grouping["fallbacks"]]
+    used = sum(1 for im in grouping["images"] if not im.get("skipped"))
+    track.end("group", done=used, total=len(grouping["images"]), clusters_found=len(grouping["clusters"]))
+    track.begin("reconstruct", total=len(grouping["clusters"]), unit="clusters")
     # On a Dask cluster whose GPU workers declare the resource, reconstruction runs only there (one task per
     # GPU unit); the annotation is inert on the thread pool.
     with dask.annotate(resources=resources) if resources else contextlib.nullcontext():
         futures = {
-            c["id"]: reconstruct_task.submit(
+            reconstruct_task.submit(
                 run_dir, c["id"], c["files"], images_dir, m["masks"], settings, iters, print_, grouping["backbone"]
-            )
+            ): c["id"]
             for c in grouping["clusters"]
         }
-    results = {k: f.result() for k, f in futures.items()}
+    results: dict[int, dict[str, Any]] = {}
+    for f in as_completed(list(futures)):  # progress as each cluster ends, in whatever order they end
+        results[futures[f]] = f.result()
+        track.advance("reconstruct", len(results))
+    track.end("reconstruct", done=sum(1 for r in results.values() if "error" not in r),
+              clusters=cluster_timings(results))  # fmt: skip
+    track.begin("file", total=len(grouping["clusters"]), unit="clusters")
     summary = file_task(name, source_kind, images_dir, grouping, results, settings, prompt)
+    track.end("file", done=len(grouping["clusters"]))
     get_run_logger().info("run %s: %s", name, summary)
     return dict(summary)
 
@@ -239,7 +312,9 @@ def mine_folder(
 ) -> dict[str, Any]:
     """Mine the images of a folder (masks matched by stem when given, else computed). ``resources``: the
     Dask resources each reconstruction task needs (e.g. ``{"GPU": 1}``; see :func:`gpu_resources`)."""
-    return _body(path, masks, name, "folder", None, min_size, iters, _settings_json(), resources)
+    settings = _settings_json()
+    with _lifecycle(settings, name, "folder", None, path) as track:
+        return _body(path, masks, name, "folder", None, min_size, iters, settings, resources, track)
 
 
 @flow(name="mine-prompt")
@@ -254,5 +329,8 @@ def mine_prompt(prompt: str, source: str | None = None, num_images: int = 200, n
     settings = _settings_json()
     name = name or default_run_name(prompt)
     run_dir = str(run_dir_of(settings["data_dir"], name))
-    images = acquire_task(prompt, source, num_images, run_dir, name, settings)
-    return _body(images, None, name, "prompt", prompt, min_size, iters, settings, resources)
+    with _lifecycle(settings, name, "prompt", prompt, source) as track:
+        track.begin("acquire", total=num_images)
+        images = acquire_task(prompt, source, num_images, run_dir, name, settings)
+        track.end("acquire", done=_count_images(images) or 0)
+        return _body(images, None, name, "prompt", prompt, min_size, iters, settings, resources, track)

@@ -19,6 +19,7 @@ import hashlib
 import json
 import os
 import shutil
+import time
 import uuid
 from collections.abc import Callable
 from dataclasses import asdict
@@ -41,6 +42,7 @@ from miner_core.catalogue.filing import (
     file_cluster,
     file_images,
 )
+from miner_core.catalogue.lifecycle import Heartbeat, RunTracker, record_failure, start_run
 from miner_core.catalogue.models import Cluster, Image, Pose, Run, Shape, utcnow
 from miner_core.errors import InputError, ShapeMinerError
 from miner_core.features.masks import compute_mask, resolve_masker
@@ -90,14 +92,23 @@ def code_fingerprint() -> str:
 
 
 def prepare_masks(
-    images_dir: Path, run_dir: Path, mask_method: str, mask_options: dict[str, Any], strict: bool
+    images_dir: Path,
+    run_dir: Path,
+    mask_method: str,
+    mask_options: dict[str, Any],
+    strict: bool,
+    progress: Callable[[int, int], None] | None = None,
 ) -> tuple[Path, list[dict[str, str]], list[dict[str, Any]]]:
-    """Compute and write a mask per image; returns (mask folder, refused [{file, reason}], fallbacks)."""
+    """Compute and write a mask per image; returns (mask folder, refused [{file, reason}], fallbacks).
+    ``progress(done, total)`` after each image."""
     rm = resolve_masker(mask_method, strict=strict, **mask_options)
     out = run_dir / "masks"
     out.mkdir(parents=True, exist_ok=True)
     refused = []
-    for p in list_images(images_dir):
+    paths = list_images(images_dir)
+    for n, p in enumerate(paths):
+        if progress is not None and n:
+            progress(n, len(paths))
         try:
             outcome = compute_mask(rm.masker, read_rgb(p), p.name)
         except InputError as e:
@@ -107,6 +118,8 @@ def prepare_masks(
             refused.append({"file": p.name, "reason": str(outcome.reason)})
             continue
         cv2.imwrite(str(out / f"{p.stem}.png"), outcome.mask.astype(np.uint8) * 255)
+    if progress is not None:
+        progress(len(paths), len(paths))
     return out, refused, [asdict(rm.fallback)] if rm.fallback is not None else []
 
 
@@ -256,12 +269,8 @@ def fail_run(
     from miner_core import __version__
 
     factory = open_catalogue(database_url)
-    run_id = ensure_run(factory, run_name, source_kind, prompt=prompt, settings=settings,
-                        versions={"shapeminer": __version__})  # fmt: skip
-    with factory() as s, s.begin():
-        run = s.scalars(select(Run).where(Run.id == run_id)).one()
-        run.status, run.ended_at = "failed", utcnow()
-        run.counts = {**(run.counts or {}), **(counts or {}), "failure": {"stage": stage, "reason": reason}}
+    ensure_run(factory, run_name, source_kind, prompt=prompt, settings=settings, versions={"shapeminer": __version__})
+    record_failure(factory, run_name, stage, reason, counts)
 
 
 def export_manifest(database_url: str, store_url: str, run_name: str, out: Path) -> dict[str, Any]:
@@ -348,21 +357,23 @@ def reconstruct_one(
     """One cluster end to end (:func:`cluster_folder`, then
     :func:`~miner_core.recon.cluster.reconstruct_cluster` with ``backbone``'s co-part keypoints): returns
     ``{"out": dir, "report": {...}}``, or ``{"error": reason}`` -- a failed cluster is recorded, the run
-    goes on."""
+    goes on -- each with ``seconds`` (wall time) and the ``device`` it ran on."""
     from miner_core.recon.cluster import reconstruct_cluster
     from miner_core.recon.optimize import ReconConfig
 
+    t0 = time.perf_counter()
     base = cluster_folder(run_dir, cluster_id, files, images_dir, masks_dir)
     fallbacks = [asdict(backbone.fallback)] if backbone.fallback is not None else []
     cfg = ReconConfig(iters=iters, seed=settings.seed, device=settings.device)
+    ran = {"device": settings.resolved_device()}
     try:
         res = reconstruct_cluster(base / "images", base / "out", cfg, masks_dir=base / "masks",
                                   backbone=backbone.backbone, fallbacks=fallbacks,
                                   camera_prior=settings.camera_prior, pose_search=settings.pose_search,
                                   max_side=settings.recon_max_side)  # fmt: skip
     except ShapeMinerError as e:
-        return {"error": str(e)}
-    return {"out": str(base / "out"), "report": res.report}
+        return {"error": str(e), "seconds": time.perf_counter() - t0, **ran}
+    return {"out": str(base / "out"), "report": res.report, "seconds": time.perf_counter() - t0, **ran}
 
 
 def mine_sequential(
@@ -375,8 +386,40 @@ def mine_sequential(
     progress: Callable[[str, int, int], None] | None = None,
 ) -> dict[str, Any]:
     """The mining flow's stages one after the other in this process, without Prefect (benchmarks and
-    scripts; the service runs :mod:`flows.mining`, which composes the same functions as tasks). Returns
-    the run summary of :func:`file_run`."""
+    scripts; the service runs :mod:`flows.mining`, which composes the same functions as tasks), with the same
+    lifecycle in the catalogue: the run ``running`` from its start with a heartbeat, each stage's progress and
+    seconds, ``failed`` at the stage that raised. Returns the run summary of :func:`file_run`."""
+    from miner_core import __version__
+
+    settings_json = settings.without_secrets()
+    factory = open_catalogue(settings.database_url)
+    start_run(factory, run_name, "folder", source=str(images_dir), settings=settings_json,
+              versions={"shapeminer": __version__})  # fmt: skip
+    track = RunTracker(factory, run_name)
+
+    def report(stage: str, done: int, total: int) -> None:
+        if progress:
+            progress(stage, done, total)
+
+    with Heartbeat(factory, run_name, settings.heartbeat_s):
+        try:
+            return _mine_stages(images_dir, masks_dir, run_name, settings, min_size, iters, track, report)
+        except BaseException as e:
+            record_failure(factory, run_name, track.current or "start", f"{type(e).__name__}: {e}"[:2000])
+            raise
+
+
+def _mine_stages(
+    images_dir: Path,
+    masks_dir: Path | None,
+    run_name: str,
+    settings: Settings,
+    min_size: int,
+    iters: int,
+    track: RunTracker,
+    progress: Callable[[str, int, int], None],
+) -> dict[str, Any]:
+    """The stages of :func:`mine_sequential`, each bracketed by ``track``."""
     from miner_core.features.backbones import resolve_backbone
     from miner_core.features.cluster import ClusterConfig
     from miner_core.features.grouping import group_folder
@@ -384,20 +427,47 @@ def mine_sequential(
     run_dir = run_names.run_dir(settings.data_dir, run_name)
     preflight(settings.database_url, settings.store_url)
     fallbacks: list[dict[str, Any]] = []
+    n_images = len(list_images(images_dir))
+    track.begin("masks", total=n_images)
+    refused: list[dict[str, str]] = []
     if masks_dir is None:
         mask_opts = settings.mask_options()
-        masks_dir, _, fallbacks = prepare_masks(images_dir, run_dir, settings.mask_method, mask_opts, settings.strict)
+        masks_dir, refused, fallbacks = prepare_masks(images_dir, run_dir, settings.mask_method, mask_opts,
+                                                      settings.strict, track.callback("masks"))  # fmt: skip
+    track.end("masks", done=n_images - len(refused), refused=len(refused))
     device = settings.resolved_device()
+    track.begin("group", total=n_images)
+    embedded = track.callback("group")
+
+    def grouping_progress(stage: str, done: int, total: int) -> None:
+        progress(stage, done, total)
+        if stage == "embed":
+            embedded(done, total)
+
     g = group_folder(images_dir, mask_dir=masks_dir, backbone=settings.backbone, weights_dir=settings.weights_dir,
                      device=device, strict=settings.strict, cluster=ClusterConfig(min_size=min_size),
-                     seed=settings.seed, progress=progress).to_json()  # fmt: skip
+                     seed=settings.seed, progress=grouping_progress).to_json()  # fmt: skip
     g["fallbacks"] = [*fallbacks, *g["fallbacks"]]
+    used = sum(1 for im in g["images"] if not im.get("skipped"))
+    track.end("group", done=used, total=len(g["images"]), clusters_found=len(g["clusters"]))
     rb = resolve_backbone(g["backbone"], None, settings.weights_dir, device, strict=settings.strict)
     results: dict[int, dict[str, Any]] = {}
+    track.begin("reconstruct", total=len(g["clusters"]), unit="clusters")
     for n, c in enumerate(g["clusters"]):
         results[c["id"]] = reconstruct_one(run_dir, c["id"], c["files"], images_dir, masks_dir, settings, iters, rb)
-        if progress:
-            progress("reconstruct", n + 1, len(g["clusters"]))
-    settings_json = settings.without_secrets()
-    return file_run(settings.database_url, settings.store_url, run_name, "folder", images_dir, g, results,
-                    settings.accept_max_loss, settings=settings_json)  # fmt: skip
+        progress("reconstruct", n + 1, len(g["clusters"]))
+        track.advance("reconstruct", n + 1)
+    track.end("reconstruct", done=sum(1 for r in results.values() if "error" not in r),
+              clusters=cluster_timings(results))  # fmt: skip
+    track.begin("file", total=len(g["clusters"]), unit="clusters")
+    summary = file_run(settings.database_url, settings.store_url, run_name, "folder", images_dir, g, results,
+                       settings.accept_max_loss, settings=settings.without_secrets())  # fmt: skip
+    track.end("file", done=len(g["clusters"]))
+    return summary
+
+
+def cluster_timings(results: dict[int, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per cluster id (as text): the seconds its reconstruction took, the device, whether it succeeded (what
+    the reconstruct stage keeps in ``runs.stages``)."""
+    return {str(k): {"seconds": r.get("seconds"), "device": r.get("device"), "ok": "error" not in r}
+            for k, r in sorted(results.items())}  # fmt: skip

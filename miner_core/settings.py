@@ -12,7 +12,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any, get_args
 
-from pydantic import Field, SecretStr, field_validator
+from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 DEFAULT_DATA_DIR = Path("shapeminer-data")
@@ -150,6 +150,35 @@ class Settings(BaseSettings):
         "auto",
         description="How POST /api/runs starts a run: auto (prefect when PREFECT_API_URL is set), prefect, subprocess.",
     )
+    heartbeat_s: float = Field(
+        15.0, gt=0, le=3600, description="Seconds between the heartbeats a running run's flow writes to the catalogue."
+    )
+    heartbeat_timeout_s: float = Field(
+        90.0,
+        gt=0,
+        le=86400,
+        description="A running run whose last heartbeat is older than this many seconds is marked crashed (its flow "
+        "process died); keep it several heartbeat intervals.",
+    )
+    prefect_ui_url: str = Field(
+        "",
+        description="Base URL of the Prefect UI, for links to a run's flow run (e.g. http://127.0.0.1:4200); empty: "
+        "derived from PREFECT_API_URL when that ends in /api, else no link.",
+    )
+    scheduled_prompts: str = Field(
+        "",
+        description="The prompts (comma-separated) that schedules mine (deploy/prefect.yaml): the ops page and the "
+        "metrics warn when one has not run in 26 h.",
+    )
+
+    @model_validator(mode="after")
+    def _check_heartbeat(self) -> Settings:
+        if self.heartbeat_timeout_s < 2 * self.heartbeat_s:
+            raise ValueError(
+                f"heartbeat_timeout_s ({self.heartbeat_timeout_s:g}) must be at least twice heartbeat_s "
+                f"({self.heartbeat_s:g}): one late beat must not mark a live run crashed"
+            )
+        return self
 
     @field_validator("device")
     @classmethod
@@ -260,6 +289,22 @@ class Settings(BaseSettings):
         import torch
 
         return "cuda" if torch.cuda.is_available() else "cpu"
+
+    def scheduled_prompt_list(self) -> list[str]:
+        """The prompts of :attr:`scheduled_prompts`, stripped, empty entries and repeats left out, in order."""
+        return list(dict.fromkeys(p.strip() for p in self.scheduled_prompts.split(",") if p.strip()))
+
+    def prefect_ui_base(self, environ: dict[str, str] | None = None) -> str | None:
+        """The Prefect UI's base URL for flow-run links: :attr:`prefect_ui_url`, else ``PREFECT_API_URL`` without
+        its ``/api`` suffix (how a Prefect server serves both), else None. Credentials never appear in it."""
+        import os
+
+        env = os.environ if environ is None else environ
+        base = self.prefect_ui_url or env.get("PREFECT_UI_URL", "")
+        if not base:
+            api = env.get("PREFECT_API_URL", "").rstrip("/")
+            base = api[: -len("/api")] if api.endswith("/api") else ""
+        return mask_url_credentials(base.rstrip("/")) or None
 
     def masked(self) -> dict[str, Any]:
         """Settings as a flat dict with secrets masked (credentials in URLs, secret keys)."""

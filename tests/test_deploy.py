@@ -312,7 +312,7 @@ def test_compose_prefect_api_needs_basic_auth() -> None:
     assert "@prefect-db:5432/" in ps.server.database.connection_url.get_secret_value()
 
 
-_PINNED_TAG = re.compile(r"\d+\.\d+(\.\d+)*([-.]\S+)?|RELEASE\.\d{4}-\d\d-\d\dT\d\d-\d\d-\d\dZ")
+_PINNED_TAG = re.compile(r"v?\d+\.\d+(\.\d+)*([-.]\S+)?|RELEASE\.\d{4}-\d\d-\d\dT\d\d-\d\d-\d\dZ")
 
 
 def _tag(image: str) -> str:

@@ -39,7 +39,8 @@ class Base(DeclarativeBase):
 
 
 class Run(Base):
-    """One mining run: its source (a prompt, a folder or a URL list), settings snapshot, status and counts."""
+    """One mining run: its source (a prompt, a folder or a URL list), settings snapshot, status and counts,
+    and its lifecycle (heartbeat, stage progress and timings; :mod:`miner_core.catalogue.lifecycle`)."""
 
     __tablename__ = "runs"
 
@@ -49,9 +50,15 @@ class Run(Base):
     prompt: Mapped[str | None] = mapped_column(String(500), index=True)
     source: Mapped[str | None] = mapped_column(Text)  # folder path or URL-list location
     settings: Mapped[dict[str, Any]] = mapped_column(default=dict)
-    status: Mapped[str] = mapped_column(String(20), default="running")  # running | succeeded | failed
+    # queued | running | succeeded | failed | crashed (miner_core.catalogue.lifecycle)
+    status: Mapped[str] = mapped_column(String(20), default="running", index=True)
     started_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     ended_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    heartbeat_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))  # the flow's last beat
+    stage: Mapped[str | None] = mapped_column(String(20))  # the stage in progress, or the last one
+    stages: Mapped[dict[str, Any]] = mapped_column(default=dict)  # per stage: done, total, seconds, ...
+    attempts: Mapped[int] = mapped_column(Integer, default=0)  # starts of the run (a rerun resumes)
+    flow_run_id: Mapped[str | None] = mapped_column(String(64))  # the Prefect flow run, when there is one
     versions: Mapped[dict[str, Any]] = mapped_column(default=dict)
     fallbacks: Mapped[list[Any]] = mapped_column(default=list)
     counts: Mapped[dict[str, Any]] = mapped_column(default=dict)

@@ -13,6 +13,7 @@ import binascii
 import itertools
 import json
 import math
+import re
 import sys
 from collections import Counter
 from dataclasses import asdict, dataclass, field
@@ -22,6 +23,7 @@ from typing import Any, Literal
 from sqlalchemy import Select, and_, case, func, literal_column, or_, select
 from sqlalchemy.orm import Session, sessionmaker
 
+from miner_core.catalogue.lifecycle import STAGES, aware
 from miner_core.catalogue.models import Cluster, Image, Pose, Review, Run, Shape, utcnow
 from miner_core.errors import InputError
 
@@ -137,24 +139,55 @@ def shape_detail(factory: sessionmaker[Session], shape_id: int) -> dict[str, Any
         }  # fmt: skip
 
 
-def run_header(run: Run) -> dict[str, Any]:
-    """The fields every view of a run starts with: name, source kind, prompt, status, start and end."""
+def run_header(run: Run, now: datetime | None = None) -> dict[str, Any]:
+    """The fields every view of a run starts with: name, source kind, prompt, status, start and end, and its
+    lifecycle (:mod:`~miner_core.catalogue.lifecycle`): the stage in progress, each stage's progress and
+    seconds, the last heartbeat, ``duration_s`` (start to end, or to ``now`` while queued or running), the
+    attempts and the Prefect flow run."""
+    started, ended = aware(run.started_at), aware(run.ended_at)
+    until = ended or (now or utcnow())
     return {
         "name": run.name,
         "source_kind": run.source_kind,
         "prompt": run.prompt,
         "status": run.status,
-        "started_at": run.started_at.isoformat() if run.started_at else None,
-        "ended_at": run.ended_at.isoformat() if run.ended_at else None,
+        "started_at": utc_iso(started),
+        "ended_at": utc_iso(ended),
+        "duration_s": max(0.0, (until - started).total_seconds()) if started else None,
+        "stage": run.stage,
+        "stages": stage_view(run.stages or {}),
+        "heartbeat_at": utc_iso(aware(run.heartbeat_at)),
+        "attempts": int(run.attempts or 0),
+        "flow_run_id": run.flow_run_id,
     }
 
 
-def list_runs(factory: sessionmaker[Session], limit: int | None = None, offset: int = 0) -> list[dict[str, Any]]:
-    """The runs, newest first, with their image, cluster and shape counts from the rows themselves: every
-    run, or (``limit``) at most ``limit`` of them after skipping ``offset``; the counts are computed for the
-    runs returned only."""
+def stage_view(stages: dict[str, Any]) -> list[dict[str, Any]]:
+    """``runs.stages`` as a list in pipeline order, each with ``rate`` (items done per second when the stage
+    ended and took time, else None); per-cluster timings left out (the run detail shows them)."""
+    out = []
+    for name in STAGES:
+        e = stages.get(name)
+        if not isinstance(e, dict):
+            continue
+        sec = e.get("seconds")
+        rate = e.get("done", 0) / sec if isinstance(sec, int | float) and sec > 0 and e.get("done") else None
+        out.append({"stage": name, "done": e.get("done"), "total": e.get("total"), "unit": e.get("unit"),
+                    "started_at": e.get("started_at"), "ended_at": e.get("ended_at"), "seconds": sec,
+                    "rate": rate})  # fmt: skip
+    return out
+
+
+def list_runs(
+    factory: sessionmaker[Session], limit: int | None = None, offset: int = 0, status: str | None = None
+) -> list[dict[str, Any]]:
+    """The runs, newest first, with their image, cluster, shape and accepted-shape counts from the rows
+    themselves: every run (of ``status`` when given), or (``limit``) at most ``limit`` of them after skipping
+    ``offset``; the counts are computed for the runs returned only."""
     with factory() as s:
         stmt = select(Run).order_by(Run.started_at.desc(), Run.id.desc())
+        if status is not None:
+            stmt = stmt.where(Run.status == status)
         if limit is not None:
             stmt = stmt.limit(limit).offset(offset)
         elif offset:
@@ -173,23 +206,25 @@ def list_runs(factory: sessionmaker[Session], limit: int | None = None, offset: 
             .tuples()
             .all()
         )
-        n_sh = dict(
-            s.execute(
-                select(Cluster.run_id, func.count())
+        n_sh = {
+            int(rid): (int(n), int(acc or 0))
+            for rid, n, acc in s.execute(
+                select(Cluster.run_id, func.count(), func.sum(case((Shape.accepted.is_(True), 1), else_=0)))
                 .join(Shape, Shape.cluster_id == Cluster.id)
                 .where(Cluster.run_id.in_(ids))
                 .group_by(Cluster.run_id)
             )
-            .tuples()
-            .all()
-        )
+        }
+        now = utcnow()
         return [
             {
-                **run_header(r),
+                **run_header(r, now),
                 "source": r.source,
                 "images": int(n_img.get(r.id, 0)),
                 "clusters": int(n_cl.get(r.id, 0)),
-                "shapes": int(n_sh.get(r.id, 0)),
+                "shapes": n_sh.get(r.id, (0, 0))[0],
+                "accepted": n_sh.get(r.id, (0, 0))[1],
+                "failed_clusters": len((r.counts or {}).get("reconstruction_failures") or {}),
                 "fallbacks": r.fallbacks,
                 "acquisition": (r.counts or {}).get("acquisition", {}),
                 "failure": (r.counts or {}).get("failure"),
@@ -218,10 +253,13 @@ def source_yields(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return sorted(out.values(), key=lambda e: e["source"])
 
 
-def count_runs(factory: sessionmaker[Session]) -> int:
-    """How many runs the catalogue holds."""
+def count_runs(factory: sessionmaker[Session], status: str | None = None) -> int:
+    """How many runs the catalogue holds (of ``status`` when given)."""
+    stmt = select(func.count()).select_from(Run)
+    if status is not None:
+        stmt = stmt.where(Run.status == status)
     with factory() as s:
-        return int(s.scalar(select(func.count()).select_from(Run)) or 0)
+        return int(s.scalar(stmt) or 0)
 
 
 SortKey = Literal["error", "-error", "date", "-date"]
@@ -431,6 +469,7 @@ def run_detail(
                 if isinstance(v, int | float) and not isinstance(v, bool):
                     stage[k] = stage.get(k, 0.0) + float(v)
         wall = (run.ended_at - run.started_at).total_seconds() if run.ended_at and run.started_at else None
+        failures = {str(k): v for k, v in ((run.counts or {}).get("reconstruction_failures") or {}).items()}
         skip_reasons: Counter[str] = Counter()
         for reason, n in reasons:
             skip_reasons[reason or "unknown"] += int(n)
@@ -452,10 +491,32 @@ def run_detail(
             "skipped": [{"source": src, "status": st, "reason": reason} for src, st, reason in skipped],
             "skipped_total": n_images - int(status_counts.get("ok", 0)),
             "skip_reasons": dict(skip_reasons),
-            "failed_clusters": (run.counts or {}).get("reconstruction_failures", {}),
+            "failed_clusters": failures,
+            "cluster_timings": cluster_rows(run.stages or {}, failures),
+            "failure_kinds": dict(Counter(reason_kind(str(v)) for v in failures.values())),
             "acquisition": (run.counts or {}).get("acquisition", {}),
             "failure": (run.counts or {}).get("failure"),
         }
+
+
+def cluster_rows(stages: dict[str, Any], failures: dict[str, Any]) -> list[dict[str, Any]]:
+    """Per reconstructed cluster, in id order: its seconds, the device it ran on, and why it failed (None when
+    it gave a shape), from the reconstruct stage of ``runs.stages`` and the recorded failures."""
+    rec = stages.get("reconstruct") if isinstance(stages.get("reconstruct"), dict) else {}
+    found = (rec or {}).get("clusters")
+    clusters = dict(found) if isinstance(found, dict) else {}
+    ids = sorted(set(clusters) | set(failures), key=lambda k: (len(k), k))
+    return [{"cluster": int(k) if k.isdigit() else k, "seconds": (clusters.get(k) or {}).get("seconds"),
+             "device": (clusters.get(k) or {}).get("device"), "error": failures.get(k)} for k in ids]  # fmt: skip
+
+
+_NUMBER = re.compile(r"\d+(\.\d+)?")
+
+
+def reason_kind(reason: str) -> str:
+    """The kind of a failure reason, for counting: the reason with every number replaced by ``N`` (``"3 views
+    keep 4 keypoints"`` and ``"2 views keep 1 keypoints"`` are one kind), at most 80 characters."""
+    return _NUMBER.sub("N", reason.strip())[:80] or "unknown"
 
 
 def histogram(values: list[float], edges: tuple[float, ...] = ERROR_BIN_EDGES) -> list[dict[str, Any]]:

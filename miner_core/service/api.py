@@ -316,31 +316,47 @@ def failure_text(failure: dict[str, Any] | None) -> str | None:
     return scrub_text(f"{failure.get('stage', '?')}: {failure.get('reason', '')}")
 
 
-def run_summary(r: dict[str, Any]) -> dict[str, Any]:
+HEADER_KEYS = ("name", "source_kind", "prompt", "status", "started_at", "ended_at", "duration_s", "stage", "stages",
+               "heartbeat_at", "attempts", "flow_run_id")  # fmt: skip
+
+
+def run_summary(ctx: ServiceContext, r: dict[str, Any]) -> dict[str, Any]:
     """A :class:`RunSummary` of a :func:`queries.list_runs` row (the source folder left out: a server path)."""
-    return {"name": r["name"], "source_kind": r["source_kind"], "prompt": r["prompt"], "status": r["status"],
-            "started_at": r["started_at"], "ended_at": r["ended_at"], "images": r["images"],
-            "clusters": r["clusters"], "shapes": r["shapes"], "fallbacks": len(r["fallbacks"] or []),
+    return {**{k: r[k] for k in HEADER_KEYS}, "flow_run_url": ctx.flow_run_url(r["flow_run_id"]),
+            "images": r["images"], "clusters": r["clusters"], "shapes": r["shapes"], "accepted": r["accepted"],
+            "failed_clusters": r["failed_clusters"], "fallbacks": len(r["fallbacks"] or []),
             "failure": failure_text(r["failure"]), "url": f"/api/runs/{r['name']}"}  # fmt: skip
 
 
-def runs_view(ctx: ServiceContext, limit: int = 50, offset: int = 0) -> list[dict[str, Any]]:
-    """At most ``limit`` runs after ``offset``, newest first, with their counts."""
-    return [run_summary(r) for r in queries.list_runs(ctx.factory, limit=limit, offset=offset)]
+def runs_view(ctx: ServiceContext, limit: int = 50, offset: int = 0, status: str | None = None) -> list[dict[str, Any]]:
+    """At most ``limit`` runs (of ``status`` when given) after ``offset``, newest first, with their counts;
+    runs whose heartbeat stopped are marked crashed first."""
+    ctx.sweep()
+    return [run_summary(ctx, r) for r in queries.list_runs(ctx.factory, limit=limit, offset=offset, status=status)]
+
+
+RunStatus = Literal["queued", "running", "succeeded", "failed", "crashed"]
 
 
 @router.get("/api/runs", response_model=RunList, tags=["runs"], responses={422: {"model": Problem}})
-def get_runs(ctx: Ctx, limit: Limit = 50, offset: Offset = 0) -> dict[str, Any]:
+def get_runs(
+    ctx: Ctx,
+    limit: Limit = 50,
+    offset: Offset = 0,
+    status: Annotated[RunStatus | None, Query(description="Only runs of this status.")] = None,
+) -> dict[str, Any]:
     """The mining runs, newest first, one page at a time (at most ``limit``, :data:`MAX_PAGE` at most), with
-    their status and counts and the number of runs in all."""
-    items = runs_view(ctx, limit, offset)
-    return {"items": items, "total": queries.count_runs(ctx.factory), "limit": limit, "offset": offset}
+    their status, stage progress and counts and the number of runs in all (of ``status`` when given). A
+    running run whose heartbeat stopped for ``SHAPEMINER_HEARTBEAT_TIMEOUT_S`` is ``crashed``."""
+    items = runs_view(ctx, limit, offset, status)
+    return {"items": items, "total": queries.count_runs(ctx.factory, status), "limit": limit, "offset": offset}
 
 
 def run_view(ctx: ServiceContext, name: str, limit: int = 50, offset: int = 0) -> dict[str, Any]:
     """A :class:`RunDetail` as a dict: paths scrubbed, at most ``limit`` images not used (after ``offset``),
     and their reasons as the public categories of :func:`~.redact.public_reason` (the catalogue keeps the
     recorded reasons, for the CLI and operators)."""
+    ctx.sweep()
     try:
         d = queries.run_detail(ctx.factory, name, skipped_limit=limit, skipped_offset=offset)
     except InputError:
@@ -351,8 +367,10 @@ def run_view(ctx: ServiceContext, name: str, limit: int = 50, offset: int = 0) -
     ]
     d["skip_reasons"] = public_reason_counts(d["skip_reasons"])
     d["skipped_limit"], d["skipped_offset"] = limit, offset
+    d["flow_run_url"] = ctx.flow_run_url(d["flow_run_id"])
     d["timings"]["reconstruction_s"] = {k: v for k, v in d["timings"]["reconstruction_s"].items() if math.isfinite(v)}
-    for k in ("skipped", "skip_reasons", "fallbacks", "failed_clusters", "recorded_counts", "acquisition", "failure"):
+    for k in ("skipped", "skip_reasons", "fallbacks", "failed_clusters", "recorded_counts", "acquisition", "failure",
+              "cluster_timings", "failure_kinds"):
         d[k] = scrub(d[k])
     return d
 

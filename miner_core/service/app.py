@@ -101,7 +101,8 @@ def create_app(
     if launcher is None:
         lctx = LaunchContext(st, factory) if environ is None else LaunchContext(st, factory, environ)
         launcher = resolve_launcher(lctx)
-    metrics = Metrics(factory)
+    holder: list[ServiceContext] = []  # the context sweeps crashed runs before each scrape (it holds the metrics)
+    metrics = Metrics(factory, st.scheduled_prompt_list(), before=lambda: holder[0].sweep() if holder else None)
     app = FastAPI(
         title="Shape Miner catalogue",
         version=__version__,
@@ -110,6 +111,7 @@ def create_app(
         redoc_url=None,
     )
     app.state.ctx = ServiceContext(st, factory, store, launcher, metrics)
+    holder.append(app.state.ctx)
     app.include_router(api.router)
     app.include_router(gallery.router)
     app.mount("/static", StaticFiles(directory=str(STATIC_DIR)), name="static")

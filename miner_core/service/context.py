@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import threading
+import time
 from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -10,9 +12,11 @@ from pathlib import Path
 from typing import Generic, TypeVar
 
 from fastapi import Request
+from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
 from miner_core.acquire.health import SourceHealth
+from miner_core.catalogue.lifecycle import sweep_crashed
 from miner_core.service.launcher import Launcher
 from miner_core.service.metrics import Metrics
 from miner_core.settings import Settings
@@ -22,6 +26,7 @@ K = TypeVar("K")
 V = TypeVar("V")
 
 STATIC_DIR = Path(__file__).parent / "static"
+SWEEP_INTERVAL = 2.0  # seconds between crash sweeps of the runs (a read of runs sweeps first)
 SOURCE_HEALTH_TTL = 300.0  # seconds between probes of the prompt sources (a readiness probe must not hammer them)
 TEMPLATES_DIR = Path(__file__).parent / "templates"
 VIEWER_FILE = STATIC_DIR / "vendor" / "model-viewer.min.js"
@@ -108,10 +113,29 @@ class ServiceContext:
     launch_lock: threading.Lock = field(default_factory=threading.Lock)
     # the configured prompt sources' answers, probed at most every SOURCE_HEALTH_TTL seconds (/readyz)
     sources: SourceHealth | None = None
+    _last_sweep: float = -float("inf")
+    _sweep_lock: threading.Lock = field(default_factory=threading.Lock)
 
     def __post_init__(self) -> None:
         if self.sources is None:
             self.sources = SourceHealth(self.settings, SOURCE_HEALTH_TTL)
+
+    def sweep(self) -> None:
+        """Mark crashed the running runs whose heartbeat stopped (:func:`~.lifecycle.sweep_crashed`), at most
+        once every :data:`SWEEP_INTERVAL` seconds; called before runs are read (API, pages, /metrics). A sweep
+        that fails (the database away) is left to the read that follows, which reports it."""
+        now = time.monotonic()
+        with self._sweep_lock:
+            if now - self._last_sweep < SWEEP_INTERVAL:
+                return
+            self._last_sweep = now
+        with contextlib.suppress(SQLAlchemyError):
+            sweep_crashed(self.factory, self.settings.heartbeat_timeout_s)
+
+    def flow_run_url(self, flow_run_id: str | None) -> str | None:
+        """The Prefect UI's page of a flow run (``SHAPEMINER_PREFECT_UI_URL``, else from ``PREFECT_API_URL``)."""
+        base = self.settings.prefect_ui_base()
+        return f"{base}/runs/flow-run/{flow_run_id}" if base and flow_run_id else None
 
     @property
     def viewer_available(self) -> bool:

@@ -5,7 +5,10 @@
   GLB (``<model-viewer>``, vendored under ``static/vendor/`` by ``make vendor``; without it the page says
   so and shows everything else), the cluster's images with the reprojected silhouette drawn over each and
   their errors, and the reviews.
-* ``/ops`` -- recent runs with status and counts, and the reprojection-error distribution (inline SVG).
+* ``/ops`` -- warnings, runs in progress with live stage progress (``ops.js`` polls ``/api/runs``), recent
+  runs with duration, acceptance and failures, per-prompt trends over days, source yields, and the
+  reprojection-error distribution (inline SVG).
+* ``/runs/{name}`` -- one run: stage progress and timings, its flow run, per-cluster seconds and failures.
 """
 
 from __future__ import annotations
@@ -16,14 +19,26 @@ from fastapi import APIRouter, Query, Request
 from fastapi.responses import HTMLResponse
 from fastapi.templating import Jinja2Templates
 
-from miner_core.catalogue import queries
-from miner_core.service.api import IdPath, list_page, run_summary, shape_view
+from miner_core.catalogue import monitoring, queries
+from miner_core.service.api import IdPath, RunName, list_page, run_summary, run_view, shape_view
 from miner_core.service.context import TEMPLATES_DIR, ServiceContext
 from miner_core.service.redact import scrub_text
 from miner_core.service.schemas import PROBLEM_JSON, TEXT_PATTERN
 
 router = APIRouter()
 templates = Jinja2Templates(directory=str(TEMPLATES_DIR))
+
+
+def seconds_text(s: float | None) -> str:
+    """Seconds as people read them: ``42 s``, ``3.5 min``, ``2.1 h`` (empty for None)."""
+    if s is None:
+        return ""
+    if s < 90:
+        return f"{s:.0f} s"
+    return f"{s / 60:.1f} min" if s < 5400 else f"{s / 3600:.1f} h"
+
+
+templates.env.filters["seconds"] = seconds_text
 PAGE = 24
 HTML = {"content": {"text/html": {"schema": {"type": "string"}}}, "description": "HTML page"}
 
@@ -81,10 +96,14 @@ def _svg_bars(bins: list[dict[str, Any]], width: int = 560, height: int = 180) -
 
 @router.get("/ops", response_class=HTMLResponse, tags=["pages"], responses={200: HTML})
 def ops_page(request: Request) -> HTMLResponse:
-    """Operators' view: recent runs with status and counts, and the reprojection-error distribution."""
+    """Operators' view: warnings (a scheduled prompt that did not run, an acceptance drop), the runs in
+    progress with their stage progress (refreshed in place by ``ops.js`` from ``/api/runs``), recent runs with
+    duration, acceptance and failures, per-prompt trends over days, source yields, the error distribution."""
     ctx = _ctx(request)
+    ctx.sweep()
     rows = queries.list_runs(ctx.factory, limit=50)  # one query serves the run table and the source yields
-    runs = [run_summary(r) for r in rows]
+    runs = [run_summary(ctx, r) for r in rows]
+    active = [run_summary(ctx, r) for st in ("running", "queued") for r in queries.list_runs(ctx.factory, 50, 0, st)]
     stats = queries.catalogue_stats(ctx.factory)
     total = [dict(b) for b in stats[0]["error_histogram"]] if stats else queries.histogram([])
     for st in stats[1:]:
@@ -96,6 +115,18 @@ def ops_page(request: Request) -> HTMLResponse:
     yields = queries.source_yields(rows)
     for y in yields:
         y["last_error"] = scrub_text(y["last_error"]) if y["last_error"] else None
-    page = {"runs": runs, "stats": stats, "chart": _svg_bars(total), "by_status": by_status, "yields": yields,
-            "title": "Operations"}  # fmt: skip
+    health = monitoring.prompt_health(ctx.factory, ctx.settings.scheduled_prompt_list())
+    page = {"runs": runs, "active": active, "stats": stats, "chart": _svg_bars(total), "by_status": by_status,
+            "yields": yields, "warnings": monitoring.warnings(health), "health": health,
+            "trends": monitoring.prompt_trends(ctx.factory), "title": "Operations"}  # fmt: skip
     return templates.TemplateResponse(request, "ops.html", page)
+
+
+@router.get("/runs/{name}", response_class=HTMLResponse, tags=["pages"],
+            responses={200: HTML, 404: PROBLEM_JSON[404], 422: PROBLEM_JSON[422]})  # fmt: skip
+def run_page(request: Request, name: RunName) -> HTMLResponse:
+    """One run: status, each stage's progress, seconds and rate (refreshed in place while it runs), the
+    Prefect flow run, per-cluster reconstruction seconds and device, failed clusters with their reasons,
+    images not used per reason."""
+    d = run_view(_ctx(request), name, limit=50)
+    return templates.TemplateResponse(request, "run.html", {"r": d, "title": f"Run {name}"})

@@ -6,7 +6,7 @@
   a flow run is created with the run's parameters. A worker of the deployment's pool runs it.
 * ``subprocess`` -- no Prefect server: ``python -m flows.cli mine ...`` in the background on this machine
   (the flow then runs on an ephemeral Prefect API). The run's row is created at once with status
-  ``running``; a watcher marks it ``failed`` when the process exits non-zero.
+  ``queued`` (``running`` once its flow starts); a watcher marks it ``failed`` when the process exits non-zero.
 * ``auto`` -- ``prefect`` when ``PREFECT_API_URL`` is set, else ``subprocess``.
 
 Limits of ``POST /api/runs`` (the API checks them before a launcher is called): a folder (and a masks
@@ -32,7 +32,7 @@ import httpx
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
-from miner_core.catalogue.filing import ensure_run
+from miner_core.catalogue.lifecycle import queue_run
 from miner_core.catalogue.models import Run, utcnow
 from miner_core.errors import InputError, ShapeMinerError
 from miner_core.registry import Registry
@@ -167,6 +167,7 @@ class PrefectLauncher:
         if ctx.environ.get("PREFECT_API_KEY"):
             headers["Authorization"] = f"Bearer {ctx.environ['PREFECT_API_KEY']}"
         self.client = httpx.Client(base_url=api + "/", headers=headers, timeout=10.0, transport=ctx.transport)
+        self.factory = ctx.factory
 
     def in_progress(self) -> int:
         """Flow runs tagged ``shapeminer-api`` (those this API created, by any worker or earlier process of
@@ -208,6 +209,7 @@ class PrefectLauncher:
             raise LaunchError(f"Prefect API refused the run ({e.response.status_code})") from None
         except (httpx.HTTPError, KeyError, ValueError) as e:
             raise LaunchError(f"Prefect API unreachable or answered nonsense ({type(e).__name__})") from None
+        queue_run(self.factory, req.name, req.kind, prompt=req.prompt, source=req.folder, flow_run_id=str(fr.get("id")))
         return LaunchResult(req.name, self.name, "scheduled", str(fr.get("id")), fr.get("name"))
 
 
@@ -258,10 +260,7 @@ class SubprocessLauncher:
             proc = self.processes.get(req.name)
             if proc is not None and proc.poll() is None:
                 raise RunConflict(f"run {req.name}: already running")
-            ensure_run(self.ctx.factory, req.name, req.kind, prompt=req.prompt, source=req.folder)
-            with self.ctx.factory() as s, s.begin():
-                run = s.scalars(select(Run).where(Run.name == req.name)).one()
-                run.status, run.ended_at = "running", None
+            queue_run(self.ctx.factory, req.name, req.kind, prompt=req.prompt, source=req.folder)
             log_dir = run_dir(self.ctx.settings.data_dir, req.name)
             log_dir.mkdir(parents=True, exist_ok=True)
             with open(log_dir / "launch.log", "ab") as log:
@@ -272,16 +271,20 @@ class SubprocessLauncher:
                     raise LaunchError(f"run {req.name}: the mining process did not start ({e.strerror})") from None
             self.processes[req.name] = proc
         threading.Thread(target=self._watch, args=(req.name, proc), daemon=True).start()
-        return LaunchResult(req.name, self.name, "running")
+        return LaunchResult(req.name, self.name, "queued")
 
     def _watch(self, name: str, proc: subprocess.Popen[bytes]) -> None:
-        """Mark the run failed when its process exits non-zero without having ended the run itself."""
-        if proc.wait() == 0:
+        """Mark the run failed when its process exits non-zero without having ended the run itself (it died
+        before its flow started, or was killed: the heartbeat sweep would say crashed later; this says now)."""
+        code = proc.wait()
+        if code == 0:
             return
         with self.ctx.factory() as s, s.begin():
             run = s.scalars(select(Run).where(Run.name == name)).one_or_none()
-            if run is not None and run.status == "running":
+            if run is not None and run.status in ("queued", "running"):
                 run.status, run.ended_at = "failed", utcnow()
+                why = f"the mining process exited with code {code} (its log: launch.log in the run folder)"
+                run.counts = {**(run.counts or {}), "failure": {"stage": run.stage or "start", "reason": why}}
 
     def wait(self, name: str, timeout: float) -> int:
         """The exit code of the run's process, waiting up to ``timeout`` seconds (tests, shutdown)."""

@@ -151,21 +151,46 @@ class ClusterDetail(BaseModel):
     images: list[ClusterImage]
 
 
+class StageProgress(BaseModel):
+    """One stage of a run (``runs.stages``): items done of total, its seconds when it ended."""
+
+    stage: str = Field(description="acquire | masks | group | reconstruct | file")
+    done: int | None
+    total: int | None = Field(description="Items to do, when known.")
+    unit: str | None = Field(description="images or clusters.")
+    started_at: str | None
+    ended_at: str | None = Field(description="None while the stage runs.")
+    seconds: float | None
+    rate: float | None = Field(description="Items done per second of the stage, once it ended.")
+
+
 class RunHeader(BaseModel):
     """The fields every view of a run starts with (``queries.run_header``)."""
 
     name: str
     source_kind: str
     prompt: str | None
-    status: str
-    started_at: str | None
+    status: str = Field(description="queued | running | succeeded | failed | crashed")
+    started_at: str | None = Field(description="When the run's flow started (UTC).")
     ended_at: str | None
+    duration_s: float | None = Field(description="Start to end; to now while queued or running.")
+    stage: str | None = Field(description="The stage in progress, or the last one.")
+    stages: list[StageProgress] = Field(description="Each stage's progress and seconds, in pipeline order.")
+    heartbeat_at: str | None = Field(
+        description="The flow's last heartbeat; a running run silent for longer than SHAPEMINER_HEARTBEAT_TIMEOUT_S "
+        "is marked crashed."
+    )
+    attempts: int = Field(description="How many times the run started (a rerun resumes it).")
+    flow_run_id: str | None = Field(description="The Prefect flow run that runs it.")
+    flow_run_url: str | None = Field(None, description="The flow run in the Prefect UI, when one is configured.")
 
 
 class RunSummary(RunHeader):
     images: int
     clusters: int
     shapes: int
+    accepted: int
+    failed_clusters: int = Field(description="Clusters whose reconstruction failed (reasons in /api/runs/{name}).")
     fallbacks: int = Field(description="How many fallbacks the run recorded (details in /api/runs/{name}).")
     failure: str | None = Field(None, description="Why a failed run failed (its stage and reason).")
     url: str
@@ -194,6 +219,13 @@ class RunTimings(BaseModel):
     reconstruction_s: dict[str, float] = Field(description="Per-stage reconstruction seconds, summed over shapes.")
 
 
+class ClusterTiming(BaseModel):
+    cluster: int | str
+    seconds: float | None
+    device: str | None
+    error: str | None
+
+
 class RunDetail(RunHeader):
     """One run; its images not used come one page at a time (``skipped_limit`` / ``skipped_offset``)."""
 
@@ -210,6 +242,12 @@ class RunDetail(RunHeader):
     skipped_limit: int
     skipped_offset: int
     failed_clusters: dict[str, Any]
+    cluster_timings: list[ClusterTiming] = Field(
+        default_factory=list, description="Per cluster: reconstruction seconds, device, and why it failed."
+    )
+    failure_kinds: dict[str, int] = Field(
+        default_factory=dict, description="Failed clusters per kind of reason (numbers in the reasons as N)."
+    )
     acquisition: dict[str, dict[str, Any]] = Field(
         default_factory=dict,
         description="A prompt run's yield per source: quota asked, images named, the downloader's statuses, error.",

@@ -1,6 +1,8 @@
-"""Resume after a crash: ``kill -9`` a running ``shapeminer mine`` once some reconstruction has finished,
-rerun it with the same ``--name``: it completes, the finished tasks come from Prefect's cache (logged
-``Cached``) while the interrupted ones are recomputed, and the catalogue equals that of a clean run."""
+"""Resume after a crash: ``kill -9`` a running ``shapeminer mine`` once some reconstruction has finished:
+the catalogue shows the run ``crashed`` once its heartbeat has been silent for the timeout; rerun it with
+the same ``--name``: it completes (``succeeded``, second attempt), the finished tasks come from Prefect's
+cache (logged ``Cached``) while the interrupted ones are recomputed, and the catalogue equals that of a
+clean run, whose recorded duration is its command's wall time."""
 
 from __future__ import annotations
 
@@ -13,13 +15,17 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from fastapi.testclient import TestClient
 from sqlalchemy import select
 
 from miner_core.catalogue.db import open_catalogue
 from miner_core.catalogue.models import Cluster, Image, Pose, Run, Shape
+from miner_core.service.app import create_app
+from miner_core.settings import Settings
 from miner_core.synthetic.world import SynthConfig, generate_world
 
 ROOT = Path(__file__).resolve().parents[2]
+TIMEOUT_S = 4.0
 
 
 def _env(base: Path) -> dict[str, str]:
@@ -31,7 +37,17 @@ def _env(base: Path) -> dict[str, str]:
         "SHAPEMINER_DATABASE_URL": f"sqlite:///{base}/catalogue.db",
         "SHAPEMINER_STORE_URL": f"file://{base}/store",
         "SHAPEMINER_BACKBONE": "silhouette",
+        # a short heartbeat, so that the crash shows within seconds (the defaults: 15 s beats, 90 s timeout)
+        "SHAPEMINER_HEARTBEAT_S": "1",
+        "SHAPEMINER_HEARTBEAT_TIMEOUT_S": str(TIMEOUT_S),
     }
+
+
+def _service_settings(env: dict[str, str], tmp_path: Path) -> Settings:
+    """The catalogue service over the run's catalogue, with the run's heartbeat timeout."""
+    return Settings(database_url=env["SHAPEMINER_DATABASE_URL"], store_url=env["SHAPEMINER_STORE_URL"],
+                    data_dir=tmp_path / "service-data", prompt_source="captions", run_launcher="subprocess",
+                    heartbeat_s=1, heartbeat_timeout_s=TIMEOUT_S)  # fmt: skip
 
 
 def snapshot(database_url: str) -> dict[str, Any]:
@@ -100,9 +116,22 @@ def test_kill_9_then_rerun_resumes_from_the_cache(tmp_path: Path) -> None:
     os.killpg(p.pid, signal.SIGKILL)
     p.wait(timeout=30)
     assert p.returncode == -signal.SIGKILL
+    killed_at = time.monotonic()
     crash_log = (tmp_path / "crash.log").read_text()
     done_before = _finished(crash_log, "reconstruct_task", "Completed()")
     assert done_before >= 1 and "file_task" not in crash_log  # killed mid-way, before filing
+    # the run as the service shows it: running (mid-reconstruction) until the heartbeat timeout, then crashed
+    with TestClient(create_app(_service_settings(env, tmp_path))) as client:
+        first = client.get("/api/runs/resume").json()
+        assert first["status"] == "running" and first["stage"] == "reconstruct", first
+        rec = next(st for st in first["stages"] if st["stage"] == "reconstruct")
+        assert 1 <= rec["done"] < rec["total"] and rec["ended_at"] is None, rec  # killed mid-way
+        while (run := client.get("/api/runs/resume").json())["status"] == "running":
+            assert time.monotonic() - killed_at < TIMEOUT_S + 10, run
+            time.sleep(0.25)
+        crashed_after = time.monotonic() - killed_at
+    assert run["status"] == "crashed" and run["failure"]["stage"] == "reconstruct", run
+    assert crashed_after <= TIMEOUT_S + 3.5  # the timeout, plus a beat interval and the sweep interval
 
     p = _mine(env, world, tmp_path / "resume.log")
     assert p.wait(timeout=600) == 0, (tmp_path / "resume.log").read_text()[-3000:]
@@ -112,9 +141,22 @@ def test_kill_9_then_rerun_resumes_from_the_cache(tmp_path: Path) -> None:
     recomputed = _finished(log, "reconstruct_task", "Completed()")
     assert cached >= done_before and recomputed >= 1, log  # finished work reused, the interrupted work redone
 
+    with TestClient(create_app(_service_settings(env, tmp_path))) as client:
+        run = client.get("/api/runs/resume").json()
+    assert (run["status"], run["attempts"], run["failure"]) == ("succeeded", 2, None), run
+    assert [st["stage"] for st in run["stages"]] == ["masks", "group", "reconstruct", "file"]
+    assert all(st["ended_at"] and st["seconds"] is not None for st in run["stages"]), run["stages"]
+
     clean_env = _env(tmp_path / "clean")
+    t0 = time.monotonic()
     p = _mine(clean_env, world, tmp_path / "clean.log")
     assert p.wait(timeout=600) == 0, (tmp_path / "clean.log").read_text()[-3000:]
+    wall = time.monotonic() - t0
+    with TestClient(create_app(_service_settings(clean_env, tmp_path))) as client:
+        run = client.get("/api/runs/resume").json()
+    # queued at the command's start (before the ephemeral Prefect API comes up), ended when filed: the
+    # duration is the command's wall time but for interpreter start-up and the exit
+    assert 0 <= wall - run["duration_s"] <= 8.0, (wall, run["duration_s"])
     resumed, clean = snapshot(env["SHAPEMINER_DATABASE_URL"]), snapshot(clean_env["SHAPEMINER_DATABASE_URL"])
     assert len(resumed["shapes"]) == cached + recomputed >= 2
     assert resumed == clean  # same rows, no duplicates, same meshes (content keys) and poses

@@ -108,3 +108,58 @@ def test_shape_page_without_the_viewer_bundle_says_so(mined_sqlite: Mined, monke
     html = c.get("/shapes/1").text
     assert "3D view unavailable" in html and "model-viewer.min.js" not in html and "<model-viewer" not in html
     assert 'class="thumb"' in html and 'class="overlay"' in html  # the rest of the page is there
+
+
+def test_ops_and_run_pages_show_a_running_runs_progress_moving(browser: Any, mined_sqlite: Mined,
+                                                               tmp_path: Path) -> None:  # fmt: skip
+    """A run in progress (its progress written by the same tracker the flows use) appears on /ops and its page;
+    as its stages advance the pages follow within a few polls, without a reload, and when it ends it leaves
+    the in-progress table and its row in the recent runs turns succeeded."""
+    from miner_core.catalogue.lifecycle import Heartbeat, RunTracker, finish_run, start_run
+    from miner_core.service.app import create_app
+    from miner_core.service.server import serving
+
+    db = f"sqlite:///{tmp_path}/live.db"
+    factory = open_catalogue(db)
+    start_run(factory, "live-chair", "prompt", prompt="chair")
+    track = RunTracker(factory, "live-chair")
+    track.begin("masks", total=40)
+    track.advance("masks", 5)
+    cell = '#active-runs tr[data-run="live-chair"] td.progress'
+    with Heartbeat(factory, "live-chair", 1.0), serving(create_app(mined_sqlite.settings(database_url=db))) as base:
+        p = Page(browser)
+        p.page.goto(base + "/ops", wait_until="networkidle")
+        assert "masks 5/40 images" in p.page.inner_text(cell)
+        p.page.evaluate("() => { window.__notReloaded = true; }")
+        track.advance("masks", 20)
+        p.page.wait_for_function(f"() => document.querySelector('{cell}').innerText.includes('masks 20/40')",
+                                 timeout=15_000)  # fmt: skip
+        assert p.page.evaluate(f"() => document.querySelector('{cell}').querySelector('progress').value") == 20
+        track.end("masks", done=40)
+        track.begin("group", total=40)
+        p.page.wait_for_function(
+            f"() => document.querySelector('{cell}').innerText.includes('group 0/40')", timeout=15_000
+        )
+        assert p.page.inner_text('#active-runs tr[data-run="live-chair"] td.current-stage') == "group"
+        p.page.screenshot(path=str(tmp_path / "ops-live.png"), full_page=True)
+
+        r = Page(browser)
+        r.page.goto(base + "/runs/live-chair", wait_until="networkidle")
+        assert r.page.inner_text('#stages tr[data-stage="masks"]').split("\t")[:3] == ["masks", "40", "40"]
+        track.advance("group", 12)
+        r.page.wait_for_function(
+            """() => { const row = document.querySelector('#stages tr[data-stage="group"]');
+                       return row && row.children[1].innerText === '12'; }""",
+            timeout=15_000,
+        )
+        r.page.screenshot(path=str(tmp_path / "run-live.png"), full_page=True)
+
+        finish_run(factory, "live-chair")
+        p.page.wait_for_function(
+            "() => !document.querySelector('#active-runs tr[data-run=\"live-chair\"]')", timeout=15_000
+        )
+        status = 'table.runs tr[data-run="live-chair"] td.status'
+        p.page.wait_for_function(f"() => document.querySelector('{status}').innerText === 'succeeded'", timeout=15_000)
+        assert p.page.evaluate("() => window.__notReloaded === true")  # refreshed in place, never reloaded
+        assert p.problems == [] and r.problems == []
+    assert (tmp_path / "ops-live.png").stat().st_size > 5000

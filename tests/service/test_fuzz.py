@@ -34,7 +34,7 @@ OPERATIONS = ["GET /api/shapes", "GET /api/shapes/{shape_id}", "GET /api/shapes/
               "GET /api/shapes/{shape_id}/images/{image_id}/overlay.png", "GET /api/images/{image_id}/content",
               "GET /api/clusters/{cluster_id}", "GET /api/runs", "GET /api/runs/{name}", "GET /api/stats",
               "POST /api/shapes/{shape_id}/review", "POST /api/runs", "GET /healthz", "GET /readyz", "GET /metrics",
-              "GET /", "GET /shapes/{shape_id}", "GET /ops"]  # fmt: skip
+              "GET /", "GET /shapes/{shape_id}", "GET /ops", "GET /runs/{name}"]  # fmt: skip
 
 
 @pytest.fixture
