@@ -142,6 +142,8 @@ services:
       <<: [*catalogue_db_url, *prefect_client]
       # runs go to the Prefect workers (which hold the write key), never to a subprocess of the service
       SHAPEMINER_RUN_LAUNCHER: prefect
+      # the run pages link each run to its flow run in the Prefect UI, as the operator's browser reaches it
+      SHAPEMINER_PREFECT_UI_URL: "http://${SHAPEMINER_PUBLISH_ADDR:-127.0.0.1}:4200"
       # the read-only key on the bucket (minio-init): the service only reads the store
       SHAPEMINER_S3_ACCESS_KEY_ID: shapeminer-api
       SHAPEMINER_S3_SECRET_ACCESS_KEY: "${API_S3_SECRET_KEY:?set API_S3_SECRET_KEY (docker/README.md)}"

@@ -67,27 +67,29 @@ def mine(
     """Mine shapes through the Prefect flow (ephemeral Prefect API unless PREFECT_API_URL is set)."""
     if (folder is None) == (prompt is None):
         raise typer.BadParameter("give exactly one of --folder, --prompt", param_hint="--folder/--prompt")
-    from flows.mining import gpu_resources, mine_folder, mine_prompt, with_runner
     from miner_core.run_names import default_run_name, slug
     from miner_core.settings import get_settings
 
-    address = dask or get_settings().dask_address
-    resources = gpu_resources(address)
-    if address:
-        err_console.print(f"dask {address}: reconstruction " + (f"needs {resources}" if resources else
-                      "runs on any worker (no worker declares a GPU resource)"), style="dim")  # fmt: skip
-
+    if folder is not None and not folder.is_dir():
+        raise ShapeMinerError(f"{folder}: not a folder")
     if folder is not None:
-        if not folder.is_dir():
-            raise ShapeMinerError(f"{folder}: not a folder")
         name = name or slug(folder.resolve().name) or "folder-run"
-        with queued(name, "folder", None, str(folder.resolve())):
-            summary = with_runner(mine_folder, address)(str(folder.resolve()), str(masks.resolve()) if masks else None,
-                                  name, min_size, iters, resources)  # fmt: skip
     else:
         assert prompt is not None
         name = name or default_run_name(prompt)
-        with queued(name, "prompt", prompt, None):
+    # queued before Prefect is imported and its API comes up: the run's duration is the command's wall time
+    with queued(name, "folder" if folder else "prompt", prompt, str(folder.resolve()) if folder else None):
+        from flows.mining import gpu_resources, mine_folder, mine_prompt, with_runner
+
+        address = dask or get_settings().dask_address
+        resources = gpu_resources(address)
+        if address:
+            err_console.print(f"dask {address}: reconstruction " + (f"needs {resources}" if resources else
+                              "runs on any worker (no worker declares a GPU resource)"), style="dim")  # fmt: skip
+        if folder is not None:
+            summary = with_runner(mine_folder, address)(str(folder.resolve()), str(masks.resolve()) if masks else None,
+                                  name, min_size, iters, resources)  # fmt: skip
+        else:
             summary = with_runner(mine_prompt, address)(prompt, source, num_images, name, min_size, iters, resources)
     console.print_json(json.dumps(summary))
 

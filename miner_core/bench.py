@@ -185,6 +185,7 @@ def run_suite(suite: str, out_dir: Path = Path("benchmarks"), json_path: Path | 
     import miner_core.bench_acquire
     import miner_core.bench_captions
     import miner_core.bench_features
+    import miner_core.bench_ops
     import miner_core.bench_real
     import miner_core.bench_service
     import miner_core.bench_threshold  # noqa: F401  (register their suites)

@@ -557,17 +557,23 @@ def shapes_export(
 
 @runs_app.command("list")
 def runs_list(as_json: Annotated[bool, typer.Option("--json", help="Print a JSON list.")] = False) -> None:
-    """Runs, newest first, with their counts."""
+    """Runs, newest first, with their stage, duration and counts (runs whose heartbeat stopped are marked
+    crashed first, as the service does)."""
+    from miner_core.catalogue.lifecycle import sweep_crashed
     from miner_core.catalogue.queries import list_runs
 
-    rows = list_runs(_catalogue())
+    factory = _catalogue()
+    sweep_crashed(factory, _settings().heartbeat_timeout_s)
+    rows = list_runs(factory)
     if as_json:
         console.print_json(json.dumps(rows))
         return
-    t = Table("name", "source", "prompt", "status", "started", "images", "clusters", "shapes")
+    t = Table("name", "source", "prompt", "status", "stage", "started", "duration", "images", "clusters", "shapes")
     for r in rows:
-        t.add_row(r["name"], r["source_kind"], r["prompt"] or "", r["status"], r["started_at"] or "", str(r["images"]),
-                  str(r["clusters"]), str(r["shapes"]))  # fmt: skip
+        dur = f"{r['duration_s']:.0f} s" if r["duration_s"] is not None else ""
+        started = (r["started_at"] or "")[:19]
+        t.add_row(r["name"], r["source_kind"], r["prompt"] or "", r["status"], r["stage"] or "", started, dur,
+                  str(r["images"]), str(r["clusters"]), str(r["shapes"]))  # fmt: skip
     console.print(t)
 
 
@@ -648,7 +654,7 @@ def bench(
         str,
         typer.Option(
             help="Benchmark suite: synth | metrics | geometry | perturbed | features | acquire | captions | "
-            "threshold | service."
+            "lifecycle | threshold | service."
         ),
     ],
     json_file: Annotated[Path | None, typer.Option("--json", help="Also write the JSON here.")] = None,

@@ -399,3 +399,15 @@ def test_compose_runs_prometheus_and_grafana_closed_by_default() -> None:
     readme = (ROOT / "docker" / "README.md").read_text()
     assert "9090" in readme and "3000" in readme and "GRAFANA_ADMIN_PASSWORD" in readme
     assert all(r["alert"] in readme for r in _rules())
+
+
+def test_scheduled_prompts_of_the_env_example_are_the_prefect_schedules() -> None:
+    """SHAPEMINER_SCHEDULED_PROMPTS (what the missed-run warning and alert watch) lists exactly the prompts
+    that deploy/prefect.yaml schedules."""
+    from miner_core.settings import Settings
+    from tests.test_deploy import _env_example
+
+    deployments = yaml.safe_load((ROOT / "deploy" / "prefect.yaml").read_text())["deployments"]
+    scheduled = {d["parameters"]["prompt"] for d in deployments if d.get("schedules") and "prompt" in d["parameters"]}
+    listed = Settings(scheduled_prompts=_env_example()["SHAPEMINER_SCHEDULED_PROMPTS"]).scheduled_prompt_list()
+    assert scheduled == set(listed) and len(listed) == len(scheduled) == 2

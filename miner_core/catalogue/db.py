@@ -108,6 +108,22 @@ def check_reachable(engine: Engine) -> None:
         ) from None
 
 
+def _upgrade_sqlite(engine: Engine) -> None:
+    """Upgrade a SQLite catalogue under a lock file beside it (``<file>.migrate.lock``), checking the revision
+    again once the lock is held: several processes that open a new catalogue at once (a run's command and the
+    service watching it) must not each create the tables (Python's sqlite3 commits before DDL, so the
+    migration's transaction does not serialise them). An in-memory database needs no lock."""
+    from filelock import FileLock
+
+    db = engine.url.database
+    if not db or db == ":memory:":
+        upgrade(engine)
+        return
+    with FileLock(f"{db}.migrate.lock", timeout=120):
+        if current_revision(engine) != head_revision():
+            upgrade(engine)
+
+
 def open_catalogue(
     url: str, auto_upgrade_sqlite: bool = True, pool_size: int | None = None, pre_ping: bool = True
 ) -> sessionmaker[Session]:
@@ -119,7 +135,7 @@ def open_catalogue(
     rev = current_revision(engine)
     if rev != head_revision():
         if engine.url.get_backend_name() == "sqlite" and auto_upgrade_sqlite:
-            upgrade(engine)
+            _upgrade_sqlite(engine)
         else:
             raise CatalogueError(
                 f"{mask_url_credentials(url)}: catalogue at revision {rev or 'none'}, code needs {head_revision()}; "

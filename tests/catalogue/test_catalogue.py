@@ -235,3 +235,23 @@ def test_store_gc_lists_then_deletes_orphans(tmp_path: Path) -> None:
     r = run("store", "gc", "--apply", env=env)
     assert r.returncode == 0 and not store.exists(orphan)
     assert len(list(store.keys())) == 3  # the referenced objects stay
+
+
+def _open_and_count(url: str) -> int:
+    from sqlalchemy import func, select
+
+    from miner_core.catalogue.models import Run
+
+    with open_catalogue(url)() as s:
+        return int(s.scalar(select(func.count()).select_from(Run)) or 0)
+
+
+def test_processes_opening_a_new_sqlite_catalogue_at_once_upgrade_it_once(tmp_path: Path) -> None:
+    """A run's command and the service watching it open a new SQLite file together: every process gets the
+    catalogue (before the migration lock, the losers failed with 'table runs already exists')."""
+    import multiprocessing
+
+    url = f"sqlite:///{tmp_path}/fresh.db"
+    with multiprocessing.get_context("spawn").Pool(4) as pool:
+        assert pool.map(_open_and_count, [url] * 8) == [0] * 8
+    assert current_revision(make_engine(url)) == head_revision()
