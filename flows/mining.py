@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import json
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -233,11 +233,29 @@ def _lifecycle(
             raise
 
 
+def _gather(futures: dict[Any, int], progress: Callable[[int], None], poll_s: float = 1.0) -> dict[int, dict[str, Any]]:
+    """Each future's result by its cluster id, calling ``progress(finished)`` whenever clusters finish, in
+    whatever order they finish. Polls the futures' states (waiting at most ``poll_s`` on the oldest) instead
+    of Prefect's done-callbacks (``as_completed``), which once left a finished cluster out of a run's results
+    under load; every future is waited on, so none is dropped."""
+    results: dict[int, dict[str, Any]] = {}
+    pending = list(futures)
+    while pending:
+        pending[0].wait(timeout=poll_s)
+        finished = [f for f in pending if f.state.is_final()]
+        for f in finished:
+            results[futures[f]] = f.result()
+        if finished:
+            pending = [f for f in pending if f not in finished]
+            progress(len(results))
+    assert len(results) == len(futures), (sorted(results), sorted(futures.values()))
+    return results
+
+
 def _body(images_dir: str, masks: str | None, name: str, source_kind: str, prompt: str | None, min_size: int,
           iters: int, settings: dict[str, Any], resources: dict[str, float] | None,
           track: RunTracker) -> dict[str, Any]:  # fmt: skip
     import dask
-    from prefect.futures import as_completed
 
     from miner_core.mining import cluster_timings, code_fingerprint, folder_fingerprint
 
@@ -264,10 +282,7 @@ def _body(images_dir: str, masks: str | None, name: str, source_kind: str, promp
             ): c["id"]
             for c in grouping["clusters"]
         }
-    results: dict[int, dict[str, Any]] = {}
-    for f in as_completed(list(futures)):  # progress as each cluster ends, in whatever order they end
-        results[futures[f]] = f.result()
-        track.advance("reconstruct", len(results))
+    results = _gather(futures, lambda n: track.advance("reconstruct", n))
     track.end("reconstruct", done=sum(1 for r in results.values() if "error" not in r),
               clusters=cluster_timings(results))  # fmt: skip
     track.begin("file", total=len(grouping["clusters"]), unit="clusters")

@@ -125,7 +125,9 @@ def test_kill_9_then_rerun_resumes_from_the_cache(tmp_path: Path) -> None:
         first = client.get("/api/runs/resume").json()
         assert first["status"] == "running" and first["stage"] == "reconstruct", first
         rec = next(st for st in first["stages"] if st["stage"] == "reconstruct")
-        assert 1 <= rec["done"] < rec["total"] and rec["ended_at"] is None, rec  # killed mid-way
+        # killed mid-way (the flow records a finished cluster within a second of its task, so the kill, at
+        # the task's log line, may come before the count moved)
+        assert 0 <= rec["done"] < rec["total"] and rec["ended_at"] is None, rec
         while (run := client.get("/api/runs/resume").json())["status"] == "running":
             assert time.monotonic() - killed_at < TIMEOUT_S + 10, run
             time.sleep(0.25)

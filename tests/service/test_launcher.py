@@ -106,7 +106,7 @@ def test_launchers_by_name() -> None:
 
 @pytest.mark.slow
 def test_background_run_without_prefect_server(mined_sqlite: Mined, tmp_path: Path) -> None:
-    """A real ``flows.cli mine`` in the background: 202 at once, the run row ``running``, then
+    """A real ``flows.cli mine`` in the background: 202 at once, the run row ``queued`` (then running), then
     ``succeeded`` with its shapes listed; a run that fails is marked ``failed``."""
     from miner_core.service.app import create_app
 
@@ -121,7 +121,7 @@ def test_background_run_without_prefect_server(mined_sqlite: Mined, tmp_path: Pa
     r = c.post("/api/runs", json=body, headers=AUTH)
     assert r.status_code == 202, r.text
     assert r.json()["launcher"] == "subprocess" and r.json()["name"] == "api-run"
-    assert c.get("/api/runs/api-run").json()["status"] == "running"
+    assert c.get("/api/runs/api-run").json()["status"] in ("queued", "running")  # queued until its flow starts
     assert c.post("/api/runs", json=body, headers=AUTH).status_code == 409  # still running
     empty = tmp_path / "empty"
     empty.mkdir()
@@ -134,9 +134,12 @@ def test_background_run_without_prefect_server(mined_sqlite: Mined, tmp_path: Pa
         if c.get("/api/runs/doomed").json()["status"] == "failed":
             break
         time.sleep(0.1)
-    assert c.get("/api/runs/doomed").json()["status"] == "failed"
+    doomed = c.get("/api/runs/doomed").json()
+    assert doomed["status"] == "failed" and doomed["failure"]["reason"], doomed  # with why, not just failed
     d = c.get("/api/runs/api-run").json()
-    assert d["status"] == "succeeded" and d["counts"]["images"] == 24
+    assert d["status"] == "succeeded" and d["counts"]["images"] == 24 and d["attempts"] == 1
+    assert [st["stage"] for st in d["stages"]] == ["masks", "group", "reconstruct", "file"]
+    assert next(st for st in d["stages"] if st["stage"] == "reconstruct")["done"] == d["counts"]["shapes"]
     listed = c.get("/api/shapes", params={"run": "api-run"}).json()
     assert listed["total"] == d["counts"]["shapes"] >= 1
     log = (tmp_path / "data" / "runs" / "api-run" / "launch.log").read_text()
