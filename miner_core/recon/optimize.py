@@ -106,6 +106,33 @@ class ReconResult:
     device: str = "cpu"
 
 
+@dataclass(frozen=True)
+class PixelPools:
+    """Per-image pools of flat pixel indices, concatenated: ``pixels`` (P,) with ``starts`` and ``sizes``
+    (F,) per image. :meth:`sample` draws on the pools' device without a host sync (no per-image Python loop,
+    no ``int()`` of a tensor), so a GPU step loop never waits on the host."""
+
+    pixels: torch.Tensor
+    starts: torch.Tensor
+    sizes: torch.Tensor
+
+    def sample(self, n: int, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+        """``n`` (image, pixel) pairs: the image uniform, then a pixel uniform in its pool. Returns (n,), (n,)."""
+        dev = self.pixels.device
+        img = torch.randint(0, len(self.sizes), (n,), generator=generator, device=dev)
+        size = self.sizes[img]
+        r = (torch.rand(n, generator=generator, device=dev, dtype=torch.float64) * size).long()
+        return img, self.pixels[self.starts[img] + torch.minimum(r, size - 1)]
+
+
+def pixel_pools(pools: Sequence[torch.Tensor]) -> PixelPools:
+    """:class:`PixelPools` of per-image index tensors (each non-empty)."""
+    sizes = torch.tensor([len(p) for p in pools], dtype=torch.long, device=pools[0].device)
+    if bool((sizes == 0).any()):
+        raise InputError("masks", "a pixel pool is empty")
+    return PixelPools(torch.cat(list(pools)), torch.cumsum(sizes, 0) - sizes, sizes)
+
+
 def resolve_device(name: str) -> torch.device:
     """``auto`` -> CUDA when present, else CPU."""
     if name == "auto":
@@ -175,22 +202,15 @@ def reconstruct(
     mask_t = torch.tensor(np.stack(masks), device=device)
     flat = mask_t.reshape(len(masks), -1)
     fg_idx = [torch.nonzero(f)[:, 0] for f in flat]
-    bg_idx = [torch.nonzero(~f)[:, 0] for f in flat]
-    n_img = len(masks)
-    # patches: top-left pixels whose 2x2 block is foreground
+    # patches: top-left pixels whose 2x2 block is foreground (an image without one samples its foreground)
     pm = mask_t[:, :-1, :-1] & mask_t[:, 1:, :-1] & mask_t[:, :-1, 1:] & mask_t[:, 1:, 1:]
-    patch_idx = [torch.nonzero(p.reshape(-1))[:, 0] for p in pm]
+    fg_pool = pixel_pools(fg_idx)
+    bg_pool = pixel_pools([torch.nonzero(~f)[:, 0] for f in flat])
+    patch_pool = pixel_pools([p if len(p) else q for p, q in zip((torch.nonzero(m.reshape(-1))[:, 0] for m in pm),
+                                                                   fg_idx, strict=True)])  # fmt: skip
 
-    def pick(pools: list[torch.Tensor], n: int) -> tuple[torch.Tensor, torch.Tensor]:
-        img = torch.randint(0, n_img, (n,), generator=gen, device=device)
-        out = torch.empty(n, dtype=torch.long, device=device)
-        for i in range(n_img):
-            sel = img == i
-            k = int(sel.sum())
-            if k:
-                pool = pools[i] if len(pools[i]) else fg_idx[i]
-                out[sel] = pool[torch.randint(0, len(pool), (k,), generator=gen, device=device)]
-        return img, out
+    def pick(pool: PixelPools, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+        return pool.sample(n, gen)
 
     cam_groups = [
         {"params": [p], "lr": lr, "base_lr": lr}
@@ -200,22 +220,22 @@ def reconstruct(
     cam_opt = torch.optim.Adam(cam_groups) if cam_groups else None
     field_opt = torch.optim.Adam(fld.parameters(), lr=cfg.field_lr)
     depth0 = cams.trans.detach()[:, 2].abs()  # distance scale of each camera to the origin
-    losses: list[float] = []
+    losses_t = torch.zeros(cfg.iters, device=device)
     t0 = time.perf_counter()
     half = cfg.rays // 2
+    offs = torch.tensor([0, 1, W, W + 1], device=device)  # the 2x2 block of a patch's top-left pixel
     for step in range(cfg.iters):
         prog = step / max(cfg.iters - 1, 1)
         if fld.set_progress(prog):
             field_opt = torch.optim.Adam(fld.parameters(), lr=cfg.field_lr)
         anneal = min(1.0, cfg.anneal_start + (1 - cfg.anneal_start) * prog / max(cfg.anneal_fraction, 1e-9))
-        img_f, pix_f = pick(fg_idx, half)
-        img_b, pix_b = pick(bg_idx, cfg.rays - half)
+        img_f, pix_f = pick(fg_pool, half)
+        img_b, pix_b = pick(bg_pool, cfg.rays - half)
         img = torch.cat([img_f, img_b])
         pix = torch.cat([pix_f, pix_b])
         use_patches = cfg.depth_smoothness > 0 and cfg.patches > 0
         if use_patches:
-            img_p, pix_p = pick(patch_idx, cfg.patches)
-            offs = torch.tensor([0, 1, W, W + 1], device=device)
+            img_p, pix_p = pick(patch_pool, cfg.patches)
             img = torch.cat([img, img_p.repeat_interleave(4)])
             pix = torch.cat([pix, (pix_p[:, None] + offs).reshape(-1)])
         uv = torch.stack([(pix % W).float(), (pix // W).float()], dim=1)
@@ -239,9 +259,10 @@ def reconstruct(
             for g in cam_opt.param_groups:
                 g["lr"] = g["base_lr"] * decay
             cam_opt.step()
-        losses.append(float(loss_bce.detach()))
+        losses_t[step] = loss_bce.detach()  # kept on the device: no host sync inside the step loop
         if progress and (step % 50 == 0 or step == cfg.iters - 1):
-            progress(step + 1, cfg.iters, losses[-1])
+            progress(step + 1, cfg.iters, float(losses_t[step]))
+    losses = losses_t.cpu().tolist()
     seconds = time.perf_counter() - t0
     return ReconResult(
         field=fld.cpu(), cameras=cams.cpu().to_cameras(), bound=B, losses=losses, seconds=seconds, device=str(device)

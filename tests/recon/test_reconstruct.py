@@ -106,3 +106,26 @@ def test_empty_field_has_no_mesh() -> None:
     with pytest.raises(ValueError, match="empty"):
         extract_mesh(Empty(1.0), [np.zeros((64, 64), bool)], ring(1), resolution=16)
     assert silhouette_iou(np.zeros((2, 2), bool), np.zeros((2, 2), bool)) == 1.0
+
+
+def test_pixel_pools_sample_each_image_uniformly_from_its_own_pool() -> None:
+    """The step loop's sampler (no host sync): images uniform, pixels uniform within the drawn image's pool,
+    never outside it; checked against the expected counts (a chi-square bound at p ~ 1e-6)."""
+    import torch
+
+    from miner_core.recon.optimize import pixel_pools
+
+    pools = [torch.tensor([3, 7]), torch.tensor([0, 1, 2, 4, 5]), torch.tensor([9])]
+    pp = pixel_pools(pools)
+    img, pix = pp.sample(60_000, torch.Generator().manual_seed(0))
+    for i, pool in enumerate(pools):
+        got = pix[img == i]
+        assert set(got.tolist()) == set(pool.tolist())  # only its own pixels, every one of them
+        counts = torch.bincount(got, minlength=10)[pool].double()
+        expected = len(got) / len(pool)
+        chi2 = float(((counts - expected) ** 2 / expected).sum()) if len(pool) > 1 else 0.0
+        assert chi2 < 30.0, (i, counts.tolist())
+    n_per_image = torch.bincount(img, minlength=3).double()
+    assert float(((n_per_image - 20_000) ** 2 / 20_000).sum()) < 30.0, n_per_image.tolist()
+    with pytest.raises(InputError, match="empty"):
+        pixel_pools([torch.tensor([1]), torch.tensor([], dtype=torch.long)])
