@@ -28,8 +28,7 @@ def queued(name: str, kind: str, prompt: str | None, source: str | None) -> Iter
     come up before the flow starts), so that its duration is the command's wall time; when the command fails
     before the flow started, the run is recorded failed with why instead of staying queued."""
     from miner_core.catalogue.db import open_catalogue
-    from miner_core.catalogue.lifecycle import queue_run, record_failure
-    from miner_core.catalogue.models import Run
+    from miner_core.catalogue.lifecycle import fail_unfinished, queue_run
     from miner_core.run_names import check_run_name
     from miner_core.settings import get_settings
 
@@ -39,10 +38,7 @@ def queued(name: str, kind: str, prompt: str | None, source: str | None) -> Iter
     try:
         yield
     except BaseException as e:
-        with factory() as s:
-            still_queued = s.query(Run.status).filter(Run.name == name).scalar() == "queued"
-        if still_queued:
-            record_failure(factory, name, "start", f"{type(e).__name__}: {e}"[:2000])
+        fail_unfinished(factory, name, f"{type(e).__name__}: {e}"[:2000])
         raise
 
 

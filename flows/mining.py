@@ -207,30 +207,20 @@ def _count_images(folder: str) -> int | None:
 def _lifecycle(
     settings: dict[str, Any], name: str, source_kind: str, prompt: str | None, source: str | None
 ) -> Iterator[RunTracker]:
-    """The run's row from the flow's first second (:func:`~miner_core.catalogue.lifecycle.start_run`: status
-    ``running``, the flow run's id), its heartbeat while the flow runs, and on an exception the run ``failed``
-    at the stage in progress with the reason (a stage that recorded its own failure keeps it)."""
+    """The run's row from the flow's first second (status ``running``, the flow run's id), its heartbeat while
+    the flow runs, and on an exception the run ``failed`` at the stage in progress with the reason
+    (:func:`~miner_core.catalogue.lifecycle.running`; acquisition records its own failure)."""
     from prefect.runtime import flow_run
 
     from miner_core import __version__
     from miner_core.catalogue.db import open_catalogue
-    from miner_core.catalogue.lifecycle import Heartbeat, RunTracker, record_failure, start_run
+    from miner_core.catalogue.lifecycle import running
 
     st = Settings.from_params(settings)
-    factory = open_catalogue(st.database_url)
-    start_run(factory, name, source_kind, prompt=prompt, source=source, settings=settings,
-              versions={"shapeminer": __version__}, flow_run_id=flow_run.id)  # fmt: skip
-    track = RunTracker(factory, name)
-    with Heartbeat(factory, name, st.heartbeat_s):
-        try:
-            yield track
-        except AcquisitionFailed:
-            raise  # recorded with each source's answer by the acquisition task
-        except BaseException as e:
-            reason = f"{type(e).__name__}: {e}"[:2000]
-            with contextlib.suppress(Exception):  # the flow's own error is the one to raise
-                record_failure(factory, name, track.current or "start", reason)
-            raise
+    with running(open_catalogue(st.database_url), name, source_kind, st.heartbeat_s, prompt=prompt, source=source,
+                 settings=settings, versions={"shapeminer": __version__}, flow_run_id=flow_run.id,
+                 recorded=(AcquisitionFailed,)) as track:  # fmt: skip
+        yield track
 
 
 def _gather(futures: dict[Any, int], progress: Callable[[int], None], poll_s: float = 1.0) -> dict[int, dict[str, Any]]:

@@ -42,7 +42,7 @@ from miner_core.catalogue.filing import (
     file_cluster,
     file_images,
 )
-from miner_core.catalogue.lifecycle import Heartbeat, RunTracker, record_failure, start_run
+from miner_core.catalogue.lifecycle import RunTracker, record_failure, running
 from miner_core.catalogue.models import Cluster, Image, Pose, Run, Shape, utcnow
 from miner_core.errors import InputError, ShapeMinerError
 from miner_core.features.masks import compute_mask, resolve_masker
@@ -391,22 +391,15 @@ def mine_sequential(
     seconds, ``failed`` at the stage that raised. Returns the run summary of :func:`file_run`."""
     from miner_core import __version__
 
-    settings_json = settings.without_secrets()
     factory = open_catalogue(settings.database_url)
-    start_run(factory, run_name, "folder", source=str(images_dir), settings=settings_json,
-              versions={"shapeminer": __version__})  # fmt: skip
-    track = RunTracker(factory, run_name)
 
     def report(stage: str, done: int, total: int) -> None:
         if progress:
             progress(stage, done, total)
 
-    with Heartbeat(factory, run_name, settings.heartbeat_s):
-        try:
-            return _mine_stages(images_dir, masks_dir, run_name, settings, min_size, iters, track, report)
-        except BaseException as e:
-            record_failure(factory, run_name, track.current or "start", f"{type(e).__name__}: {e}"[:2000])
-            raise
+    with running(factory, run_name, "folder", settings.heartbeat_s, source=str(images_dir),
+                 settings=settings.without_secrets(), versions={"shapeminer": __version__}) as track:  # fmt: skip
+        return _mine_stages(images_dir, masks_dir, run_name, settings, min_size, iters, track, report)
 
 
 def _mine_stages(

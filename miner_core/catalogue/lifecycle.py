@@ -25,10 +25,11 @@ A rerun under the same name starts the run again (``attempts`` counts the starts
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from datetime import UTC, datetime, timedelta
 from types import TracebackType
 from typing import Any
@@ -238,6 +239,51 @@ class RunTracker:
                 log.warning("progress of run %s (%s) not recorded: %s", self.name, stage, e)
 
         return report
+
+
+@contextlib.contextmanager
+def running(
+    factory: sessionmaker[Session],
+    name: str,
+    source_kind: str,
+    heartbeat_s: float,
+    prompt: str | None = None,
+    source: str | None = None,
+    settings: dict[str, Any] | None = None,
+    versions: dict[str, Any] | None = None,
+    flow_run_id: str | None = None,
+    recorded: tuple[type[BaseException], ...] = (),
+) -> Iterator[RunTracker]:
+    """Run ``name`` while the ``with`` block runs: :func:`start_run`, a :class:`Heartbeat` every
+    ``heartbeat_s`` seconds, and the block's exception recorded as ``failed`` at the stage in progress (its
+    type and message) before it propagates -- except the ``recorded`` types, whose raiser recorded the
+    failure itself. Yields the run's :class:`RunTracker`."""
+    start_run(factory, name, source_kind, prompt=prompt, source=source, settings=settings, versions=versions,
+              flow_run_id=flow_run_id)  # fmt: skip
+    track = RunTracker(factory, name)
+    with Heartbeat(factory, name, heartbeat_s):
+        try:
+            yield track
+        except recorded:
+            raise
+        except BaseException as e:
+            with contextlib.suppress(Exception):  # the block's own error is the one to raise
+                record_failure(factory, name, track.current or "start", f"{type(e).__name__}: {e}"[:2000])
+            raise
+
+
+def fail_unfinished(
+    factory: sessionmaker[Session], name: str, reason: str, statuses: tuple[str, ...] = ("queued",)
+) -> bool:
+    """Record run ``name`` ``failed`` with ``reason`` (at its stage, else ``start``) when its status is one of
+    ``statuses`` -- a launcher whose process ended before the run itself did; True when it was."""
+    with factory() as s, s.begin():
+        run = s.scalar(select(Run).where(Run.name == name))
+        if run is None or run.status not in statuses:
+            return False
+        run.status, run.ended_at = "failed", utcnow()
+        run.counts = {**(run.counts or {}), "failure": {"stage": run.stage or "start", "reason": reason}}
+    return True
 
 
 def finish_run(factory: sessionmaker[Session], name: str, now: datetime | None = None) -> None:

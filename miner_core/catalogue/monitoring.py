@@ -25,11 +25,12 @@ from dataclasses import dataclass, field
 from datetime import datetime, timedelta
 from typing import Any
 
-from sqlalchemy import case, func, select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from miner_core.catalogue.lifecycle import RUN_STATUSES, aware
 from miner_core.catalogue.models import Cluster, Image, Run, Shape, utcnow
+from miner_core.catalogue.queries import shape_counts
 
 LABEL_LIMIT = 20  # prompt labels besides the scheduled ones; the rest are "other"
 WINDOW_DAYS = 30  # trends, label ranking and timing histograms look this far back
@@ -101,16 +102,6 @@ def bounded_labels(runs: list[_RunRow], scheduled: list[str], now: datetime) -> 
     return {r.label: (r.label if r.label in keep else OTHER) for r in runs} | {p: p for p in scheduled}
 
 
-def _shape_counts(s: Session) -> dict[int, tuple[int, int]]:
-    """Run id -> (shapes, accepted shapes)."""
-    rows = s.execute(
-        select(Cluster.run_id, func.count(Shape.id), func.sum(case((Shape.accepted.is_(True), 1), else_=0)))
-        .join(Shape, Shape.cluster_id == Cluster.id)
-        .group_by(Cluster.run_id)
-    ).all()
-    return {int(rid): (int(n), int(acc or 0)) for rid, n, acc in rows}
-
-
 def prompt_health(
     factory: sessionmaker[Session], scheduled: list[str] | None = None, now: datetime | None = None
 ) -> list[PromptHealth]:
@@ -119,7 +110,7 @@ def prompt_health(
     scheduled = list(scheduled or [])
     with factory() as s:
         runs = _runs(s)
-        shapes = _shape_counts(s)
+        shapes = shape_counts(s)
         images = s.execute(select(Image.run_id, Image.status, func.count()).group_by(Image.run_id, Image.status)).all()
     labels = bounded_labels(runs, scheduled, t)
     out: dict[str, PromptHealth] = {p: PromptHealth(p, scheduled=True) for p in scheduled}

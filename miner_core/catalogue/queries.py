@@ -206,15 +206,7 @@ def list_runs(
             .tuples()
             .all()
         )
-        n_sh = {
-            int(rid): (int(n), int(acc or 0))
-            for rid, n, acc in s.execute(
-                select(Cluster.run_id, func.count(), func.sum(case((Shape.accepted.is_(True), 1), else_=0)))
-                .join(Shape, Shape.cluster_id == Cluster.id)
-                .where(Cluster.run_id.in_(ids))
-                .group_by(Cluster.run_id)
-            )
-        }
+        n_sh = shape_counts(s, ids)
         now = utcnow()
         return [
             {
@@ -231,6 +223,18 @@ def list_runs(
             }
             for r in runs
         ]
+
+
+def shape_counts(s: Session, run_ids: list[int] | None = None) -> dict[int, tuple[int, int]]:
+    """Run id -> (shapes, accepted shapes), for ``run_ids`` or every run (one SQL group by run)."""
+    stmt = (
+        select(Cluster.run_id, func.count(), func.sum(case((Shape.accepted.is_(True), 1), else_=0)))
+        .join(Shape, Shape.cluster_id == Cluster.id)
+        .group_by(Cluster.run_id)
+    )
+    if run_ids is not None:
+        stmt = stmt.where(Cluster.run_id.in_(run_ids))
+    return {int(rid): (int(n), int(acc or 0)) for rid, n, acc in s.execute(stmt)}
 
 
 def source_yields(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:

@@ -29,11 +29,9 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import httpx
-from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
-from miner_core.catalogue.lifecycle import queue_run
-from miner_core.catalogue.models import Run, utcnow
+from miner_core.catalogue.lifecycle import fail_unfinished, queue_run
 from miner_core.errors import InputError, ShapeMinerError
 from miner_core.registry import Registry
 from miner_core.run_names import run_dir, slug
@@ -277,14 +275,9 @@ class SubprocessLauncher:
         """Mark the run failed when its process exits non-zero without having ended the run itself (it died
         before its flow started, or was killed: the heartbeat sweep would say crashed later; this says now)."""
         code = proc.wait()
-        if code == 0:
-            return
-        with self.ctx.factory() as s, s.begin():
-            run = s.scalars(select(Run).where(Run.name == name)).one_or_none()
-            if run is not None and run.status in ("queued", "running"):
-                run.status, run.ended_at = "failed", utcnow()
-                why = f"the mining process exited with code {code} (its log: launch.log in the run folder)"
-                run.counts = {**(run.counts or {}), "failure": {"stage": run.stage or "start", "reason": why}}
+        if code != 0:
+            why = f"the mining process exited with code {code} (its log: launch.log in the run folder)"
+            fail_unfinished(self.ctx.factory, name, why, ("queued", "running"))
 
     def wait(self, name: str, timeout: float) -> int:
         """The exit code of the run's process, waiting up to ``timeout`` seconds (tests, shutdown)."""
