@@ -25,8 +25,10 @@ from typing import TYPE_CHECKING, Any
 
 from prefect import flow, get_run_logger, task
 from prefect.cache_policies import INPUTS, TASK_SOURCE
+from prefect.task_runners import ThreadPoolTaskRunner
 
 from miner_core.errors import ShapeMinerError
+from miner_core.recon.resources import available_cores, recon_plan
 from miner_core.run_names import default_run_name
 from miner_core.run_names import run_dir as run_dir_of
 from miner_core.settings import Settings, get_settings
@@ -35,6 +37,8 @@ if TYPE_CHECKING:
     from miner_core.catalogue.lifecycle import RunTracker
 
 CACHE = INPUTS + TASK_SOURCE
+# tasks at once on this machine's thread pool: one reconstruction per core (miner_core.recon.resources)
+LOCAL_WORKERS = recon_plan(available_cores(), available_cores()).workers
 
 
 class AcquisitionFailed(ShapeMinerError):
@@ -149,7 +153,7 @@ def group_task(
     return g.to_json()
 
 
-@task(tags=["gpu"], cache_policy=CACHE, persist_result=True)
+@task(tags=["gpu"], cache_policy=(INPUTS - "torch_threads") + TASK_SOURCE, persist_result=True)
 def reconstruct_task(
     run_dir: str,
     cluster_id: int,
@@ -160,12 +164,19 @@ def reconstruct_task(
     iters: int,
     fingerprint: str,
     backbone: str,
+    torch_threads: int = 0,
 ) -> dict[str, Any]:
     """One cluster end to end with the ``backbone`` the grouping used (so that a fallback is resolved once
-    per run, not per cluster); a failure is recorded for the cluster, not raised (the run goes on)."""
+    per run, not per cluster); a failure is recorded for the cluster, not raised (the run goes on).
+    ``torch_threads`` > 0: torch's intra-op threads in this process (:mod:`miner_core.recon.resources`; not a
+    cache input)."""
     from miner_core.features.backbones import resolve_backbone
     from miner_core.mining import reconstruct_one
 
+    if torch_threads > 0:
+        import torch
+
+        torch.set_num_threads(torch_threads)
     st = Settings.from_params(settings)
     rb = resolve_backbone(backbone, None, st.weights_dir, st.resolved_device(), strict=st.strict)
     res = reconstruct_one(Path(run_dir), cluster_id, files, Path(images_dir), Path(masks_dir), st, iters, rb)
@@ -263,15 +274,17 @@ def _body(images_dir: str, masks: str | None, name: str, source_kind: str, promp
     used = sum(1 for im in grouping["images"] if not im.get("skipped"))
     track.end("group", done=used, total=len(grouping["images"]), clusters_found=len(grouping["clusters"]))
     track.begin("reconstruct", total=len(grouping["clusters"]), unit="clusters")
-    # On a Dask cluster whose GPU workers declare the resource, reconstruction runs only there (one task per
-    # GPU unit); the annotation is inert on the thread pool.
+    # On this machine's thread pool (LOCAL_WORKERS at once), each reconstruction gets cores // at-once torch
+    # threads (miner_core.recon.resources); a Dask worker keeps its own. On a Dask cluster whose GPU workers
+    # declare the resource, reconstruction runs only there (one task per GPU unit); the annotation is inert
+    # on the thread pool.
+    threads = 0 if resources is not None or _on_dask() else recon_plan(len(grouping["clusters"])).torch_threads
     with dask.annotate(resources=resources) if resources else contextlib.nullcontext():
         futures = {
-            reconstruct_task.submit(
-                run_dir, c["id"], c["files"], images_dir, m["masks"], settings, iters, print_, grouping["backbone"]
-            ): c["id"]
+            reconstruct_task.submit(run_dir, c["id"], c["files"], images_dir, m["masks"], settings, iters, print_,
+                                    grouping["backbone"], threads): c["id"]
             for c in grouping["clusters"]
-        }
+        }  # fmt: skip
     results = _gather(futures, lambda n: track.advance("reconstruct", n))
     track.end("reconstruct", done=sum(1 for r in results.values() if "error" not in r),
               clusters=cluster_timings(results))  # fmt: skip
@@ -280,6 +293,14 @@ def _body(images_dir: str, masks: str | None, name: str, source_kind: str, promp
     track.end("file", done=len(grouping["clusters"]))
     get_run_logger().info("run %s: %s", name, summary)
     return dict(summary)
+
+
+def _on_dask() -> bool:
+    """Whether this flow run's tasks go to a Dask cluster (prefect-dask's task runner)."""
+    from prefect.context import FlowRunContext
+
+    ctx = FlowRunContext.get()
+    return ctx is not None and type(ctx.task_runner).__name__ == "DaskTaskRunner"
 
 
 def with_runner(fl: Any, dask_address: str | None) -> Any:
@@ -306,7 +327,7 @@ def gpu_resources(dask_address: str | None, resource: str = "GPU") -> dict[str, 
     return None
 
 
-@flow(name="mine-folder")
+@flow(name="mine-folder", task_runner=ThreadPoolTaskRunner(max_workers=LOCAL_WORKERS))
 def mine_folder(
     path: str,
     masks: str | None = None,
@@ -322,7 +343,7 @@ def mine_folder(
         return _body(path, masks, name, "folder", None, min_size, iters, settings, resources, track)
 
 
-@flow(name="mine-prompt")
+@flow(name="mine-prompt", task_runner=ThreadPoolTaskRunner(max_workers=LOCAL_WORKERS))
 def mine_prompt(prompt: str, source: str | None = None, num_images: int = 200, name: str | None = None,
                 min_size: int = 5, iters: int = 800,
                 resources: dict[str, float] | None = None) -> dict[str, Any]:  # fmt: skip
