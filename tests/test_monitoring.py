@@ -21,6 +21,8 @@ from typing import Any
 import pytest
 import yaml
 
+from tests.requirements import need
+
 ROOT = Path(__file__).parents[1]
 PROMETHEUS_DIR = ROOT / "deploy" / "prometheus"
 PROMETHEUS_YML = PROMETHEUS_DIR / "prometheus.yml"
@@ -33,7 +35,6 @@ DASHBOARD = GRAFANA_DIR / "dashboards" / "shapeminer.json"
 COMPOSE = ROOT / "docker" / "compose.yaml"
 PUBLISH = "${SHAPEMINER_PUBLISH_ADDR:-127.0.0.1}"
 
-REQUIRED = os.environ.get("SHAPEMINER_REQUIRE_PROMTOOL") == "1"
 PROMTOOL = os.environ.get("SHAPEMINER_PROMTOOL") or shutil.which("promtool")
 
 # --- the metric contract of GET /metrics (miner_core/service/metrics.py), computed from the catalogue at each
@@ -68,10 +69,7 @@ _HISTOGRAM_SUFFIX = re.compile(r"_(bucket|sum|count)$")
 
 
 def _need(ok: bool, reason: str) -> None:
-    if not ok:
-        if REQUIRED:
-            pytest.fail(f"SHAPEMINER_REQUIRE_PROMTOOL=1 but {reason}")
-        pytest.skip(reason)
+    need(ok, reason, "SHAPEMINER_REQUIRE_PROMTOOL")
 
 
 @pytest.fixture(scope="module")

@@ -5,7 +5,6 @@ temporary folder. Without Chromium the test skips, unless SHAPEMINER_REQUIRE_BRO
 
 from __future__ import annotations
 
-import os
 import shutil
 from collections.abc import Iterator
 from pathlib import Path
@@ -18,18 +17,15 @@ from sqlalchemy import func, select
 from miner_core.catalogue.db import open_catalogue
 from miner_core.catalogue.models import Run, Shape
 from miner_core.service import context
+from tests.requirements import need
 from tests.service.conftest import Mined
 
-REQUIRED = os.environ.get("SHAPEMINER_REQUIRE_BROWSER") == "1"
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 BROWSER_ARGS = ["--headless", "--no-sandbox", "--disable-gpu"]
 
 
 def _need(ok: bool, reason: str) -> None:
-    if not ok:
-        if REQUIRED:
-            pytest.fail(f"SHAPEMINER_REQUIRE_BROWSER=1 but {reason}")
-        pytest.skip(reason)
+    need(ok, reason, "SHAPEMINER_REQUIRE_BROWSER")
 
 
 @pytest.fixture(scope="module")
