@@ -12,8 +12,9 @@ other item is a URL that must be http(s): ``file://``, a bare path, ``ftp://``, 
 :func:`~miner_core.acquire.fetch.guarded_client`, connections pinned to addresses the guard vetted.
 A thread pool fetches with at most ``per_host`` connections per host; work is submitted in a bounded
 window, so memory stays bounded whatever the number of URLs. The report (``{"items": [...], "counts"}``)
-is rewritten atomically as results arrive; a rerun with the same report fetches nothing that ended
-``ok``, ``duplicate`` or ``skipped`` (``failed`` URLs are tried again).
+is rewritten atomically each time the results pass a multiple of ``CHECKPOINT_EVERY`` (50), and at the
+end; a rerun with the same report fetches nothing that ended ``ok``, ``duplicate`` or ``skipped``
+(``failed`` URLs are tried again).
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ from miner_core.store.base import Store
 
 FINAL = ("ok", "duplicate", "skipped")
 STATUSES = ("ok", "duplicate", "skipped", "failed")  # every status an item can end with, in report order
+CHECKPOINT_EVERY = 50  # the report is saved each time this many more items have ended (and at the end)
 
 
 @dataclass(frozen=True)
@@ -193,6 +195,7 @@ def acquire(
     hosts: dict[str, threading.Semaphore] = {}
     hosts_lock = threading.Lock()
     done = 0
+    checkpointed = 0  # the multiple of CHECKPOINT_EVERY the report was last saved at
 
     def slot(url: str) -> threading.Semaphore:
         host = (urlsplit(url).hostname or "").lower()
@@ -273,7 +276,8 @@ def acquire(
                     done += 1
                 if progress is not None:
                     progress(done, report.counts())
-                if done % 50 == 0:
+                if done // CHECKPOINT_EVERY > checkpointed:  # crossed a multiple, even when a batch jumps past it
+                    checkpointed = done // CHECKPOINT_EVERY
                     report.save(report_path)
     report.save(report_path)
     return report

@@ -2,10 +2,14 @@
 
 Every hop (the URL and each redirect target) passes :class:`~miner_core.acquire.guard.HostGuard` before
 it is contacted; redirects are followed by hand up to ``max_redirects`` (a loop is refused when a URL
-repeats). 429 and 5xx answers are retried with exponential backoff, honouring ``Retry-After`` (seconds or
-an HTTP date, capped at ``max_retry_wait``). The body is streamed: more than ``max_bytes`` or longer than
-``total_timeout`` seconds fails it. ``X-Robots-Tag`` with ``noai`` or ``noimageai`` skips the image; the
-content type must be an image type (or ``application/octet-stream``, left to the magic-byte check).
+repeats). Retries follow the shared policy of :mod:`~miner_core.acquire.retry` (:attr:`FetchConfig.retry`):
+429 and 5xx answers and transport errors are retried ``retries`` times with exponential backoff
+(``backoff * 2**attempt``); a 429 or 5xx with ``Retry-After`` (seconds or an HTTP date) waits what it asks
+when that is at most ``max_retry_wait`` seconds, and fails at once (the reason naming the URL and the wait
+asked) when it asks for more; a wait that would pass ``total_timeout`` fails at once too. The body is
+streamed: more than ``max_bytes`` or longer than ``total_timeout`` seconds fails it. ``X-Robots-Tag``
+with ``noai`` or ``noimageai`` skips the image; the content type must be an image type (or
+``application/octet-stream``, left to the magic-byte check).
 
 Connections: :func:`guarded_client` builds the ``httpx.Client`` to fetch with; its transport
 (:class:`GuardedTransport`) connects through :class:`~miner_core.acquire.guard.PinnedBackend`, so a
@@ -21,7 +25,6 @@ from __future__ import annotations
 
 import logging
 import ssl
-import time
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -31,14 +34,16 @@ import httpcore
 import httpx
 
 from miner_core.acquire.guard import Blocked, HostGuard, PinnedBackend, Unresolved
-from miner_core.acquire.http_json import retry_after
+from miner_core.acquire.retry import Clock, Retrier, RetryGiveUp, RetryPolicy, retryable_status
 
 log = logging.getLogger("shapeminer.acquire")
 
 
 @dataclass(frozen=True)
 class FetchConfig:
-    """Limits of one fetch (seconds, bytes)."""
+    """Limits of one fetch (seconds, bytes): ``retries`` after the first attempt, ``backoff * 2**attempt``
+    seconds apart; ``max_retry_wait`` the longest Retry-After honoured; ``total_timeout`` the whole fetch's
+    deadline (redirects and retries included)."""
 
     connect_timeout: float = 5.0
     read_timeout: float = 10.0
@@ -48,6 +53,12 @@ class FetchConfig:
     retries: int = 3
     backoff: float = 0.5
     max_retry_wait: float = 10.0
+
+    @property
+    def retry(self) -> RetryPolicy:
+        """The retries of one fetch as the shared :class:`~miner_core.acquire.retry.RetryPolicy`."""
+        return RetryPolicy(attempts=self.retries + 1, backoff=self.backoff, factor=2.0,
+                           max_retry_after=self.max_retry_wait, deadline=self.total_timeout)  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -72,12 +83,15 @@ def _opted_out(headers: httpx.Headers) -> bool:
     return any(t in ("noai", "noimageai") or t.endswith(":noai") or t.endswith(":noimageai") for t in tags.split(","))
 
 
-def fetch(client: httpx.Client, url: str, guard: HostGuard, cfg: FetchConfig | None = None) -> Fetched:
-    """Fetch ``url`` (see the module docstring); never raises for a bad URL or host."""
+def fetch(
+    client: httpx.Client, url: str, guard: HostGuard, cfg: FetchConfig | None = None, *, clock: Clock | None = None
+) -> Fetched:
+    """Fetch ``url`` (see the module docstring); never raises for a bad URL or host. ``clock`` is the time
+    retries wait on and the deadline is read from (the real one by default)."""
     cfg = cfg or FetchConfig()
-    deadline = time.monotonic() + cfg.total_timeout
+    retrier = Retrier(cfg.retry, clock)
     try:
-        return _fetch(client, url, guard, cfg, deadline)
+        return _fetch(client, url, guard, cfg, retrier)
     except _Fail as f:
         return Fetched(f.status, f.reason)
     except Unresolved as b:  # DNS may be down for a while: a rerun tries it again
@@ -88,12 +102,12 @@ def fetch(client: httpx.Client, url: str, guard: HostGuard, cfg: FetchConfig | N
         return Fetched("skipped", f"blocked: {b}")
 
 
-def _fetch(client: httpx.Client, url: str, guard: HostGuard, cfg: FetchConfig, deadline: float) -> Fetched:
+def _fetch(client: httpx.Client, url: str, guard: HostGuard, cfg: FetchConfig, retrier: Retrier) -> Fetched:
     seen = {url}
     current = url
     for _hop in range(cfg.max_redirects + 1):
         guard.check(current)
-        resp_status, headers, body = _get_with_retries(client, current, cfg, deadline)
+        resp_status, headers, body = _get_with_retries(client, current, cfg, retrier)
         if resp_status in (301, 302, 303, 307, 308):
             loc = headers.get("location")
             if not loc:
@@ -117,48 +131,52 @@ def _fetch(client: httpx.Client, url: str, guard: HostGuard, cfg: FetchConfig, d
 
 
 def _get_with_retries(
-    client: httpx.Client, url: str, cfg: FetchConfig, deadline: float
+    client: httpx.Client, url: str, cfg: FetchConfig, retrier: Retrier
 ) -> tuple[int, httpx.Headers, bytes | None]:
-    for attempt in range(cfg.retries + 1):
-        left = deadline - time.monotonic()
+    """One hop: the status, headers and (on a 200) the body of ``GET url``, retried under ``retrier``.
+    Recorded reasons: ``HTTP 503 after 4 attempts``, ``timeout``, ``connection failed`` when the attempts
+    run out; the retrier's message (naming the URL) when a Retry-After or the deadline ends the retries."""
+    for attempt in retrier.attempts:
+        left = retrier.remaining()  # FetchConfig.retry's deadline is total_timeout
         if left <= 0:
             raise _Fail("failed", f"total timeout ({cfg.total_timeout:g} s)")
         timeout = httpx.Timeout(
             connect=min(cfg.connect_timeout, left), read=min(cfg.read_timeout, left), write=5.0, pool=left
         )
+        status: int | None = None
+        asked: str | None = None
         try:
             with client.stream("GET", url, timeout=timeout, follow_redirects=False) as r:
-                if r.status_code == 429 or r.status_code >= 500:
-                    asked = retry_after(r.headers.get("retry-after"))
-                    wait = asked if asked is not None else cfg.backoff * 2**attempt
-                    if attempt == cfg.retries or time.monotonic() + min(wait, cfg.max_retry_wait) > deadline:
-                        raise _Fail("failed", f"HTTP {r.status_code} after {attempt + 1} attempts")
-                    time.sleep(min(wait, cfg.max_retry_wait))
-                    continue
-                if r.status_code != 200:
+                if retryable_status(r.status_code):
+                    status, asked = r.status_code, r.headers.get("retry-after")
+                    problem = f"HTTP {status}"
+                    short = f"HTTP {status} after {attempt + 1} attempts"
+                elif r.status_code != 200:
                     return r.status_code, r.headers, None
-                declared = r.headers.get("content-length")
-                if declared and declared.isdigit() and int(declared) > cfg.max_bytes:
-                    raise _Fail("failed", f"too large: Content-Length {declared} > {cfg.max_bytes} bytes")
-                chunks, size = [], 0
-                for chunk in r.iter_bytes(65536):
-                    size += len(chunk)
-                    if size > cfg.max_bytes:
-                        raise _Fail("failed", f"too large: more than {cfg.max_bytes} bytes")
-                    if time.monotonic() > deadline:
-                        raise _Fail("failed", f"total timeout ({cfg.total_timeout:g} s) while reading")
-                    chunks.append(chunk)
-                return 200, r.headers, b"".join(chunks)
+                else:
+                    declared = r.headers.get("content-length")
+                    if declared and declared.isdigit() and int(declared) > cfg.max_bytes:
+                        raise _Fail("failed", f"too large: Content-Length {declared} > {cfg.max_bytes} bytes")
+                    chunks, size = [], 0
+                    for chunk in r.iter_bytes(65536):
+                        size += len(chunk)
+                        if size > cfg.max_bytes:
+                            raise _Fail("failed", f"too large: more than {cfg.max_bytes} bytes")
+                        if retrier.remaining() < 0:
+                            raise _Fail("failed", f"total timeout ({cfg.total_timeout:g} s) while reading")
+                        chunks.append(chunk)
+                    return 200, r.headers, b"".join(chunks)
         except httpx.TimeoutException as e:
             log.debug("%s: attempt %d: %s: %s", url, attempt + 1, type(e).__name__, e)
-            if attempt == cfg.retries:
-                raise _Fail("failed", "timeout") from None
+            problem = short = "timeout"
         except httpx.TransportError as e:
             log.debug("%s: attempt %d: %s: %s", url, attempt + 1, type(e).__name__, e)
-            if attempt == cfg.retries:
-                raise _Fail("failed", "connection failed") from None
-        time.sleep(min(cfg.backoff * 2**attempt, max(0.0, deadline - time.monotonic())))
-    raise _Fail("failed", "retries exhausted")
+            problem = short = "connection failed"
+        try:
+            retrier.wait(attempt, url=url, problem=problem, status=status, retry_after_header=asked)
+        except RetryGiveUp as g:
+            raise _Fail("failed", short if g.kind == "exhausted" or status is None else str(g)) from None
+    raise _Fail("failed", "retries exhausted")  # pragma: no cover (the retrier gives up on the last attempt)
 
 
 @contextmanager

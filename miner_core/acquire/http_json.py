@@ -6,10 +6,12 @@ Contract of :func:`request_json`:
   environment), a timeout, no redirects followed (a 3xx is an error naming where it points), and a
   User-Agent with the operator's contact, ``ShapeMiner/<version> (+<contact>) httpx/<version>`` (the
   form Wikimedia's User-Agent policy asks for);
-- a 5xx, a transport error (refused, reset, timeout) or an answer that is not JSON is retried with
-  exponential backoff (``backoff * 2**attempt``), ``retries`` times;
-- a 429 (or a 5xx) with ``Retry-After`` -- seconds or an HTTP date -- waits what it asks, when that is at
-  most ``max_wait`` seconds; a longer wait (a daily quota spent) fails at once, naming the wait asked;
+- retries follow the shared policy of :mod:`~miner_core.acquire.retry` (:attr:`HttpPolicy.retry`): a 429,
+  a 5xx, a transport error (refused, reset, timeout) or an answer that is not JSON is retried with
+  exponential backoff (``backoff * 2**attempt``), ``retries`` times; a 429 or 5xx with ``Retry-After`` --
+  seconds or an HTTP date -- waits what it asks, when that is at most ``max_wait`` seconds; a longer wait
+  (a daily quota spent) fails at once, naming the wait asked; with a ``deadline``, a wait that would pass
+  it fails at once too;
 - any other status is not retried: :class:`SourceError` with the status and the start of the answer;
 - every request first passes the source's :class:`RateLimiter` (a minimum interval between the requests
   to one service, whatever the thread).
@@ -20,17 +22,17 @@ never the query parameters. Callers check the shape of the JSON they get and rai
 
 from __future__ import annotations
 
-import email.utils
 import threading
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from datetime import UTC, datetime
 from typing import Any
 
 import httpx
 
 from miner_core import __version__
+from miner_core.acquire.retry import Clock, Retrier, RetryGiveUp, RetryPolicy, retryable_status
+from miner_core.acquire.retry import retry_after as retry_after  # re-exported: its historical home
 from miner_core.errors import ShapeMinerError
 from miner_core.settings import mask_url_credentials
 
@@ -41,12 +43,21 @@ class SourceError(ShapeMinerError):
 
 @dataclass(frozen=True)
 class HttpPolicy:
-    """Timeouts and retries of one source's requests."""
+    """Timeouts and retries of one source's requests: ``timeout`` per request; ``retries`` after the first
+    attempt, ``backoff * 2**attempt`` seconds apart; ``max_wait`` the longest Retry-After honoured (a longer
+    one fails at once); ``deadline`` (seconds from the first attempt, None: none) past which no retry starts."""
 
     timeout: float = 30.0
     retries: int = 3
     backoff: float = 1.0
-    max_wait: float = 60.0  # the longest Retry-After honoured; a longer one fails at once
+    max_wait: float = 60.0
+    deadline: float | None = None
+
+    @property
+    def retry(self) -> RetryPolicy:
+        """This policy as the shared :class:`~miner_core.acquire.retry.RetryPolicy`."""
+        return RetryPolicy(attempts=self.retries + 1, backoff=self.backoff, factor=2.0, max_retry_after=self.max_wait,
+                           deadline=self.deadline)  # fmt: skip
 
 
 PROBE_POLICY = HttpPolicy(timeout=15.0, retries=0)  # a probe is one request, answered at once
@@ -85,25 +96,6 @@ def api_client(contact: str, timeout: float) -> httpx.Client:
     return httpx.Client(timeout=timeout, trust_env=False, headers=headers, follow_redirects=False)
 
 
-def retry_after(value: str | None, now: datetime | None = None) -> float | None:
-    """Seconds a ``Retry-After`` header asks to wait (delta-seconds or an HTTP date); None when absent or
-    unreadable; 0 for a date in the past."""
-    if value is None or not value.strip():
-        return None
-    value = value.strip()
-    try:
-        return max(0.0, float(value))  # delta-seconds (a fraction tolerated)
-    except ValueError:
-        pass
-    try:
-        when = email.utils.parsedate_to_datetime(value)
-    except (TypeError, ValueError):
-        return None
-    if when.tzinfo is None:
-        when = when.replace(tzinfo=UTC)
-    return max(0.0, (when - (now or datetime.now(UTC))).total_seconds())
-
-
 def where(url: str) -> str:
     """``url`` as messages show it (credentials masked)."""
     return mask_url_credentials(url)
@@ -128,15 +120,17 @@ def request_json(
     body: Any = None,
     policy: HttpPolicy | None = None,
     limiter: RateLimiter | None = None,
+    clock: Clock | None = None,
 ) -> Any:
-    """The JSON answer of ``method url`` (see the module docstring); SourceError naming ``url`` otherwise."""
+    """The JSON answer of ``method url`` (see the module docstring); SourceError naming ``url`` otherwise.
+    ``clock`` is the time retries wait on (the real one by default)."""
     policy = policy or HttpPolicy()
-    last = ""
-    attempts = policy.retries + 1
-    for attempt in range(attempts):
-        wait = policy.backoff * 2**attempt
+    retrier = Retrier(policy.retry, clock)
+    for attempt in retrier.attempts:
         if limiter is not None:
             limiter.wait()
+        status: int | None = None
+        asked: str | None = None
         try:
             r = client.request(method, url, params=params, json=body)
         except httpx.TimeoutException as e:
@@ -145,16 +139,9 @@ def request_json(
             last = f"unreachable ({type(e).__name__}: {mask_url_credentials(str(e))})"
         else:
             status = r.status_code
-            if status == 429 or status >= 500:
+            if retryable_status(status):
                 last = f"HTTP {status}" + (" (rate limited)" if status == 429 else f" ({_snippet(r, 80)})")
-                asked = retry_after(r.headers.get("Retry-After"))
-                if asked is not None:
-                    if asked > policy.max_wait:
-                        raise SourceError(
-                            f"{where(url)}: {last}; the service asks to wait {asked:.0f} s (Retry-After), "
-                            f"more than the {policy.max_wait:.0f} s this client waits: try again later"
-                        )
-                    wait = asked
+                asked = r.headers.get("Retry-After")
             elif 300 <= status < 400:
                 raise SourceError(
                     f"{where(url)}: HTTP {status}, redirected to {where(r.headers.get('Location', '?'))} "
@@ -167,8 +154,8 @@ def request_json(
                     return r.json()
                 except ValueError:
                     last = f"answer is not JSON ({_snippet(r, 80)!r})"
-        if attempt < attempts - 1:
-            time.sleep(wait)
-    if attempts == 1:
-        raise SourceError(f"{where(url)}: {last}")
-    raise SourceError(f"{where(url)}: the service failed after {attempts} attempts ({last})")
+        try:
+            retrier.wait(attempt, url=url, problem=last, status=status, retry_after_header=asked)
+        except RetryGiveUp as e:
+            raise SourceError(str(e)) from None
+    raise AssertionError("unreachable: the retrier gives up on the last attempt")  # pragma: no cover
