@@ -9,7 +9,7 @@
 4. :func:`file_run` -- images, clusters, shapes and poses into the catalogue and the store, one cluster
    per transaction (:mod:`miner_core.catalogue.filing`); a shape is accepted when its converged
    reprojection loss is at most ``accept_max_loss``.
-5. :func:`export_manifest` -- the run as the JSON manifest of DESIGN.md.
+5. :func:`export_manifest` -- the run as the JSON manifest of docs/design.md.
 """
 
 from __future__ import annotations
@@ -274,7 +274,7 @@ def fail_run(
 
 
 def export_manifest(database_url: str, store_url: str, run_name: str, out: Path) -> dict[str, Any]:
-    """The run as JSON (DESIGN.md): images with cluster, pose and error; clusters with their shape, whose
+    """The run as JSON (docs/design.md): images with cluster, pose and error; clusters with their shape, whose
     mesh is also written next to the manifest (``mesh_path``) and named by its store URI (``mesh_uri``)."""
     factory = open_catalogue(database_url)
     store = open_store(store_url)

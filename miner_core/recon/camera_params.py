@@ -1,6 +1,6 @@
 """Differentiable perspective cameras for bundle adjustment (torch).
 
-Conventions (DESIGN.md): OpenCV camera frame (x right, y down, z forward), world-to-camera
+Conventions (docs/design.md): OpenCV camera frame (x right, y down, z forward), world-to-camera
 ``x_cam = R @ x_world + t``, pixel ``K @ x_cam / z`` with pixel centres at integer coordinates and the
 principal point fixed at ``((W - 1) / 2, (H - 1) / 2)``.
 
