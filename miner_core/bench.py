@@ -188,6 +188,7 @@ def run_suite(suite: str, out_dir: Path = Path("benchmarks"), json_path: Path | 
     import miner_core.bench_ops
     import miner_core.bench_real
     import miner_core.bench_service
+    import miner_core.bench_speed
     import miner_core.bench_threshold  # noqa: F401  (register their suites)
 
     fn = SUITES.get(suite)
@@ -217,6 +218,37 @@ def _geometry_world(tmp: Path, seed: int = 101) -> Scene:
     return load_scene(tmp / f"geo{seed}")
 
 
+def search_inputs(scene: Scene, inst: Any) -> dict[str, Any]:
+    """The geometry bench's start for one instance (12 views, 128 px): keypoints from the oracle, corrupted
+    (2 px noise, 20 % drops on top of occlusion, 5 % outliers; seeded by the instance id), the views with 3
+    or more, the points seen twice or more, the rigid factorization and both depth-reversal twins' level
+    cameras. Keys: ``masks`` (of the kept views), ``twins`` (inits), ``twin_pairs`` (as
+    :func:`~miner_core.geometry.upright.upright_twins` gives them), ``W`` (2F, P), ``inliers`` (F, P),
+    ``fact``, ``keep``, ``good_pts``, ``visibility``, ``keypoints``, ``gt`` (the true mesh); ``error`` instead
+    of the factorization's keys when it fails."""
+    from miner_core.geometry.factorization import measurement_matrix, rigid_factorization
+    from miner_core.geometry.upright import upright_twins
+    from miner_core.image_io import read_mask
+    from miner_core.synthetic.oracle_keypoints import corrupt_keypoints
+
+    ims = scene.images_of(inst.id)
+    kp = corrupt_keypoints(scene, ims, np.random.default_rng(inst.id))
+    keep = [k for k in range(len(ims)) if kp.visible[k].sum() >= 3]
+    pts = kp.points[keep]
+    good_pts = np.isfinite(pts).all(2).sum(0) >= 2
+    W, vis = measurement_matrix(pts[:, good_pts])
+    out: dict[str, Any] = {"keep": keep, "good_pts": good_pts, "W": W, "visibility": float(vis.mean()),
+                           "keypoints": kp, "gt": load_mesh(scene.path(inst.mesh)), "fact": None}  # fmt: skip
+    try:
+        fact = rigid_factorization(W, vis)
+    except ShapeMinerError as e:
+        return {**out, "error": str(e)}
+    pairs = upright_twins(fact, W, 128, 128)
+    masks = [read_mask(scene.path(ims[k].mask)) for k in keep]
+    return {**out, "fact": fact, "inliers": fact.inliers, "twin_pairs": pairs, "twins": [tw for _, tw in pairs],
+            "masks": masks}  # fmt: skip
+
+
 def _with_focal(cam: Camera, K: NDArray[np.float64]) -> Camera:
     """``cam`` with intrinsics ``K``, moved along its axis so that the object keeps its image size."""
     s = float(K[0, 0] / cam.K[0, 0])
@@ -239,16 +271,14 @@ def bench_geometry(n_instances: int = 6) -> dict[str, Any]:
     paper's Eq. 4 cameras (orthographic rotations, and the F1 after bundle adjustment from them); rotation
     errors (perspective cameras as they are, orthographic ones up to the depth reversal); seconds per
     cluster (grid; mlp on the first instance); peak memory."""
-    from miner_core.geometry.factorization import measurement_matrix, rigid_factorization
     from miner_core.geometry.init import PerspectiveInit, initialise_cameras, refine_keypoints
-    from miner_core.geometry.upright import cheapest_twin, upright_twins
+    from miner_core.geometry.upright import cheapest_twin
     from miner_core.image_io import read_mask
     from miner_core.metrics.cameras import rotation_errors
     from miner_core.oracle import visual_hull
     from miner_core.recon.mesh import extract_mesh
     from miner_core.recon.optimize import ReconConfig, reconstruct
     from miner_core.recon.pose_search import search_poses
-    from miner_core.synthetic.oracle_keypoints import corrupt_keypoints
 
     rows: list[dict[str, Any]] = []
     mlp_seconds = None
@@ -273,20 +303,15 @@ def bench_geometry(n_instances: int = 6) -> dict[str, Any]:
             row["oracle_f1"] = float(evaluate_shape(visual_hull(masks, cams).to_mesh(), gt, align=False).f1)
             frozen = ReconConfig(optimize_rotation=False, optimize_translation=False, optimize_focal=False)
             row["f1_gt_cameras"] = f1_of(reconstruct(masks, cams, frozen), masks, False)
-            kp = corrupt_keypoints(scene, ims, np.random.default_rng(inst.id))
-            keep = [k for k in range(len(ims)) if kp.visible[k].sum() >= 3]
-            pts = kp.points[keep]
-            good_pts = np.isfinite(pts).all(2).sum(0) >= 2
-            W, vis = measurement_matrix(pts[:, good_pts])
-            row.update({"views_factorized": len(keep), "points": int(good_pts.sum()), "visibility": float(vis.mean())})
-            try:
-                fact = rigid_factorization(W, vis)
-            except ShapeMinerError as e:
-                row["error"] = str(e)
+            inp = search_inputs(scene, inst)
+            keep, good_pts, W, fact, kp = inp["keep"], inp["good_pts"], inp["W"], inp["fact"], inp["keypoints"]
+            row.update({"views_factorized": len(keep), "points": int(good_pts.sum()), "visibility": inp["visibility"]})
+            if "error" in inp:
+                row["error"] = inp["error"]
                 rows.append(row)
                 continue
             paper = initialise_cameras(fact, W, 128, 128)  # Eq. 4 from the orthographic factorization
-            twins = upright_twins(fact, W, 128, 128)  # level cameras of both depth-reversal twins
+            twins = inp["twin_pairs"]  # level cameras of both depth-reversal twins
             # the orthographic rotations are up to the depth reversal; perspective cameras are compared as
             # they are (a reflected set of perspective cameras is wrong, and the silhouettes show it)
             row["rotation_error_orthographic_deg"] = rotation_errors(fact.rotations(), R_gt[keep]).median_deg
@@ -306,7 +331,7 @@ def bench_geometry(n_instances: int = 6) -> dict[str, Any]:
             # the pipeline (timed): the depth-reversal twin and the poses by silhouette coherence, bundle
             # adjustment from both camera sets keeping the lower converged loss, one alternation
             t0 = time.perf_counter()
-            found = search_poses(ms, [tw for _, tw in twins], W, fact.inliers, ReconConfig())
+            found = search_poses(ms, inp["twins"], W, fact.inliers, ReconConfig())
             row["seconds_grid"] = round(time.perf_counter() - t0, 1)
             init, sel, best = found.init, found.selection, found.best
             by_cost = cheapest_twin(twins)
@@ -320,9 +345,12 @@ def bench_geometry(n_instances: int = 6) -> dict[str, Any]:
             row["coherence_selected"] = round(sel.coherence_after, 4)
             row["views_changed"] = len(sel.changed)
             row["views_changed_reselection"] = [len(r.selection.changed) for r in found.rounds]
-            for name, run in best.runs.items():
-                row[f"f1_{name}_start"] = f1_of(run, ms, True)
-                row[f"loss_{name}_start"] = round(best.losses[name], 4)
+            for name, run in best.runs.items():  # the starts the race stopped have a race score only
+                row[f"race_{name}_start"] = round(best.race[name], 4)
+                row[f"steps_{name}_start"] = best.steps[name]
+                if name in best.losses:
+                    row[f"f1_{name}_start"] = f1_of(run, ms, True)
+                    row[f"loss_{name}_start"] = round(best.losses[name], 4)
             row["chosen_start"] = best.chosen
             full, start = best.result, best.start_cameras
             row["f1_all"] = f1_of(full, ms, True)

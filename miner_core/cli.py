@@ -654,7 +654,7 @@ def bench(
         str,
         typer.Option(
             help="Benchmark suite: synth | metrics | geometry | perturbed | features | acquire | captions | "
-            "lifecycle | concurrency | threshold | service."
+            "lifecycle | concurrency | speed | threshold | service."
         ),
     ],
     json_file: Annotated[Path | None, typer.Option("--json", help="Also write the JSON here.")] = None,

@@ -5,7 +5,11 @@ Beyond the paper. When the keypoints leave a view's pose ambiguous (:mod:`miner_
 the reconstruction runs from each candidate set of cameras and keeps the lowest converged loss: the mean
 BCE over every pixel between the field's silhouettes and the masks
 (:func:`~miner_core.recon.score.silhouette_bce`), the figure the paper filters shapes by. Candidates that
-are the same cameras run once.
+are the same cameras run once. The candidates race (successive halving, one round): each runs a fraction
+of the iterations (``ReconConfig.race_fraction``), and only the lowest training loss over the last steps
+goes on, so that a cluster pays for about one whole run instead of one per candidate (issue 17: the wrong
+start's 600 further steps were thrown away). The runs are :class:`~miner_core.recon.optimize.BundleAdjustment`
+objects, so the one that goes on continues where it stopped and ends as a whole run from its start would.
 """
 
 from __future__ import annotations
@@ -17,7 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from miner_core.cameras import Camera
-from miner_core.recon.optimize import ReconConfig, ReconResult, reconstruct
+from miner_core.recon.optimize import BundleAdjustment, ReconConfig, ReconResult
 from miner_core.recon.score import silhouette_bce
 
 
@@ -29,9 +33,14 @@ class BestReconstruction:
         result: its bundle-adjusted field and cameras.
         chosen: the name of the candidate it started from.
         start_cameras: that candidate's initial cameras.
-        losses: converged loss of every candidate, by name (a duplicate shares its twin's).
+        losses: converged loss of every candidate that ran to the end, by name (a duplicate shares its
+            twin's).
         image_losses: (F,) the kept reconstruction's converged loss per image (``losses[chosen]`` is their mean).
-        runs: every candidate's reconstruction, by name (a duplicate shares its twin's).
+        runs: every candidate's reconstruction, by name (a duplicate shares its twin's); a candidate stopped
+            by the race has its run as it was when stopped.
+        race: every candidate's race score (mean training BCE of the last :data:`RACE_WINDOW` steps before
+            the race point), by name.
+        steps: the steps each candidate ran, by name.
         seconds: wall time of all runs.
     """
 
@@ -41,11 +50,22 @@ class BestReconstruction:
     losses: dict[str, float]
     image_losses: NDArray[np.float64]
     runs: dict[str, ReconResult]
+    race: dict[str, float]
+    steps: dict[str, int]
     seconds: float
+
+
+RACE_WINDOW = 50
+"""Steps whose mean training BCE is a candidate's race score (about 50 x 1024 rays)."""
 
 
 def _same(a: Sequence[Camera], b: Sequence[Camera]) -> bool:
     return all(x is y for x, y in zip(a, b, strict=True))
+
+
+def race_steps(cfg: ReconConfig) -> int:
+    """The race point: ``cfg.race_fraction`` of the iterations, at least :data:`RACE_WINDOW` steps."""
+    return min(cfg.iters, max(round(cfg.race_fraction * cfg.iters), RACE_WINDOW))
 
 
 def reconstruct_best(
@@ -54,10 +74,19 @@ def reconstruct_best(
     cfg: ReconConfig,
     names: Sequence[str] | None = None,
     progress: Callable[[int, int, float], None] | None = None,
+    bar: float | None = None,
 ) -> BestReconstruction:
-    """Run :func:`~miner_core.recon.optimize.reconstruct` from each candidate (name -> one camera per mask)
-    and keep the lowest converged loss; ties keep the earlier candidate. ``progress`` sees the runs one
-    after another as ``progress(step, runs * iters, loss)``."""
+    """Bundle-adjust from each candidate (name -> one camera per mask) and keep the lowest converged loss.
+
+    A race (successive halving with one round): every candidate runs to the race point (:func:`race_steps`),
+    and those whose race score is within ``cfg.race_margin`` (relative) of the lowest go on to the end,
+    where the lowest converged loss is kept (ties keep the earlier candidate). With ``bar`` (the race score
+    of a run already kept, see :func:`~miner_core.recon.pose_search.search_poses`) the lowest is taken over
+    the bar too, so that a candidate goes on only when it races about as well as the kept run did; when
+    none goes on the result has no finished run: ``chosen`` is the lowest race score and ``losses`` is
+    empty. With ``cfg.race_fraction = 1`` every candidate runs to the end. ``progress`` sees every step
+    taken as ``progress(step, total, loss)`` with ``total`` the steps of running every candidate to the
+    end; the last call has ``step == total``."""
     if not candidates:
         raise ValueError("no candidate cameras")
     runs: list[tuple[str, list[Camera]]] = []
@@ -68,34 +97,62 @@ def reconstruct_best(
             runs.append((name, list(cams)))
         else:
             alias[name] = twin
-    results: dict[str, tuple[ReconResult, NDArray[np.float64]]] = {}
-    for r, (name, cams) in enumerate(runs):
+    total = len(runs) * cfg.iters
+    taken = 0  # steps of every run before the current piece
+    start = 0  # the step the current piece started at
 
-        def step(i: int, n: int, loss: float, r: int = r) -> None:
-            if progress is not None:
-                progress(r * n + i, len(runs) * n, loss)
+    def step(i: int, _n: int, loss: float) -> None:
+        if progress is not None:
+            progress(taken + i - start, total, loss)
 
-        res = reconstruct(masks, cams, cfg, names=names, progress=step if progress else None)
-        results[name] = (res, silhouette_bce(res.field, masks, res.cameras))
-    losses = {name: float(results[alias.get(name, name)][1].mean()) for name in candidates}
-    best = min(results, key=lambda n: losses[n])  # the first of equal losses
+    r_end = race_steps(cfg)
+    bas: dict[str, BundleAdjustment] = {}
+    for name, cams in runs:
+        bas[name] = ba = BundleAdjustment(masks, cams, cfg, names=names)
+        start = 0
+        ba.run(r_end, progress=step if progress else None)
+        taken += r_end
+    race = {name: bas[name].recent_loss(RACE_WINDOW) for name, _ in runs}
+    low = min(race.values()) if bar is None else min(bar, *race.values())
+    for ba in (bas[n] for n in bas if race[n] <= low * (1 + cfg.race_margin)):  # they go on
+        start = ba.step
+        ba.run(progress=step if progress else None)
+        taken += ba.step - start
+    results = {name: ba.result() for name, ba in bas.items()}
+    finished = {name: silhouette_bce(results[name].field, masks, results[name].cameras) for name in results
+                if bas[name].done}  # fmt: skip
+    if finished:  # the lowest converged loss of those that ran to the end
+        lead = min(finished, key=lambda n: float(finished[n].mean()))  # the first of equal losses
+    else:
+        lead = min(race, key=lambda n: race[n])
+    losses = {
+        name: float(finished[alias.get(name, name)].mean()) for name in candidates if alias.get(name, name) in finished
+    }
+    image_losses = finished.get(lead, np.full(len(masks), np.nan))
+    if progress is not None:
+        progress(total, total, float("nan") if not results[lead].losses else results[lead].losses[-1])
     return BestReconstruction(
-        result=results[best][0],
-        chosen=best,
-        start_cameras=next(c for n, c in runs if n == best),
+        result=results[lead],
+        chosen=lead,
+        start_cameras=next(c for n, c in runs if n == lead),
         losses=losses,
-        image_losses=results[best][1],
-        runs={name: results[alias.get(name, name)][0] for name in candidates},
-        seconds=sum(res.seconds for res, _ in results.values()),
+        image_losses=image_losses,
+        runs={name: results[alias.get(name, name)] for name in candidates},
+        race={name: race[alias.get(name, name)] for name in candidates},
+        steps={name: bas[alias.get(name, name)].step for name in candidates},
+        seconds=sum(ba.seconds for ba in bas.values()),
     )
 
 
 def keep_lower(a: BestReconstruction, b: BestReconstruction) -> BestReconstruction:
-    """Two sets of runs as one: every candidate's loss and run, the kept one the lower loss of the two
-    kept ones (``a``'s on a tie). Candidate names must differ."""
-    if set(a.losses) & set(b.losses):
-        raise ValueError(f"candidate names repeat: {sorted(set(a.losses) & set(b.losses))}")
-    win = b if b.losses[b.chosen] < a.losses[a.chosen] else a
+    """Two sets of runs as one: every candidate's loss, race score and run, the kept one the lower converged
+    loss of the two kept ones (``a``'s on a tie, and when ``b`` has no finished run). Candidate names must
+    differ."""
+    if set(a.runs) & set(b.runs):
+        raise ValueError(f"candidate names repeat: {sorted(set(a.runs) & set(b.runs))}")
+    if not a.losses:
+        raise ValueError("the first set of runs has no finished run")
+    win = b if b.losses and b.losses[b.chosen] < a.losses[a.chosen] else a
     return BestReconstruction(
         result=win.result,
         chosen=win.chosen,
@@ -103,5 +160,7 @@ def keep_lower(a: BestReconstruction, b: BestReconstruction) -> BestReconstructi
         losses={**a.losses, **b.losses},
         image_losses=win.image_losses,
         runs={**a.runs, **b.runs},
+        race={**a.race, **b.race},
+        steps={**a.steps, **b.steps},
         seconds=a.seconds + b.seconds,
     )

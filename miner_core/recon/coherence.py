@@ -88,40 +88,77 @@ class SilhouetteCoherence:
         B = margin * object_radius(masks, cameras)
         ax = (np.arange(resolution) + 0.5) / resolution * 2 * B - B
         self.points: F64 = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), axis=-1).reshape(-1, 3)
+        self._points_t = np.ascontiguousarray(self.points.T)
         self.voxel = 2 * B / resolution
         self.masks = [np.asarray(m, dtype=bool) for m in masks]
         self.height, self.width = self.masks[0].shape
+        self.tolerance_px = tolerance_px
         self._kernels: dict[int, NDArray[np.uint8]] = _Kernels()
-        self._carving = [cv2.dilate(m.astype(np.uint8), self._kernels[tolerance_px]) > 0 for m in self.masks]
+        self._carving_flat = [
+            (cv2.dilate(m.astype(np.uint8), self._kernels[tolerance_px]) > 0).reshape(-1) for m in self.masks
+        ]
         self._areas = [int(m.sum()) for m in self.masks]
+        self._masks_u8 = [m.astype(np.uint8) for m in self.masks]
+        self._areas_arr = np.array(self._areas, dtype=np.float64)
+        self._stacks: dict[int, NDArray[np.uint8]] = {}
         self.cameras = list(cameras)
         self._views = [self.project(k, c) for k, c in enumerate(self.cameras)]
 
     def project(self, k: int, cam: Camera) -> _View:
         """View ``k``'s carving and splatting data under ``cam`` (for :meth:`trial` and :meth:`set_camera`)."""
-        xc = self.points @ cam.R.T + cam.t
-        z = xc[:, 2]
+        x, y, z = cam.R @ self._points_t + cam.t[:, None]  # (3, V): rows contiguous
         front = z > 1e-9
-        uv = xc[:, :2] / np.where(front, z, 1.0)[:, None] * np.array([cam.K[0, 0], cam.K[1, 1]]) + cam.K[:2, 2]
-        j = np.round(uv[:, 0]).astype(np.int64)
-        i = np.round(uv[:, 1]).astype(np.int64)
-        inimg = front & (i >= 0) & (i < self.height) & (j >= 0) & (j < self.width)
-        pix = np.where(inimg, i * self.width + j, -1).astype(np.int32)
-        inside = np.zeros(len(self.points), dtype=bool)
-        inside[inimg] = self._carving[k].reshape(-1)[pix[inimg]]
-        foot = self.voxel * cam.K[0, 0] / np.median(z[front]) if front.any() else 1.0
-        return _View(keep=inside | ~inimg, pix=pix, radius_px=max(int(np.ceil(foot / 2)), 1))
+        all_front = bool(front.all())
+        zs = z if all_front else np.where(front, z, 1.0)
+        u = np.rint(x / zs * cam.K[0, 0] + cam.K[0, 2])
+        v = np.rint(y / zs * cam.K[1, 1] + cam.K[1, 2])
+        # in the image: -0.5 <= u < W - 0.5 before rounding is 0 <= j < W after (and no int overflow)
+        inimg = (u >= 0) & (u < self.width) & (v >= 0) & (v < self.height)
+        if not all_front:
+            inimg &= front
+        pix = np.where(inimg, v * self.width + u, -1).astype(np.int32)
+        keep = self._carving_flat[k][np.maximum(pix, 0)] | ~inimg
+        # the median depth of the grid's centres: the grid is symmetric about the origin, so with every
+        # centre in front it is the origin's depth t_z (up to rounding, which only matters at a tie of ceil)
+        zm = float(cam.t[2]) if all_front else (float(np.median(z[front])) if front.any() else 0.0)
+        foot = self.voxel * cam.K[0, 0] / zm if zm > 0 else 1.0
+        half = foot / 2
+        if all_front and abs(half - round(half)) < 1e-6:
+            half = self.voxel * cam.K[0, 0] / float(np.median(z)) / 2
+        return _View(keep=keep, pix=pix, radius_px=max(int(np.ceil(half)), 1))
+
+    def _cover(self, views: Sequence[_View], occupied: NDArray[np.intp]) -> F64:
+        """(F,) fraction of each view's silhouette covered by the splat of the voxels ``occupied``.
+
+        The views are splatted into one stack of images, each padded above and below by the largest splat
+        radius so that a dilation stays within its own image, and dilated and counted at once (the same
+        figures as one image at a time, in a few calls instead of a few per view)."""
+        H, W = self.height, self.width
+        pad = max(v.radius_px for v in views)
+        Hp = H + 2 * pad
+        stack = np.zeros((len(views) * Hp, W), dtype=np.uint8)
+        hit = [v.pix[occupied] for v in views]
+        stack.reshape(-1)[np.concatenate([p[p >= 0] + (j * Hp + pad) * W for j, p in enumerate(hit)])] = 1
+        radii = [v.radius_px for v in views]
+        if len(set(radii)) == 1:
+            grown = cv2.dilate(stack, self._kernels[radii[0]])
+        else:
+            grown = np.empty_like(stack)
+            for r in set(radii):
+                d = cv2.dilate(stack, self._kernels[r])
+                for j in (j for j, rj in enumerate(radii) if rj == r):
+                    grown[j * Hp : (j + 1) * Hp] = d[j * Hp : (j + 1) * Hp]
+        covered = np.count_nonzero(cv2.bitwise_and(grown, self._mask_stack(pad)).reshape(len(views), -1), axis=1)
+        return covered / np.maximum(self._areas_arr, 1)
+
+    def _mask_stack(self, pad: int) -> NDArray[np.uint8]:
+        """The masks as one stack of images padded by ``pad`` rows above and below (cached per pad)."""
+        if pad not in self._stacks:
+            self._stacks[pad] = np.concatenate([np.pad(m, ((pad, pad), (0, 0))) for m in self._masks_u8])
+        return self._stacks[pad]
 
     def _score(self, views: Sequence[_View]) -> F64:
-        occ = np.logical_and.reduce([v.keep for v in views])
-        cover = np.zeros(len(views))
-        for k, (v, m) in enumerate(zip(views, self.masks, strict=True)):
-            p = v.pix[occ]
-            img = np.zeros(self.height * self.width, dtype=np.uint8)
-            img[p[p >= 0]] = 1
-            img = cv2.dilate(img.reshape(self.height, self.width), self._kernels[v.radius_px])
-            cover[k] = np.count_nonzero(img[m]) / max(self._areas[k], 1)
-        return cover
+        return self._cover(views, np.flatnonzero(np.logical_and.reduce([v.keep for v in views])))
 
     def view_scores(self) -> F64:
         """(F,) fraction of each view's silhouette covered by the hull's splat."""
@@ -135,9 +172,19 @@ class SilhouetteCoherence:
         """The score with view ``k``'s camera replaced by ``cam`` (not committed), and that view's data
         (``view``, from :meth:`project`, saves the projection)."""
         v = view if view is not None else self.project(k, cam)
-        views = list(self._views)
-        views[k] = v
-        return float(self._score(views).mean()), v
+        return self.trials(k, [v])[0], v
+
+    def trials(self, k: int, views: Sequence[_View]) -> list[float]:
+        """The score with view ``k``'s data replaced by each of ``views`` (from :meth:`project`), not
+        committed: :meth:`trial` of each, sharing the carving by the other views."""
+        others = [v.keep for j, v in enumerate(self._views) if j != k]
+        rest = np.logical_and.reduce(others) if others else np.ones(len(self.points), dtype=bool)
+        trial = list(self._views)
+        out = []
+        for v in views:
+            trial[k] = v
+            out.append(float(self._cover(trial, np.flatnonzero(rest & v.keep)).mean()))
+        return out
 
     def set_camera(self, k: int, cam: Camera, view: _View | None = None) -> None:
         """Commit ``cam`` as view ``k``'s camera (``view`` from :meth:`trial` saves a projection)."""
@@ -246,8 +293,7 @@ def select_poses(
     for _ in range(max_moves if max_moves is not None else 2 * len(init.cameras)):
         best: tuple[float, int, Camera, _View] | None = None
         for k in range(len(init.cameras)):
-            for cam, view in hyps[k]:
-                s, _ = coh.trial(k, cam, view)
+            for (cam, view), s in zip(hyps[k], coh.trials(k, [v for _, v in hyps[k]]), strict=True):
                 if s > score + min_gain and (best is None or s > best[0]):
                     best = (s, k, cam, view)
         if best is None:

@@ -68,8 +68,19 @@ class GridField(OccupancyField):
 
     def forward(self, x: Tensor) -> Tensor:
         shape = x.shape[:-1]
-        g = (x / self.bound).reshape(1, -1, 1, 1, 3)  # grid_sample: last dim (x, y, z) -> (W, H, D)
-        v = F.grid_sample(self.logits, g, mode="bilinear", padding_mode="border", align_corners=True)
+        g = (x / self.bound).reshape(-1, 3)  # grid_sample: last dim (x, y, z) -> (W, H, D)
+        # on the CPU, grid_sample (3D) runs its batch in parallel and each batch item on one thread: the
+        # points go in as one batch item per thread over the same (expanded, not copied) grid
+        chunks = torch.get_num_threads() if x.device.type == "cpu" else 1
+        chunks = max(min(chunks, len(g) // 4096), 1)
+        pad = -len(g) % chunks
+        if pad:
+            g = torch.cat([g, g.new_zeros(pad, 3)])
+        grid = self.logits.expand(chunks, -1, -1, -1, -1)
+        v = F.grid_sample(grid, g.reshape(chunks, -1, 1, 1, 3), mode="bilinear", padding_mode="border",
+                          align_corners=True).reshape(-1)  # fmt: skip
+        if pad:
+            v = v[: len(v) - pad]
         dens = F.softplus(v.reshape(shape)) * self.scale
         return dens * self.inside(x)
 

@@ -13,6 +13,7 @@ by ``camera_lr_decay`` at each third of the run, and start moving after ``camera
 
 from __future__ import annotations
 
+import copy
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -49,6 +50,11 @@ class ReconConfig:
         depth_smoothness: weight of the depth-smoothness term.
         patches: 2x2 patches per step for that term.
         anneal_start / anneal_fraction: space annealing (see module docstring).
+        race_fraction: when several start cameras compete (:mod:`miner_core.recon.candidates`), the
+            fraction of the run after which only the lowest training loss goes on (1: every start runs to
+            the end and the lowest converged loss is kept).
+        race_margin: at the race point, the starts whose training loss is within this fraction of the
+            lowest go on too (near ties are settled by the converged loss).
         seed: seed of ray sampling and jitter.
         device: torch device ("cpu", "cuda", "auto").
     """
@@ -71,6 +77,8 @@ class ReconConfig:
     patches: int = 64
     anneal_start: float = 0.5
     anneal_fraction: float = 0.2
+    race_fraction: float = 0.25
+    race_margin: float = 0.05
     seed: int = 0
     device: str = "auto"
 
@@ -78,6 +86,10 @@ class ReconConfig:
         FIELDS.get(self.backend)
         if self.iters < 1 or self.rays < 2 or self.samples < 2:
             raise InputError("reconstruction settings", "iters >= 1, rays >= 2 and samples >= 2 are required")
+        if not 0 < self.race_fraction <= 1:
+            raise InputError("reconstruction settings", f"race_fraction must be in (0, 1], got {self.race_fraction}")
+        if self.race_margin < 0:
+            raise InputError("reconstruction settings", f"race_margin must be >= 0, got {self.race_margin}")
 
     @property
     def field_lr(self) -> float:
@@ -170,6 +182,159 @@ def validate_masks(masks: Sequence[NDArray[np.bool_]], cameras: Sequence[Camera]
             raise InputError(n, "mask is full (no background)")
 
 
+class BundleAdjustment:
+    """One run of the joint optimisation, advanced in pieces: :meth:`run` takes steps up to a given one and
+    :meth:`result` snapshots the field and cameras. Running it to ``cfg.iters`` in one call or in several
+    gives the same result (the schedule depends on the step only; sampling has its own generator), so a run
+    can be stopped early and resumed, as the candidate race does (:mod:`miner_core.recon.candidates`).
+
+    Args:
+        masks: (H, W) bool silhouettes, one per image.
+        cameras: initial cameras (OpenCV, world-to-camera, each image's pixel frame).
+        cfg: settings.
+        names: image names for error messages.
+        bound: half-side of the field's cube centred at the world origin (default: 1.4 x the object radius
+            estimated from the masks).
+    """
+
+    def __init__(
+        self,
+        masks: Sequence[NDArray[np.bool_]],
+        cameras: Sequence[Camera],
+        cfg: ReconConfig,
+        names: Sequence[str] | None = None,
+        bound: float | None = None,
+    ) -> None:
+        names = list(names) if names is not None else [f"image {i}" for i in range(len(masks))]
+        validate_masks(masks, cameras, names)
+        self.cfg = cfg
+        self.device = device = resolve_device(cfg.device)
+        torch.manual_seed(cfg.seed)
+        self.gen = torch.Generator(device=device).manual_seed(cfg.seed)
+        self.bound = B = float(bound) if bound is not None else 1.4 * object_radius(masks, cameras)
+        self.field = FIELDS.get(cfg.backend)(B).to(device)
+        self.cams = CameraParams(cameras, cfg.optimize_rotation, cfg.optimize_translation, cfg.optimize_focal).to(
+            device
+        )
+        self._sample_pools(masks)
+        cam_groups = [
+            {"params": [p], "lr": lr, "base_lr": lr}
+            for p, lr in (
+                (self.cams.rot, cfg.lr_rotation),
+                (self.cams.trans, cfg.lr_translation * B),
+                (self.cams.log_focal, cfg.lr_focal),
+            )
+            if p.requires_grad
+        ]
+        self.cam_opt = torch.optim.Adam(cam_groups) if cam_groups else None
+        self.field_opt = torch.optim.Adam(self.field.parameters(), lr=cfg.field_lr)
+        self.depth0 = self.cams.trans.detach()[:, 2].abs()  # distance scale of each camera to the origin
+        self.losses_t = torch.zeros(cfg.iters, device=device)
+        self.step = 0
+        self.seconds = 0.0
+
+    def _sample_pools(self, masks: Sequence[NDArray[np.bool_]]) -> None:
+        """Pixel pools of foreground, background and 2x2 foreground patches (top-left pixels; an image
+        without a patch samples its foreground)."""
+        mask_t = torch.tensor(np.stack(masks), device=self.device)
+        self.width = mask_t.shape[2]
+        self.flat = mask_t.reshape(len(masks), -1)
+        fg_idx = [torch.nonzero(f)[:, 0] for f in self.flat]
+        pm = mask_t[:, :-1, :-1] & mask_t[:, 1:, :-1] & mask_t[:, :-1, 1:] & mask_t[:, 1:, 1:]
+        self.fg_pool = pixel_pools(fg_idx)
+        self.bg_pool = pixel_pools([torch.nonzero(~f)[:, 0] for f in self.flat])
+        self.patch_pool = pixel_pools(
+            [p if len(p) else q for p, q in zip((torch.nonzero(m.reshape(-1))[:, 0] for m in pm), fg_idx, strict=True)]
+        )
+        W = self.width
+        self.offs = torch.tensor([0, 1, W, W + 1], device=self.device)  # the 2x2 block of a top-left pixel
+
+    def _rays(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """One step's (image, flat pixel) pairs: half foreground, half background, then the patches' 2x2
+        blocks (4 per patch, last)."""
+        cfg, gen = self.cfg, self.gen
+        half = cfg.rays // 2
+        img_f, pix_f = self.fg_pool.sample(half, gen)
+        img_b, pix_b = self.bg_pool.sample(cfg.rays - half, gen)
+        img = torch.cat([img_f, img_b])
+        pix = torch.cat([pix_f, pix_b])
+        if self.use_patches:
+            img_p, pix_p = self.patch_pool.sample(cfg.patches, gen)
+            img = torch.cat([img, img_p.repeat_interleave(4)])
+            pix = torch.cat([pix, (pix_p[:, None] + self.offs).reshape(-1)])
+        return img, pix
+
+    @property
+    def use_patches(self) -> bool:
+        return self.cfg.depth_smoothness > 0 and self.cfg.patches > 0
+
+    def _loss(self, prog: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """The step's loss and its BCE term at schedule position ``prog`` in [0, 1]."""
+        cfg, W = self.cfg, self.width
+        anneal = min(1.0, cfg.anneal_start + (1 - cfg.anneal_start) * prog / max(cfg.anneal_fraction, 1e-9))
+        img, pix = self._rays()
+        uv = torch.stack([(pix % W).float(), (pix // W).float()], dim=1)
+        target = self.flat[img, pix].float()
+        o, d = self.cams.rays(img, uv)
+        near, far, _ = ray_box(o, d, anneal * self.bound)
+        n = 4 * cfg.patches if self.use_patches else 0
+        out = render_rays(self.field, o, d, near, far, cfg.samples, jitter=True, generator=self.gen, depth_rays=n)
+        loss_bce = F.binary_cross_entropy(out.prob.clamp(1e-5, 1 - 1e-5), target)
+        loss = loss_bce
+        if self.use_patches:  # out.depth: the patches' rays only
+            dp = out.depth.reshape(-1, 4) / self.depth0[img[-n:]].reshape(-1, 4)
+            loss = loss + cfg.depth_smoothness * ((dp[:, 0] - dp[:, 1]) ** 2 + (dp[:, 0] - dp[:, 2]) ** 2).mean()
+        return loss, loss_bce
+
+    def run(self, until: int | None = None, progress: Callable[[int, int, float], None] | None = None) -> None:
+        """Take the steps up to ``until`` (default ``cfg.iters``; clamped to it); ``progress(step, iters,
+        loss)`` every 50 steps and at the last."""
+        cfg = self.cfg
+        end = cfg.iters if until is None else min(until, cfg.iters)
+        t0 = time.perf_counter()
+        for step in range(self.step, end):
+            prog = step / max(cfg.iters - 1, 1)
+            if self.field.set_progress(prog):
+                self.field_opt = torch.optim.Adam(self.field.parameters(), lr=cfg.field_lr)
+            loss, loss_bce = self._loss(prog)
+            self.field_opt.zero_grad()
+            if self.cam_opt is not None:
+                self.cam_opt.zero_grad()
+            loss.backward()
+            self.field_opt.step()
+            if self.cam_opt is not None and prog >= cfg.camera_warmup:
+                decay = cfg.camera_lr_decay ** int(3 * prog)
+                for g in self.cam_opt.param_groups:
+                    g["lr"] = g["base_lr"] * decay
+                self.cam_opt.step()
+            self.losses_t[step] = loss_bce.detach()  # kept on the device: no host sync inside the step loop
+            if progress and (step % 50 == 0 or step == cfg.iters - 1):
+                progress(step + 1, cfg.iters, float(self.losses_t[step]))
+        self.step = max(self.step, end)
+        self.seconds += time.perf_counter() - t0
+
+    @property
+    def done(self) -> bool:
+        return self.step >= self.cfg.iters
+
+    def recent_loss(self, window: int) -> float:
+        """Mean BCE of the last ``window`` steps taken (a host sync: call it between runs)."""
+        if self.step == 0:
+            raise ValueError("no steps taken")
+        return float(self.losses_t[max(self.step - window, 0) : self.step].mean())
+
+    def result(self) -> ReconResult:
+        """A copy of the field (on the CPU) and cameras as they are now, with the losses of the steps taken."""
+        return ReconResult(
+            field=copy.deepcopy(self.field).cpu(),
+            cameras=self.cams.to_cameras(),
+            bound=self.bound,
+            losses=self.losses_t[: self.step].cpu().tolist(),
+            seconds=self.seconds,
+            device=str(self.device),
+        )
+
+
 def reconstruct(
     masks: Sequence[NDArray[np.bool_]],
     cameras: Sequence[Camera],
@@ -178,7 +343,8 @@ def reconstruct(
     bound: float | None = None,
     progress: Callable[[int, int, float], None] | None = None,
 ) -> ReconResult:
-    """Fit an occupancy field to silhouettes while adjusting the cameras.
+    """Fit an occupancy field to silhouettes while adjusting the cameras (:class:`BundleAdjustment` run to
+    the end).
 
     Args:
         masks: (H, W) bool silhouettes, one per image.
@@ -189,81 +355,6 @@ def reconstruct(
             estimated from the masks).
         progress: called as ``progress(step, iters, loss)`` every 50 steps.
     """
-    names = list(names) if names is not None else [f"image {i}" for i in range(len(masks))]
-    validate_masks(masks, cameras, names)
-    device = resolve_device(cfg.device)
-    torch.manual_seed(cfg.seed)
-    gen = torch.Generator(device=device).manual_seed(cfg.seed)
-    B = float(bound) if bound is not None else 1.4 * object_radius(masks, cameras)
-    fld = FIELDS.get(cfg.backend)(B).to(device)
-    cams = CameraParams(cameras, cfg.optimize_rotation, cfg.optimize_translation, cfg.optimize_focal).to(device)
-
-    _H, W = masks[0].shape
-    mask_t = torch.tensor(np.stack(masks), device=device)
-    flat = mask_t.reshape(len(masks), -1)
-    fg_idx = [torch.nonzero(f)[:, 0] for f in flat]
-    # patches: top-left pixels whose 2x2 block is foreground (an image without one samples its foreground)
-    pm = mask_t[:, :-1, :-1] & mask_t[:, 1:, :-1] & mask_t[:, :-1, 1:] & mask_t[:, 1:, 1:]
-    fg_pool = pixel_pools(fg_idx)
-    bg_pool = pixel_pools([torch.nonzero(~f)[:, 0] for f in flat])
-    patch_pool = pixel_pools([p if len(p) else q for p, q in zip((torch.nonzero(m.reshape(-1))[:, 0] for m in pm),
-                                                                   fg_idx, strict=True)])  # fmt: skip
-
-    def pick(pool: PixelPools, n: int) -> tuple[torch.Tensor, torch.Tensor]:
-        return pool.sample(n, gen)
-
-    cam_groups = [
-        {"params": [p], "lr": lr, "base_lr": lr}
-        for p, lr in ((cams.rot, cfg.lr_rotation), (cams.trans, cfg.lr_translation * B), (cams.log_focal, cfg.lr_focal))
-        if p.requires_grad
-    ]
-    cam_opt = torch.optim.Adam(cam_groups) if cam_groups else None
-    field_opt = torch.optim.Adam(fld.parameters(), lr=cfg.field_lr)
-    depth0 = cams.trans.detach()[:, 2].abs()  # distance scale of each camera to the origin
-    losses_t = torch.zeros(cfg.iters, device=device)
-    t0 = time.perf_counter()
-    half = cfg.rays // 2
-    offs = torch.tensor([0, 1, W, W + 1], device=device)  # the 2x2 block of a patch's top-left pixel
-    for step in range(cfg.iters):
-        prog = step / max(cfg.iters - 1, 1)
-        if fld.set_progress(prog):
-            field_opt = torch.optim.Adam(fld.parameters(), lr=cfg.field_lr)
-        anneal = min(1.0, cfg.anneal_start + (1 - cfg.anneal_start) * prog / max(cfg.anneal_fraction, 1e-9))
-        img_f, pix_f = pick(fg_pool, half)
-        img_b, pix_b = pick(bg_pool, cfg.rays - half)
-        img = torch.cat([img_f, img_b])
-        pix = torch.cat([pix_f, pix_b])
-        use_patches = cfg.depth_smoothness > 0 and cfg.patches > 0
-        if use_patches:
-            img_p, pix_p = pick(patch_pool, cfg.patches)
-            img = torch.cat([img, img_p.repeat_interleave(4)])
-            pix = torch.cat([pix, (pix_p[:, None] + offs).reshape(-1)])
-        uv = torch.stack([(pix % W).float(), (pix // W).float()], dim=1)
-        target = flat[img, pix].float()
-        o, d = cams.rays(img, uv)
-        zc = depth0[img]
-        near, far, _ = ray_box(o, d, anneal * B)
-        out = render_rays(fld, o, d, near, far, cfg.samples, jitter=True, generator=gen)
-        loss_bce = F.binary_cross_entropy(out.prob.clamp(1e-5, 1 - 1e-5), target)
-        loss = loss_bce
-        if use_patches:
-            dp = out.depth[-4 * cfg.patches :].reshape(-1, 4) / zc[-4 * cfg.patches :].reshape(-1, 4)
-            loss = loss + cfg.depth_smoothness * ((dp[:, 0] - dp[:, 1]) ** 2 + (dp[:, 0] - dp[:, 2]) ** 2).mean()
-        field_opt.zero_grad()
-        if cam_opt is not None:
-            cam_opt.zero_grad()
-        loss.backward()
-        field_opt.step()
-        if cam_opt is not None and prog >= cfg.camera_warmup:
-            decay = cfg.camera_lr_decay ** int(3 * prog)
-            for g in cam_opt.param_groups:
-                g["lr"] = g["base_lr"] * decay
-            cam_opt.step()
-        losses_t[step] = loss_bce.detach()  # kept on the device: no host sync inside the step loop
-        if progress and (step % 50 == 0 or step == cfg.iters - 1):
-            progress(step + 1, cfg.iters, float(losses_t[step]))
-    losses = losses_t.cpu().tolist()
-    seconds = time.perf_counter() - t0
-    return ReconResult(
-        field=fld.cpu(), cameras=cams.cpu().to_cameras(), bound=B, losses=losses, seconds=seconds, device=str(device)
-    )
+    ba = BundleAdjustment(masks, cameras, cfg, names=names, bound=bound)
+    ba.run(progress=progress)
+    return ba.result()

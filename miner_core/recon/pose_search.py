@@ -9,13 +9,14 @@ Beyond the paper. The keypoints leave two kinds of ambiguity that the silhouette
    twin's poses are selected by silhouette coherence (:func:`~miner_core.recon.coherence.select_poses`)
    and the twin with the higher coherence is kept.
 2. **Each view's pose among its keypoint hypotheses.** The bundle adjustment runs from the kept twin's
-   keypoint cameras and from its selected cameras, keeping the lower converged loss
-   (:func:`~miner_core.recon.candidates.reconstruct_best`).
+   keypoint cameras and from its selected cameras, and the two race: at ``cfg.race_fraction`` of the run
+   only the lower training loss goes on (:func:`~miner_core.recon.candidates.reconstruct_best`).
 
 Then it alternates: the coherence selection runs again from the bundle-adjusted cameras (the same
 hypotheses, but the other views are now refined, so a wrong view stands out more sharply), and when it
-changes a view the bundle adjustment runs from the new cameras; that run is kept when its converged loss
-is lower. This repeats at most ``rounds`` times and stops when the selection changes nothing or the loss
+changes a view the bundle adjustment runs from the new cameras, going on past the race point only when its
+training loss there is below the kept run's at the same point; it is kept when its converged loss is
+lower. This repeats at most ``rounds`` times and stops when the selection changes nothing or the loss
 does not drop.
 """
 
@@ -40,7 +41,8 @@ F64 = NDArray[np.float64]
 @dataclass(frozen=True)
 class SearchRound:
     """One alternation: the selection from the bundle-adjusted cameras and, when it changed a view, the
-    converged loss of the bundle adjustment from its cameras and whether that run was kept."""
+    converged loss of the bundle adjustment from its cameras (None when the race stopped it) and whether
+    that run was kept."""
 
     selection: PoseSelection
     loss: float | None
@@ -108,7 +110,7 @@ def search_poses(
         nonlocal last
         last = loss
         if progress is not None:
-            progress(done + step, total, loss)
+            progress(min(done + step, total), total, loss)
 
     best = reconstruct_best(
         masks, {"keypoints": init.cameras, "silhouette": selection.cameras}, cfg, names=names, progress=report
@@ -121,10 +123,13 @@ def search_poses(
             history.append(SearchRound(again, None, False))
             break
         name = "reselected" if r == 0 else f"reselected_{r + 1}"
-        run = reconstruct_best(masks, {name: again.cameras}, cfg, names=names, progress=report)
+        # the new start races the kept run's score at the race point: it goes on only when below it
+        run = reconstruct_best(
+            masks, {name: again.cameras}, cfg, names=names, progress=report, bar=best.race[best.chosen]
+        )
         done += cfg.iters
-        loss = run.losses[name]
-        kept = loss < best.losses[best.chosen]
+        loss = run.losses.get(name)
+        kept = loss is not None and loss < best.losses[best.chosen]
         best = keep_lower(best, run)
         history.append(SearchRound(again, loss, kept))
         if not kept:

@@ -34,7 +34,8 @@ def ray_box(origins: Tensor, dirs: Tensor, half: float | Tensor) -> tuple[Tensor
 
 @dataclass
 class RayRender:
-    """``prob`` (B,) silhouette probability, ``depth`` (B,) expected depth, ``tau`` (B,) optical depth."""
+    """``prob`` (B,) silhouette probability, ``depth`` (B,) expected depth (only the last ``depth_rays``
+    when :func:`render_rays` was asked for fewer), ``tau`` (B,) optical depth."""
 
     prob: Tensor
     depth: Tensor
@@ -50,9 +51,11 @@ def render_rays(
     n_samples: int,
     jitter: bool,
     generator: torch.Generator | None = None,
+    depth_rays: int | None = None,
 ) -> RayRender:
     """Render rays (B, 3) between per-ray depths ``near`` and ``far`` (B,) with ``n_samples`` samples
-    (stratified, jittered when ``jitter``)."""
+    (stratified, jittered when ``jitter``); the expected depth of the last ``depth_rays`` rays only (default
+    all: the bundle adjustment needs it for its 2x2 patches alone, and the transmittance costs a cumsum)."""
     B = origins.shape[0]
     u = torch.arange(n_samples, dtype=origins.dtype, device=origins.device)
     if jitter:
@@ -67,7 +70,9 @@ def render_rays(
     sd = sigma * step
     tau = sd.sum(-1)
     prob = 1.0 - torch.exp(-tau)
-    trans = torch.exp(-(torch.cumsum(sd, dim=-1) - sd))
-    w = trans * (1.0 - torch.exp(-sd))
-    depth = (w * z).sum(-1) / (w.sum(-1) + 1e-6)
+    k = B if depth_rays is None else min(depth_rays, B)
+    sd_k, z_k = sd[B - k :], z[B - k :]
+    trans = torch.exp(-(torch.cumsum(sd_k, dim=-1) - sd_k))
+    w = trans * (1.0 - torch.exp(-sd_k))
+    depth = (w * z_k).sum(-1) / (w.sum(-1) + 1e-6)
     return RayRender(prob=prob, depth=depth, tau=tau)

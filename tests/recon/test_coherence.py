@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import trimesh
@@ -11,9 +13,9 @@ from miner_core.cameras import Camera, look_at, rotation_angle_deg
 from miner_core.geometry.init import PerspectiveInit
 from miner_core.geometry.upright import resection_costs, sphere_directions, upright_rotation
 from miner_core.metrics.cameras import rotation_errors
-from miner_core.recon.candidates import reconstruct_best
+from miner_core.recon.candidates import keep_lower, reconstruct_best
 from miner_core.recon.coherence import SilhouetteCoherence, select_poses, separated_minima
-from miner_core.recon.optimize import ReconConfig
+from miner_core.recon.optimize import ReconConfig, reconstruct
 from miner_core.recon.score import silhouette_bce
 from miner_core.render import silhouette
 from tests.geometry.test_upright import level_cameras
@@ -106,7 +108,8 @@ def test_select_poses_needs_level_cameras() -> None:
         select_poses(masks, init, np.zeros((8, 4)), np.ones((4, 4), bool))
 
 
-def test_reconstruct_best_keeps_the_lower_converged_loss() -> None:
+def _cube_candidates() -> tuple[list[np.ndarray], list[Camera], list[Camera]]:
+    """A cube's masks from 12 cameras, those cameras, and a copy with three turned 35 degrees."""
     cube = trimesh.creation.box(extents=(0.7, 0.7, 0.7))
     cams = face_views() + ring(6, elevations=(-35.0, 35.0))
     masks = [silhouette(cube.vertices, cube.faces, c) for c in cams]
@@ -116,8 +119,16 @@ def test_reconstruct_best_keeps_the_lower_converged_loss() -> None:
             cams[k].center @ upright_rotation(np.array([0.6, 0.0, 0.8]), UP).T, np.zeros(3), UP if k != 3 else None
         )
         wrong[k] = Camera(R=R, t=t, K=cams[k].K, width=64, height=64)
-    cfg = ReconConfig(iters=150, rays=512, samples=32, optimize_rotation=False, optimize_translation=False,
-                      optimize_focal=False, seed=0)  # fmt: skip
+    return masks, cams, wrong
+
+
+FROZEN = ReconConfig(iters=150, rays=512, samples=32, optimize_rotation=False, optimize_translation=False,
+                     optimize_focal=False, seed=0)  # fmt: skip
+
+
+def test_reconstruct_best_keeps_the_lower_converged_loss() -> None:
+    masks, cams, wrong = _cube_candidates()
+    cfg = replace(FROZEN, race_fraction=1.0)  # no race: every start runs to the end
     steps: list[tuple[int, int]] = []
     best = reconstruct_best(masks, {"wrong": wrong, "true": cams, "again": cams}, cfg,
                             progress=lambda i, n, loss: steps.append((i, n)))  # fmt: skip
@@ -126,6 +137,104 @@ def test_reconstruct_best_keeps_the_lower_converged_loss() -> None:
     np.testing.assert_allclose(best.image_losses, silhouette_bce(best.result.field, masks, best.result.cameras))
     assert best.image_losses.mean() == best.losses["true"]
     assert best.losses["again"] == best.losses["true"] and best.runs["again"] is best.runs["true"]  # ran once
+    assert best.steps == {"wrong": 150, "true": 150, "again": 150}
     assert steps[-1] == (2 * 150, 2 * 150)  # two runs reported one after another
+    assert [i for i, _ in steps] == sorted(i for i, _ in steps)
     with pytest.raises(ValueError, match="no candidate"):
         reconstruct_best(masks, {}, cfg)
+
+
+def test_the_race_stops_the_wrong_start_and_the_winner_ends_as_a_whole_run() -> None:
+    masks, cams, _ = _cube_candidates()
+    # every other camera shifted sideways: silhouettes no single cube explains, a clearly worse start
+    wrong = [Camera(R=c.R, t=c.t + np.array([0.25 * (k % 2), 0.0, 0.0]), K=c.K, width=64, height=64)
+             for k, c in enumerate(cams)]  # fmt: skip
+    cfg = replace(FROZEN, race_fraction=0.4)  # the race point: step 60 of 150
+    steps: list[int] = []
+    best = reconstruct_best(masks, {"wrong": wrong, "true": cams}, cfg, progress=lambda i, n, loss: steps.append(i))
+    assert best.steps == {"wrong": 60, "true": 150} and set(best.losses) == {"true"}
+    assert best.race["true"] < best.race["wrong"] / (1 + cfg.race_margin)
+    whole = reconstruct(masks, cams, cfg)  # the winner continued from the race point = one run from its start
+    assert best.result.losses == whole.losses and best.chosen == "true"
+    assert best.race["true"] == pytest.approx(float(np.mean(whole.losses[10:60])), rel=1e-6)
+    assert best.runs["wrong"].losses == reconstruct(masks, wrong, replace(cfg, iters=150)).losses[:60]
+    assert steps == sorted(steps) and steps[-1] == 2 * 150
+    # a margin that covers the gap sends both on, and the converged loss decides
+    both = reconstruct_best(masks, {"wrong": wrong, "true": cams}, replace(cfg, race_margin=10.0))
+    assert both.steps == {"wrong": 150, "true": 150} and both.chosen == "true"
+    # a bar below every score stops them all at the race point: no finished run
+    none = reconstruct_best(masks, {"later": wrong}, cfg, bar=best.race["true"])
+    assert none.steps == {"later": 60} and none.losses == {} and np.isnan(none.image_losses).all()
+    with pytest.raises(ValueError, match="no finished run"):
+        keep_lower(none, best)
+    kept = keep_lower(best, none)
+    assert kept.chosen == "true" and kept.steps == {"wrong": 60, "true": 150, "later": 60}
+
+
+def _naive_view(coh: SilhouetteCoherence, k: int, cam: Camera) -> tuple[np.ndarray, np.ndarray, int]:
+    """Reference projection (one voxel centre at a time in float64, the median depth of the centres in
+    front): keep, pix and splat radius of view ``k`` under ``cam``."""
+    keep = np.ones(len(coh.points), dtype=bool)
+    pix = np.full(len(coh.points), -1, dtype=np.int64)
+    carve = _dilate_diamond(coh.masks[k], coh.tolerance_px)
+    depths = []
+    for n, p in enumerate(coh.points):
+        xc = cam.R @ p + cam.t
+        if xc[2] <= 1e-9:
+            continue
+        depths.append(xc[2])
+        j, i = (
+            int(np.round(xc[0] / xc[2] * cam.K[0, 0] + cam.K[0, 2])),
+            int(np.round(xc[1] / xc[2] * cam.K[1, 1] + cam.K[1, 2])),
+        )
+        if 0 <= i < coh.height and 0 <= j < coh.width:
+            pix[n] = i * coh.width + j
+            keep[n] = carve[i, j]
+    foot = coh.voxel * cam.K[0, 0] / np.median(depths)
+    return keep, pix, max(int(np.ceil(foot / 2)), 1)
+
+
+def _dilate_diamond(mask: np.ndarray, r: int) -> np.ndarray:
+    """Binary dilation by the L1 ball of radius ``r`` (scipy's 4-connected dilation iterated ``r`` times)."""
+    from scipy.ndimage import binary_dilation
+
+    return binary_dilation(mask, iterations=r) if r > 0 else mask.copy()
+
+
+def _naive_score(coh: SilhouetteCoherence, views: list[tuple[np.ndarray, np.ndarray, int]]) -> float:
+    """Reference score: carve by every view, splat the kept centres into each view, dilate by the view's
+    radius and count the silhouette pixels covered."""
+    occ = np.logical_and.reduce([keep for keep, _, _ in views])
+    cover = []
+    for (_, pix, r), m in zip(views, coh.masks, strict=True):
+        img = np.zeros(coh.height * coh.width, dtype=bool)
+        p = pix[occ]
+        img[p[p >= 0]] = True
+        img = _dilate_diamond(img.reshape(coh.height, coh.width), r)
+        cover.append(np.count_nonzero(img & m) / m.sum())
+    return float(np.mean(cover))
+
+
+def test_coherence_trials_match_a_naive_reference() -> None:
+    """The vectorised projection and the batched trials (carving by the other views shared) against a
+    per-voxel projection and a from-scratch score, on a coarse grid so the reference stays quick."""
+    mesh = l_shape()
+    cams = level_cameras(UP, 5, seed=4, size=64, dist=2.2)
+    masks = [silhouette(mesh.vertices, mesh.faces, c) for c in cams]
+    coh = SilhouetteCoherence(masks, cams, resolution=14, tolerance_px=1)
+    ref = [_naive_view(coh, k, c) for k, c in enumerate(cams)]
+    for k, (keep, pix, r) in enumerate(ref):
+        v = coh.project(k, cams[k])
+        np.testing.assert_array_equal(v.keep, keep)
+        np.testing.assert_array_equal(v.pix, pix)
+        assert v.radius_px == r
+    assert coh.score() == pytest.approx(_naive_score(coh, ref), abs=1e-12)
+    k = 2
+    hyps = []
+    for deg in (15.0, 40.0, 120.0):
+        R, t = look_at(Rotation.from_rotvec(np.radians(deg) * UP).apply(cams[k].center), np.zeros(3), UP)
+        hyps.append(Camera(R=R, t=t, K=cams[k].K, width=64, height=64))
+    got = coh.trials(k, [coh.project(k, h) for h in hyps])
+    want = [_naive_score(coh, [*ref[:k], _naive_view(coh, k, h), *ref[k + 1 :]]) for h in hyps]
+    np.testing.assert_allclose(got, want, atol=1e-12)
+    assert got[0] == coh.trial(k, hyps[0])[0]

@@ -129,3 +129,29 @@ def test_pixel_pools_sample_each_image_uniformly_from_its_own_pool() -> None:
     assert float(((n_per_image - 20_000) ** 2 / 20_000).sum()) < 30.0, n_per_image.tolist()
     with pytest.raises(InputError, match="empty"):
         pixel_pools([torch.tensor([1]), torch.tensor([], dtype=torch.long)])
+
+
+def test_bundle_adjustment_in_pieces_is_one_run() -> None:
+    """Stopping and resuming a run (as the candidate race does) changes nothing: the same losses, field and
+    cameras as one call to the end, through a coarse-to-fine level change and the camera warm-up."""
+    from miner_core.recon.optimize import BundleAdjustment
+
+    cube = trimesh.creation.box(extents=(0.7, 0.7, 0.6))
+    cams = ring(5)
+    masks = [silhouette(cube.vertices, cube.faces, c) for c in cams]
+    cfg = ReconConfig(iters=90, rays=256, samples=16, patches=16, seed=3)
+    whole = reconstruct(masks, cams, cfg)
+    ba = BundleAdjustment(masks, cams, cfg)
+    seen: list[int] = []
+    for until in (7, 40, 40, 1000):  # repeated and past-the-end stops are harmless
+        ba.run(until, progress=lambda i, n, loss: seen.append(i))
+        if until == 40:
+            assert ba.step == 40 and not ba.done and len(ba.result().losses) == 40
+    assert ba.done and ba.step == cfg.iters and seen[-1] == cfg.iters and seen == sorted(set(seen))
+    piece = ba.result()
+    assert piece.losses == whole.losses
+    torch.testing.assert_close(piece.field.state_dict()["logits"], whole.field.state_dict()["logits"], rtol=0, atol=0)
+    for a, b in zip(piece.cameras, whole.cameras, strict=True):
+        np.testing.assert_array_equal(a.R, b.R)
+        np.testing.assert_array_equal(a.K, b.K)
+    assert ba.recent_loss(10) == pytest.approx(float(np.mean(whole.losses[-10:])), rel=1e-6)
