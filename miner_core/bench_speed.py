@@ -50,6 +50,7 @@ from miner_core.metrics.shape import evaluate_shape
 from miner_core.recon.mesh import extract_mesh
 from miner_core.recon.optimize import ReconConfig
 from miner_core.recon.pose_search import search_poses
+torch.optim.Adam([torch.zeros(1, requires_grad=True)])  # its first use imports torch._dynamo (seconds): not timed
 rows = []
 for d in pickle.load(open(inputs, "rb")):
     t0 = time.perf_counter()
@@ -81,9 +82,11 @@ def previous_tree(rev: str, dest: Path) -> Path:
 
 
 def _run_tree(root: Path, inputs: Path, out: Path, threads: int) -> list[dict[str, Any]]:
-    """Run :data:`CHILD` with ``root``'s ``miner_core`` first on the path."""
+    """Run :data:`CHILD` with ``root``'s ``miner_core`` first on the path (``python -c`` puts its working
+    folder first, so it runs in ``root``)."""
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")])}
-    subprocess.run([sys.executable, "-c", CHILD, str(root), str(inputs), str(out), str(threads)], env=env, check=True)
+    subprocess.run([sys.executable, "-c", CHILD, str(root), str(inputs), str(out), str(threads)], env=env,
+                   check=True, cwd=root)  # fmt: skip
     rows: list[dict[str, Any]] = json.loads(out.read_text())
     return rows
 
