@@ -1,10 +1,14 @@
-"""Occupancy fields over a cube ``[-B, B]^3`` (registry :data:`FIELDS`): non-negative density per unit length.
+"""Occupancy fields over a cube ``[-B, B]^3``: non-negative density per unit length.
 
-* ``grid``: dense voxel logits sampled trilinearly, density ``softplus(logit) * scale``; coarse-to-fine by
-  upsampling the grid at milestones (the fast backend for CPUs).
-* ``mlp``: BARF-style progressive positional encoding (L frequencies, weights
-  ``w_k(alpha) = (1 - cos(pi * clamp(alpha - k, 0, 1))) / 2``), raw coordinates always passed,
-  softplus output.
+Each backend has a settings dataclass beside it, registered by name in :data:`FIELDS` (nerfstudio's
+InstantiateConfig pattern: the config knows its target class and :meth:`FieldConfig.setup` builds it):
+
+* ``grid`` (:class:`GridFieldConfig` -> :class:`GridField`): dense voxel logits sampled trilinearly, density
+  ``softplus(logit) * scale``; coarse-to-fine by upsampling the grid at milestones (the fast backend for
+  CPUs).
+* ``mlp`` (:class:`MLPFieldConfig` -> :class:`MLPField`): BARF-style progressive positional encoding (L
+  frequencies, weights ``w_k(alpha) = (1 - cos(pi * clamp(alpha - k, 0, 1))) / 2``), raw coordinates always
+  passed, softplus output.
 
 Outside the cube the density is zero.
 """
@@ -13,12 +17,14 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Callable
+from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from miner_core.errors import InputError
 from miner_core.registry import Registry
 
 
@@ -36,10 +42,6 @@ class OccupancyField(nn.Module):
 
     def inside(self, x: Tensor) -> Tensor:
         return (x.abs() <= self.bound).all(dim=-1)
-
-
-FieldFactory = Callable[[float], OccupancyField]
-FIELDS: Registry[FieldFactory] = Registry("field backend")
 
 
 class GridField(OccupancyField):
@@ -124,5 +126,83 @@ class MLPField(OccupancyField):
         return F.softplus(out - 2.0) * self.scale * self.inside(x)
 
 
-FIELDS.register("grid")(GridField)
-FIELDS.register("mlp")(MLPField)
+@dataclass(frozen=True)
+class FieldConfig:
+    """Settings of one field backend (base class): ``name`` is its registry name, :meth:`setup` builds its
+    field and ``lr`` (a field of each subclass) is the Adam learning rate of the field's parameters."""
+
+    name: ClassVar[str]
+
+    @property
+    def lr(self) -> float:
+        raise NotImplementedError
+
+    def __post_init__(self) -> None:
+        if not self.lr > 0:
+            raise InputError("field settings", f"lr must be > 0, got {self.lr}")
+
+    def setup(self, bound: float) -> OccupancyField:
+        """The field over ``[-bound, bound]^3`` with these settings."""
+        raise NotImplementedError
+
+
+FIELDS: Registry[type[FieldConfig]] = Registry("field backend")
+
+
+@dataclass(frozen=True)
+class GridFieldConfig(FieldConfig):
+    """Settings of :class:`GridField`.
+
+    Attributes:
+        resolutions: cells per side of each level of the coarse-to-fine schedule (>= 2 each, at least one).
+        init_logit: initial logit of every cell (default: density ``softplus(-1) * 8 / B`` = 2.5 / B per
+            unit length).
+        lr: Adam learning rate of the logits.
+    """
+
+    name: ClassVar[str] = "grid"
+    resolutions: tuple[int, ...] = (16, 32, 64)
+    init_logit: float = -1.0
+    lr: float = 0.05
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        object.__setattr__(self, "resolutions", tuple(self.resolutions))  # a list (from JSON) too
+        if not self.resolutions or min(self.resolutions) < 2:
+            raise InputError("field settings", f"resolutions must be >= 2 (at least one), got {self.resolutions}")
+
+    def setup(self, bound: float) -> GridField:
+        return GridField(bound, resolutions=self.resolutions, init_logit=self.init_logit)
+
+
+@dataclass(frozen=True)
+class MLPFieldConfig(FieldConfig):
+    """Settings of :class:`MLPField`.
+
+    Attributes:
+        frequencies: L, the positional encoding's frequencies (``2^k pi``, k < L).
+        hidden: width of the hidden layers.
+        layers: hidden layers (ReLU), before the linear output.
+        lr: Adam learning rate of the weights.
+    """
+
+    name: ClassVar[str] = "mlp"
+    frequencies: int = 10
+    hidden: int = 128
+    layers: int = 4
+    lr: float = 5e-3
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.frequencies < 1 or self.hidden < 1 or self.layers < 1:
+            raise InputError(
+                "field settings",
+                f"frequencies, hidden and layers must be >= 1, got {self.frequencies}, {self.hidden}, {self.layers}",
+            )
+
+    def setup(self, bound: float) -> MLPField:
+        return MLPField(bound, frequencies=self.frequencies, hidden=self.hidden, layers=self.layers)
+
+
+FIELDS.register(GridFieldConfig.name)(GridFieldConfig)
+FIELDS.register(MLPFieldConfig.name)(MLPFieldConfig)

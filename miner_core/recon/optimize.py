@@ -8,7 +8,8 @@ that cube's half-side starts at ``anneal_start`` of the field's and widens linea
 over the first ``anneal_fraction`` of the iterations (near/far bounds confined, then expanded). The
 cameras (rotation via Gram-Schmidt rows, translation, focal) get their own Adam learning rates, decayed
 by ``camera_lr_decay`` at each third of the run, and start moving after ``camera_warmup`` of the run
-(the field first fits the initial cameras).
+(the field first fits the initial cameras). The field and its learning rate come from the backend's settings
+(``ReconConfig.field``, a :class:`~miner_core.recon.fields.FieldConfig`).
 """
 
 from __future__ import annotations
@@ -26,8 +27,10 @@ from numpy.typing import NDArray
 from miner_core.cameras import Camera
 from miner_core.errors import InputError
 from miner_core.recon.camera_params import CameraParams
-from miner_core.recon.fields import FIELDS, OccupancyField
+from miner_core.recon.fields import FIELDS, FieldConfig, GridFieldConfig, OccupancyField
 from miner_core.recon.render import ray_box, render_rays
+
+_DEFAULT_FIELD = GridFieldConfig()  # ReconConfig's default ``field``, told apart from a given one by identity
 
 
 @dataclass
@@ -35,12 +38,15 @@ class ReconConfig:
     """Settings of one cluster's reconstruction (each is a ``shapeminer reconstruct`` option or preset).
 
     Attributes:
-        backend: field backend by registry name (grid | mlp).
+        backend: field backend by registry name (grid | mlp); default: ``field``'s (grid when neither is
+            given). After construction it is always the name of ``field``'s backend.
+        field: the backend's settings (:class:`~miner_core.recon.fields.GridFieldConfig` |
+            :class:`~miner_core.recon.fields.MLPFieldConfig`: schedule or widths, and the Adam learning rate
+            of the field's parameters); default: the defaults of ``backend``'s. A ``field`` of another
+            backend than a given ``backend`` is an error.
         iters: optimisation steps.
         rays: rays per step (half foreground, half background).
         samples: samples per ray.
-        lr_field: Adam learning rate of the ``grid`` field's logits.
-        lr_mlp: Adam learning rate of the ``mlp`` field's weights.
         lr_rotation / lr_translation / lr_focal: Adam learning rates of the camera groups (rotation rows,
             translation in units of the field's half-side, so that the world's scale does not matter, and
             log focal).
@@ -59,12 +65,11 @@ class ReconConfig:
         device: torch device ("cpu", "cuda", "auto").
     """
 
-    backend: str = "grid"
+    backend: str | None = None
+    field: FieldConfig = _DEFAULT_FIELD
     iters: int = 800
     rays: int = 1024
     samples: int = 48
-    lr_field: float = 0.05
-    lr_mlp: float = 5e-3
     lr_rotation: float = 2e-3
     lr_translation: float = 2e-3
     lr_focal: float = 2e-3
@@ -83,18 +88,21 @@ class ReconConfig:
     device: str = "auto"
 
     def __post_init__(self) -> None:
-        FIELDS.get(self.backend)
+        name = self.field.name if self.backend is None else self.backend
+        config = FIELDS.get(name)  # an unknown name raises with the valid ones
+        if self.field.name != name:
+            if self.field is not _DEFAULT_FIELD:
+                raise InputError(
+                    "reconstruction settings", f"backend {name!r} with the settings of the {self.field.name!r} field"
+                )
+            self.field = config()  # backend="mlp" alone: that backend's defaults
+        self.backend = name
         if self.iters < 1 or self.rays < 2 or self.samples < 2:
             raise InputError("reconstruction settings", "iters >= 1, rays >= 2 and samples >= 2 are required")
         if not 0 < self.race_fraction <= 1:
             raise InputError("reconstruction settings", f"race_fraction must be in (0, 1], got {self.race_fraction}")
         if self.race_margin < 0:
             raise InputError("reconstruction settings", f"race_margin must be >= 0, got {self.race_margin}")
-
-    @property
-    def field_lr(self) -> float:
-        """The learning rate of the chosen backend's parameters."""
-        return self.lr_mlp if self.backend == "mlp" else self.lr_field
 
 
 @dataclass
@@ -212,7 +220,7 @@ class BundleAdjustment:
         torch.manual_seed(cfg.seed)
         self.gen = torch.Generator(device=device).manual_seed(cfg.seed)
         self.bound = B = float(bound) if bound is not None else 1.4 * object_radius(masks, cameras)
-        self.field = FIELDS.get(cfg.backend)(B).to(device)
+        self.field = cfg.field.setup(B).to(device)
         self.cams = CameraParams(cameras, cfg.optimize_rotation, cfg.optimize_translation, cfg.optimize_focal).to(
             device
         )
@@ -227,7 +235,7 @@ class BundleAdjustment:
             if p.requires_grad
         ]
         self.cam_opt = torch.optim.Adam(cam_groups) if cam_groups else None
-        self.field_opt = torch.optim.Adam(self.field.parameters(), lr=cfg.field_lr)
+        self.field_opt = torch.optim.Adam(self.field.parameters(), lr=cfg.field.lr)
         self.depth0 = self.cams.trans.detach()[:, 2].abs()  # distance scale of each camera to the origin
         self.losses_t = torch.zeros(cfg.iters, device=device)
         self.step = 0
@@ -295,7 +303,7 @@ class BundleAdjustment:
         for step in range(self.step, end):
             prog = step / max(cfg.iters - 1, 1)
             if self.field.set_progress(prog):
-                self.field_opt = torch.optim.Adam(self.field.parameters(), lr=cfg.field_lr)
+                self.field_opt = torch.optim.Adam(self.field.parameters(), lr=cfg.field.lr)
             loss, loss_bce = self._loss(prog)
             self.field_opt.zero_grad()
             if self.cam_opt is not None:
