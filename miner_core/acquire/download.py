@@ -34,7 +34,7 @@ from urllib.parse import urlsplit
 import httpx
 
 from miner_core import __version__
-from miner_core.acquire.decode import Refused, decode, encode_jpeg, phash_distance
+from miner_core.acquire.decode import Decoded, Refused, decode, encode_jpeg, phash_distance
 from miner_core.acquire.fetch import FetchConfig, fetch, guarded_client
 from miner_core.acquire.guard import HostGuard
 from miner_core.store.base import Store
@@ -177,6 +177,146 @@ def _read_local(path: Path, max_bytes: int) -> bytes:
     return data
 
 
+class _HostSlots:
+    """The per-host slot: at most ``per_host`` fetches at a time to one host (the URL's hostname, lower-cased);
+    safe to use from the pool's threads."""
+
+    def __init__(self, per_host: int) -> None:
+        self.per_host = per_host
+        self.hosts: dict[str, threading.Semaphore] = {}
+        self.lock = threading.Lock()
+
+    def slot(self, url: str) -> threading.Semaphore:
+        host = (urlsplit(url).hostname or "").lower()
+        with self.lock:
+            return self.hosts.setdefault(host, threading.Semaphore(self.per_host))
+
+
+@dataclass(frozen=True)
+class _Fetcher:
+    """The fetch-and-store of one item, called from the pool's threads: what it shares between them (the
+    host slots, the dedupe claims) is locked; the store and the image folder take content-named files."""
+
+    client: httpx.Client
+    guard: HostGuard
+    cfg: DownloadConfig
+    slots: _HostSlots
+    dedupe: _Dedupe
+    img_dir: Path
+    store: Store | None
+
+    def __call__(self, item: Item) -> Result:
+        """The item's result; a bad item never ends the run: any exception is recorded as ``failed``."""
+        try:
+            res = self.work(item)
+        except Exception as e:  # a bad item never ends the run: it is recorded
+            res = Result(item.url, "failed", f"{type(e).__name__}: {e}")
+        res.source = item.source
+        return res
+
+    def read(self, item: Item) -> bytes | Result:
+        """The item's bytes (a local file read bounded, or a guarded fetch in its host's slot), or its result
+        when they cannot be had."""
+        if item.local:
+            try:
+                return _read_local(Path(item.url), self.cfg.fetch.max_bytes)
+            except _NotRead as e:
+                return Result(item.url, e.status, e.reason)
+        with self.slots.slot(item.url):
+            got = fetch(self.client, item.url, self.guard, self.cfg.fetch)
+        if got.status != "ok":
+            return Result(item.url, got.status, got.reason)
+        assert got.data is not None
+        return got.data
+
+    def work(self, item: Item) -> Result:
+        """Read, decode, deduplicate and keep one item."""
+        data = self.read(item)
+        if isinstance(data, Result):
+            return data
+        cfg = self.cfg
+        try:
+            dec = decode(data, cfg.min_side, cfg.max_pixels, cfg.max_side)
+        except Refused as e:
+            return Result(item.url, "failed", str(e))
+        sha = hashlib.sha256(data).hexdigest()
+        res = Result(item.url, "ok", None, sha, None, None, dec.phash, dec.rgb.shape[1], dec.rgb.shape[0],
+                     item.caption, item.licence, item.attribution)  # fmt: skip
+        dup = self.dedupe.claim(sha, dec.phash, cfg.near_duplicate_bits, item.url)
+        if dup is not None:
+            res.status, res.reason = "duplicate", dup
+            return res
+        self.keep(res, data, dec)
+        return res
+
+    def keep(self, res: Result, data: bytes, dec: Decoded) -> None:
+        """Write the kept image as ``img_dir/<sha256>.jpg`` (atomically) and into the store (with the original
+        when ``keep_originals``), recording where in ``res``."""
+        jpeg = data if dec.unchanged else encode_jpeg(dec.rgb)
+        path = self.img_dir / f"{res.sha256}.jpg"
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_bytes(jpeg)
+        tmp.replace(path)
+        res.path = str(path)
+        if self.store is not None:
+            res.store_key = self.store.put(jpeg, "images", ".jpg")
+            if self.cfg.keep_originals:
+                self.store.put(data, "originals", f".{dec.format}")
+
+
+@dataclass
+class _Checkpoints:
+    """The report checkpoints: records each batch of finished results in the report, calls ``progress``, and
+    saves the report each time the results pass a multiple of ``CHECKPOINT_EVERY`` (even when a batch jumps
+    past it). Used from the submitting thread only."""
+
+    report: Report
+    path: Path
+    progress: Callable[[int, dict[str, int]], None] | None
+    done: int = 0
+    checkpointed: int = 0  # the multiple of CHECKPOINT_EVERY the report was last saved at
+
+    def record(self, finished: Iterable[Future[Result]]) -> None:
+        for f in finished:
+            r = f.result()
+            self.report.items[r.url] = r
+            self.done += 1
+        if self.progress is not None:
+            self.progress(self.done, self.report.counts())
+        if self.done // CHECKPOINT_EVERY > self.checkpointed:  # crossed a multiple, even when a batch jumps past it
+            self.checkpointed = self.done // CHECKPOINT_EVERY
+            self.report.save(self.path)
+
+
+def _todo(items: Iterable[Item], report: Report) -> Iterator[Item]:
+    """The items not already ended ``ok``, ``duplicate`` or ``skipped`` in ``report`` (checked lazily, as each
+    item is taken)."""
+    for it in items:
+        prev = report.items.get(it.url)
+        if prev is not None and prev.status in FINAL:
+            continue
+        yield it
+
+
+def _finished_batches(
+    pool: ThreadPoolExecutor, work: Callable[[Item], Result], items: Iterator[Item], window: int
+) -> Iterator[set[Future[Result]]]:
+    """The window of submitted futures: keeps at most ``window`` items submitted to ``pool``, taking more from
+    ``items`` as they finish; yields each batch of futures that finished together."""
+    pending: set[Future[Result]] = set()
+    exhausted = False
+    while pending or not exhausted:
+        while not exhausted and len(pending) < window:
+            try:
+                pending.add(pool.submit(work, next(items)))
+            except StopIteration:
+                exhausted = True
+        if not pending:
+            break
+        finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+        yield finished
+
+
 def acquire(
     items: Iterable[Item],
     out_dir: Path,
@@ -192,92 +332,14 @@ def acquire(
     dedupe = _Dedupe(report)
     img_dir = out_dir / "images"
     img_dir.mkdir(parents=True, exist_ok=True)
-    hosts: dict[str, threading.Semaphore] = {}
-    hosts_lock = threading.Lock()
-    done = 0
-    checkpointed = 0  # the multiple of CHECKPOINT_EVERY the report was last saved at
-
-    def slot(url: str) -> threading.Semaphore:
-        host = (urlsplit(url).hostname or "").lower()
-        with hosts_lock:
-            return hosts.setdefault(host, threading.Semaphore(cfg.per_host))
-
+    slots = _HostSlots(cfg.per_host)
+    checkpoints = _Checkpoints(report, report_path, progress)
     limits = httpx.Limits(max_connections=cfg.concurrency, max_keepalive_connections=cfg.concurrency)
     with guarded_client(guard, headers={"User-Agent": cfg.user_agent}, limits=limits) as client:
-
-        def work(item: Item) -> Result:
-            if item.local:
-                try:
-                    data: bytes | None = _read_local(Path(item.url), cfg.fetch.max_bytes)
-                except _NotRead as e:
-                    return Result(item.url, e.status, e.reason)
-            else:
-                with slot(item.url):
-                    got = fetch(client, item.url, guard, cfg.fetch)
-                if got.status != "ok":
-                    return Result(item.url, got.status, got.reason)
-                data = got.data
-            assert data is not None
-            try:
-                dec = decode(data, cfg.min_side, cfg.max_pixels, cfg.max_side)
-            except Refused as e:
-                return Result(item.url, "failed", str(e))
-            sha = hashlib.sha256(data).hexdigest()
-            res = Result(item.url, "ok", None, sha, None, None, dec.phash, dec.rgb.shape[1], dec.rgb.shape[0],
-                         item.caption, item.licence, item.attribution)  # fmt: skip
-            dup = dedupe.claim(sha, dec.phash, cfg.near_duplicate_bits, item.url)
-            if dup is not None:
-                res.status, res.reason = "duplicate", dup
-                return res
-            jpeg = data if dec.unchanged else encode_jpeg(dec.rgb)
-            path = img_dir / f"{sha}.jpg"
-            tmp = path.with_name(path.name + ".tmp")
-            tmp.write_bytes(jpeg)
-            tmp.replace(path)
-            res.path = str(path)
-            if store is not None:
-                res.store_key = store.put(jpeg, "images", ".jpg")
-                if cfg.keep_originals:
-                    store.put(data, "originals", f".{dec.format}")
-            return res
-
-        def safe_work(item: Item) -> Result:
-            try:
-                res = work(item)
-            except Exception as e:  # a bad item never ends the run: it is recorded
-                res = Result(item.url, "failed", f"{type(e).__name__}: {e}")
-            res.source = item.source
-            return res
-
-        def todo() -> Iterator[Item]:
-            for it in items:
-                prev = report.items.get(it.url)
-                if prev is not None and prev.status in FINAL:
-                    continue
-                yield it
-
+        fetcher = _Fetcher(client, guard, cfg, slots, dedupe, img_dir, store)
         window = max(4 * cfg.concurrency, 8)
         with ThreadPoolExecutor(max_workers=cfg.concurrency) as pool:
-            pending: set[Future[Result]] = set()
-            source = iter(todo())
-            exhausted = False
-            while pending or not exhausted:
-                while not exhausted and len(pending) < window:
-                    try:
-                        pending.add(pool.submit(safe_work, next(source)))
-                    except StopIteration:
-                        exhausted = True
-                if not pending:
-                    break
-                finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-                for f in finished:
-                    r = f.result()
-                    report.items[r.url] = r
-                    done += 1
-                if progress is not None:
-                    progress(done, report.counts())
-                if done // CHECKPOINT_EVERY > checkpointed:  # crossed a multiple, even when a batch jumps past it
-                    checkpointed = done // CHECKPOINT_EVERY
-                    report.save(report_path)
+            for finished in _finished_batches(pool, fetcher, iter(_todo(items, report)), window):
+                checkpoints.record(finished)
     report.save(report_path)
     return report

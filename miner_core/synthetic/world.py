@@ -225,6 +225,170 @@ def _write_png(path: Path, arr: NDArray[np.uint8]) -> None:
     Image.fromarray(arr).save(path, format="PNG", optimize=False)
 
 
+@dataclass
+class _DrawnInstance:
+    """An instance as :func:`generate_world` drew it: the object, its texture mode (``per-image`` or
+    ``per-instance``, ``mixed`` already resolved) and the textures drawn for it from the shape stream."""
+
+    inst: Instance
+    texture_mode: str
+    textures: list[appearance.PartTexture]
+
+
+@dataclass
+class _Photo:
+    """One image job's pixels (RGB, visible-object mask, part ids) and its truth fields after ``part_mask``
+    (``instance``, ``R``, ``t``, ``K``, ``keypoints``, ``occluded_fraction``)."""
+
+    img: NDArray[np.uint8]
+    mask: NDArray[np.bool_]
+    parts: NDArray[np.uint8]
+    fields: dict[str, Any]
+
+
+def _make_folders(out: Path) -> None:
+    for sub in ("images", "masks", "parts", "meshes"):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+
+
+def _spawn_seeds(
+    cfg: SynthConfig,
+) -> tuple[np.random.SeedSequence, np.random.SeedSequence, list[np.random.SeedSequence]]:
+    """The seed streams of a world: the shapes, the image order, then one per image job (objects, then junk)."""
+    root = np.random.SeedSequence(cfg.seed)
+    shape_seq, order_seq, *image_seqs = root.spawn(
+        2 + cfg.shapes * cfg.views + round(cfg.junk * cfg.shapes * cfg.views)
+    )
+    return shape_seq, order_seq, image_seqs
+
+
+def _draw_instances(cfg: SynthConfig, shape_rng: np.random.Generator, out: Path) -> list[_DrawnInstance]:
+    """Draw the ``cfg.shapes`` instances from ``shape_rng`` (family order, then per instance: the object,
+    the texture mode when mixed, the textures) and write each one's meshes."""
+    fams = cfg.families or FAMILIES.names()
+    fam_order = list(shape_rng.permutation(fams))
+    drawn: list[_DrawnInstance] = []
+    for i in range(cfg.shapes):
+        fam = str(fam_order[i % len(fam_order)])
+        inst = build_instance(FAMILIES.get(fam)(shape_rng), i)
+        mode = cfg.texture_mode
+        if mode == "mixed":
+            mode = str(shape_rng.choice(["per-image", "per-instance"]))
+        textures = [appearance.random_texture(shape_rng) for _ in inst.part_names]
+        drawn.append(_DrawnInstance(inst, mode, textures))
+        inst.solid.export(out / "meshes" / f"inst_{i:02d}.ply", file_type="ply")
+        inst.mesh.export(out / "meshes" / f"inst_{i:02d}_parts.ply", file_type="ply")
+    return drawn
+
+
+def _occlude(
+    rng: np.random.Generator,
+    cfg: SynthConfig,
+    img: NDArray[np.uint8],
+    mask: NDArray[np.bool_],
+    parts: NDArray[np.uint8],
+) -> tuple[NDArray[np.bool_], float]:
+    """With probability ``cfg.occluders`` paint an occluder over ``img`` and clear it from ``parts`` (both in
+    place); returns the visible mask and the fraction of the object's pixels the occluder hid."""
+    visible_before = int(mask.sum())
+    occluded = 0.0
+    if rng.random() < cfg.occluders:
+        occ = appearance.random_occluder(rng, cfg.size, mask)
+        img[occ] = np.array([int(255 * c) for c in appearance.random_color(rng)], np.uint8)
+        occluded = float((mask & occ).sum() / max(visible_before, 1))
+        mask = mask & ~occ
+        parts[occ] = 0
+    return mask, occluded
+
+
+def _object_photo(drawn: _DrawnInstance, rng: np.random.Generator, cfg: SynthConfig) -> _Photo:
+    """A photo of ``drawn``'s instance: camera, textures (when per-image), render, occluder, keypoints."""
+    inst = drawn.inst
+    radius = 0.5 * float(np.linalg.norm(inst.mesh.extents))
+    cam = sample_camera(rng, cfg, radius)
+    tex = drawn.textures
+    if drawn.texture_mode == "per-image":
+        tex = [appearance.random_texture(rng) for _ in inst.part_names]
+    img, mask, parts = render_object_image(inst, cam, tex, rng, cfg)
+    mask, occluded = _occlude(rng, cfg, img, mask, parts)
+    fields: dict[str, Any] = {
+        "instance": inst.id,
+        **cam.to_json(),
+        "keypoints": _anchor_keypoints(inst, cam, parts.astype(np.int64)),
+        "occluded_fraction": occluded,
+    }
+    return _Photo(img, mask, parts, fields)
+
+
+def _junk_photo(rng: np.random.Generator, cfg: SynthConfig) -> _Photo:
+    """A junk image: background clutter, no object."""
+    img = appearance.random_background(rng, cfg.size)
+    mask = np.zeros((cfg.size, cfg.size), bool)
+    parts = np.zeros((cfg.size, cfg.size), np.uint8)
+    fields: dict[str, Any] = {
+        "instance": None,
+        "R": None,
+        "t": None,
+        "K": None,
+        "keypoints": [],
+        "occluded_fraction": 0.0,
+    }
+    return _Photo(img, mask, parts, fields)
+
+
+def _image_job(
+    out: Path, name: str, drawn: _DrawnInstance | None, rng: np.random.Generator, cfg: SynthConfig
+) -> dict[str, Any]:
+    """Make one image (of ``drawn``'s instance, or junk when None), maybe watermark it, write its JPEG, mask
+    and part mask as ``name``; returns its truth record."""
+    rec: dict[str, Any] = {
+        "file": f"images/{name}.jpg",
+        "mask": f"masks/{name}.png",
+        "part_mask": f"parts/{name}.png",
+    }
+    photo = _object_photo(drawn, rng, cfg) if drawn is not None else _junk_photo(rng, cfg)
+    rec.update(photo.fields)
+    rec["watermark"] = appearance.draw_watermark(rng, photo.img) if rng.random() < cfg.watermarks else None
+    Image.fromarray(photo.img).save(out / rec["file"], format="JPEG", quality=cfg.jpeg_quality)
+    _write_png(out / rec["mask"], (photo.mask * 255).astype(np.uint8))
+    _write_png(out / rec["part_mask"], photo.parts)
+    return rec
+
+
+def _instance_json(drawn: _DrawnInstance) -> dict[str, Any]:
+    """An instance's entry of ``truth.json``."""
+    inst = drawn.inst
+    return {
+        "id": inst.id,
+        "family": inst.family,
+        "mesh": f"meshes/inst_{inst.id:02d}.ply",
+        "parts_mesh": f"meshes/inst_{inst.id:02d}_parts.ply",
+        "variant": inst.variant,
+        "texture_mode": drawn.texture_mode,
+        "parts": [
+            {
+                "id": p + 1,
+                "name": n,
+                "anchor": inst.anchors[p].tolist(),
+                "center": part_center(inst, p).tolist(),
+                "faces": list(inst.face_ranges()[p]),
+            }
+            for p, n in enumerate(inst.part_names)
+        ],
+    }
+
+
+def _write_truth(
+    out: Path, cfg: SynthConfig, records: list[dict[str, Any] | None], inst_json: list[dict[str, Any]]
+) -> None:
+    """Write ``truth.json`` atomically (through ``truth.json.tmp``)."""
+    cfg_json = asdict(cfg)
+    truth = {"version": 1, "config": cfg_json, "images": records, "instances": inst_json}
+    tmp = out / "truth.json.tmp"
+    tmp.write_text(json.dumps(truth, indent=1))
+    tmp.replace(out / "truth.json")
+
+
 def generate_world(
     cfg: SynthConfig, out_dir: str | Path, progress: Callable[[int, int], None] | None = None
 ) -> WorldSummary:
@@ -237,30 +401,9 @@ def generate_world(
     """
     cfg.validate()
     out = Path(out_dir)
-    for sub in ("images", "masks", "parts", "meshes"):
-        (out / sub).mkdir(parents=True, exist_ok=True)
-    root = np.random.SeedSequence(cfg.seed)
-    shape_seq, order_seq, *image_seqs = root.spawn(
-        2 + cfg.shapes * cfg.views + round(cfg.junk * cfg.shapes * cfg.views)
-    )
-    shape_rng = np.random.default_rng(shape_seq)
-
-    fams = cfg.families or FAMILIES.names()
-    fam_order = list(shape_rng.permutation(fams))
-    instances: list[Instance] = []
-    inst_tex_mode: list[str] = []
-    inst_textures: list[list[appearance.PartTexture]] = []
-    for i in range(cfg.shapes):
-        fam = str(fam_order[i % len(fam_order)])
-        inst = build_instance(FAMILIES.get(fam)(shape_rng), i)
-        instances.append(inst)
-        mode = cfg.texture_mode
-        if mode == "mixed":
-            mode = str(shape_rng.choice(["per-image", "per-instance"]))
-        inst_tex_mode.append(mode)
-        inst_textures.append([appearance.random_texture(shape_rng) for _ in inst.part_names])
-        inst.solid.export(out / "meshes" / f"inst_{i:02d}.ply", file_type="ply")
-        inst.mesh.export(out / "meshes" / f"inst_{i:02d}_parts.ply", file_type="ply")
+    _make_folders(out)
+    shape_seq, order_seq, image_seqs = _spawn_seeds(cfg)
+    drawn = _draw_instances(cfg, np.random.default_rng(shape_seq), out)
 
     n_obj = cfg.shapes * cfg.views
     n_junk = len(image_seqs) - n_obj
@@ -269,73 +412,11 @@ def generate_world(
     records: list[dict[str, Any] | None] = [None] * total
     for k in range(total):
         rng = np.random.default_rng(image_seqs[k])
-        name = f"img_{order[k]:04d}"
-        rec: dict[str, Any] = {
-            "file": f"images/{name}.jpg",
-            "mask": f"masks/{name}.png",
-            "part_mask": f"parts/{name}.png",
-        }
-        if k < n_obj:
-            inst = instances[k // cfg.views]
-            radius = 0.5 * float(np.linalg.norm(inst.mesh.extents))
-            cam = sample_camera(rng, cfg, radius)
-            tex = inst_textures[inst.id]
-            if inst_tex_mode[inst.id] == "per-image":
-                tex = [appearance.random_texture(rng) for _ in inst.part_names]
-            img, mask, parts = render_object_image(inst, cam, tex, rng, cfg)
-            visible_before = int(mask.sum())
-            occluded = 0.0
-            if rng.random() < cfg.occluders:
-                occ = appearance.random_occluder(rng, cfg.size, mask)
-                img[occ] = np.array([int(255 * c) for c in appearance.random_color(rng)], np.uint8)
-                occluded = float((mask & occ).sum() / max(visible_before, 1))
-                mask = mask & ~occ
-                parts[occ] = 0
-            rec.update(
-                {
-                    "instance": inst.id,
-                    **cam.to_json(),
-                    "keypoints": _anchor_keypoints(inst, cam, parts.astype(np.int64)),
-                    "occluded_fraction": occluded,
-                }
-            )
-        else:
-            img = appearance.random_background(rng, cfg.size)
-            mask = np.zeros((cfg.size, cfg.size), bool)
-            parts = np.zeros((cfg.size, cfg.size), np.uint8)
-            rec.update({"instance": None, "R": None, "t": None, "K": None, "keypoints": [], "occluded_fraction": 0.0})
-        rec["watermark"] = appearance.draw_watermark(rng, img) if rng.random() < cfg.watermarks else None
-        Image.fromarray(img).save(out / rec["file"], format="JPEG", quality=cfg.jpeg_quality)
-        _write_png(out / rec["mask"], (mask * 255).astype(np.uint8))
-        _write_png(out / rec["part_mask"], parts)
-        records[order[k]] = rec
+        inst = drawn[k // cfg.views] if k < n_obj else None
+        records[order[k]] = _image_job(out, f"img_{order[k]:04d}", inst, rng, cfg)
         if progress:
             progress(k + 1, total)
 
-    inst_json = [
-        {
-            "id": inst.id,
-            "family": inst.family,
-            "mesh": f"meshes/inst_{inst.id:02d}.ply",
-            "parts_mesh": f"meshes/inst_{inst.id:02d}_parts.ply",
-            "variant": inst.variant,
-            "texture_mode": inst_tex_mode[inst.id],
-            "parts": [
-                {
-                    "id": p + 1,
-                    "name": n,
-                    "anchor": inst.anchors[p].tolist(),
-                    "center": part_center(inst, p).tolist(),
-                    "faces": list(inst.face_ranges()[p]),
-                }
-                for p, n in enumerate(inst.part_names)
-            ],
-        }
-        for inst in instances
-    ]
-    cfg_json = asdict(cfg)
-    truth = {"version": 1, "config": cfg_json, "images": records, "instances": inst_json}
-    tmp = out / "truth.json.tmp"
-    tmp.write_text(json.dumps(truth, indent=1))
-    tmp.replace(out / "truth.json")
+    inst_json = [_instance_json(d) for d in drawn]
+    _write_truth(out, cfg, records, inst_json)
     return WorldSummary(out, total, n_obj, n_junk, inst_json)
