@@ -141,7 +141,8 @@ def search_poses(
 
 def pose_search_report(found: PoseSearch, names: Sequence[str]) -> dict[str, Any]:
     """The report's record of a search (JSON-ready): the twin kept and each twin's coherence, the first
-    selection, every alternation, the run kept and every run's converged loss."""
+    selection, every alternation, the run kept, the converged loss of every run that went to the end, and
+    every run's race score and steps taken."""
     sel = found.selection
     return {
         "twin": "reversed" if found.init.reflected else "direct",
@@ -162,5 +163,7 @@ def pose_search_report(found: PoseSearch, names: Sequence[str]) -> dict[str, Any
         ],
         "chosen": found.best.chosen,
         "converged_loss": found.best.losses,
+        "race_score": found.best.race,
+        "steps": found.best.steps,
         "seconds": found.seconds,
     }

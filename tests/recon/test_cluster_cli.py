@@ -71,13 +71,16 @@ def test_keypoints_path(tmp_path: Path) -> None:
     init = res.report["init"]
     assert init["source"] == "keypoints" and len(init["perspective_residual_px"]) == 6
     assert init["camera_prior"] == "upright"  # the default
-    ps = init["pose_search"]  # on by default: both starts ran, the lower converged loss was kept
+    ps = init["pose_search"]  # on by default: both starts raced, the lower converged loss was kept
     assert ps["twin"] in ("direct", "reversed") and set(ps["twin_coherence"]) == {"direct", "reversed"}
     assert ps["twin_coherence"][ps["twin"]] == max(ps["twin_coherence"].values()) == ps["coherence_after"]
     assert len(ps["rounds"]) == 1  # one alternation; a bundle adjustment only if it changed a view
     ran_again = bool(ps["rounds"][0]["views_changed"])
-    assert set(ps["converged_loss"]) == {"keypoints", "silhouette"} | ({"reselected"} if ran_again else set())
-    assert ps["converged_loss"][ps["chosen"]] == min(ps["converged_loss"].values())
+    starts = {"keypoints", "silhouette"} | ({"reselected"} if ran_again else set())
+    assert set(ps["race_score"]) == set(ps["steps"]) == starts
+    assert set(ps["converged_loss"]) == {n for n, k in ps["steps"].items() if k == 100}  # those that went on
+    assert ps["converged_loss"][ps["chosen"]] == min(ps["converged_loss"].values()) and ps["steps"][ps["chosen"]] == 100
+    assert all(k in (50, 100) for k in ps["steps"].values())  # the race point: 50 steps (the least window)
     assert 0.0 <= ps["coherence_before"] <= ps["coherence_after"] <= 1.0
     assert set(ps["views_changed"]) <= {im.file.rsplit(".", 1)[0] for im in ims}
     assert np.median(init["factorization_residual_px"]) < 5.0  # perspective data, orthographic model
