@@ -47,8 +47,9 @@ $(VIEWER):
 demo: $(STAMP) models
 	$(BIN)/shapeminer demo
 
+# two workers, one file each at a time, one torch thread each (the suite takes about half as long on 2 cores)
 test: $(STAMP) vendor models
-	$(BIN)/pytest -q
+	OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $(BIN)/pytest -q -n 2 --dist loadfile
 
 lint: $(STAMP)
 	$(BIN)/ruff check miner_core flows tests

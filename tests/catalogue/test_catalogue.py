@@ -117,7 +117,8 @@ class TestMigrations:
     def test_cli_upgrade_on_both(self, db_url: str) -> None:
         r = run("db", "upgrade", "--url", db_url)
         assert r.returncode == 0, r.stderr
-        assert "tables: clusters, images, poses, reviews, runs, shapes" in r.stdout.replace("\n", "")  # rich wraps
+        # rich wraps long lines (a longer temporary path moves the break): compare with whitespace collapsed
+        assert "tables: clusters, images, poses, reviews, runs, shapes" in " ".join(r.stdout.split())
 
 
 class TestFiling:
