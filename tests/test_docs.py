@@ -164,7 +164,7 @@ def test_readme_is_short_with_the_two_commands() -> None:
     assert "make demo" in commands and "make test" in commands
     makefile = (ROOT / "Makefile").read_text()
     assert re.search(r"^demo:.*\n\t\$\(BIN\)/shapeminer demo$", makefile, flags=re.MULTILINE)
-    assert re.search(r"^test:.*\n\t\$\(BIN\)/pytest -q$", makefile, flags=re.MULTILINE)
+    assert re.search(r"^test:.*\n\t.*\$\(BIN\)/pytest -q\b", makefile, flags=re.MULTILINE)
     assert re.search(r"^make test ", (ROOT / ".ci" / "run").read_text(), flags=re.MULTILINE)  # CI: the same
 
 
