@@ -6,10 +6,11 @@ the reconstruction runs from each candidate set of cameras and keeps the lowest 
 BCE over every pixel between the field's silhouettes and the masks
 (:func:`~miner_core.recon.score.silhouette_bce`), the figure the paper filters shapes by. Candidates that
 are the same cameras run once. The candidates race (successive halving, one round): each runs a fraction
-of the iterations (``ReconConfig.race_fraction``), and only the lowest training loss over the last steps
-goes on, so that a cluster pays for about one whole run instead of one per candidate (issue 17: the wrong
-start's 600 further steps were thrown away). The runs are :class:`~miner_core.recon.optimize.BundleAdjustment`
-objects, so the one that goes on continues where it stopped and ends as a whole run from its start would.
+of the iterations (``ReconConfig.race_fraction``), and only those whose training loss over the last steps
+is within ``ReconConfig.race_margin`` of the lowest go on, so that a cluster pays for about one whole run
+instead of one per candidate (issue 17: the wrong start's 600 further steps were thrown away). The runs
+are :class:`~miner_core.recon.optimize.BundleAdjustment` objects, so the one that goes on continues where
+it stopped and ends as a whole run from its start would.
 """
 
 from __future__ import annotations
