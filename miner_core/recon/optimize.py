@@ -351,18 +351,8 @@ def reconstruct(
     bound: float | None = None,
     progress: Callable[[int, int, float], None] | None = None,
 ) -> ReconResult:
-    """Fit an occupancy field to silhouettes while adjusting the cameras (:class:`BundleAdjustment` run to
-    the end).
-
-    Args:
-        masks: (H, W) bool silhouettes, one per image.
-        cameras: initial cameras (OpenCV, world-to-camera, each image's pixel frame).
-        cfg: settings.
-        names: image names for error messages.
-        bound: half-side of the field's cube centred at the world origin (default: 1.4 x the object radius
-            estimated from the masks).
-        progress: called as ``progress(step, iters, loss)`` every 50 steps.
-    """
+    """Fit an occupancy field to silhouettes while adjusting the cameras: a :class:`BundleAdjustment` of
+    these arguments (see its Args) run to the end, ``progress(step, iters, loss)`` called every 50 steps."""
     ba = BundleAdjustment(masks, cameras, cfg, names=names, bound=bound)
     ba.run(progress=progress)
     return ba.result()
