@@ -16,7 +16,7 @@ import numpy as np
 import typer
 from rich.table import Table
 
-from miner_core.cli import _progress, _settings, app, console, err_console, main
+from miner_core.cli import app, console, err_console, load_settings, main, progress
 from miner_core.errors import ShapeMinerError
 
 __all__ = ["app", "main"]
@@ -29,7 +29,7 @@ def queued(name: str, kind: str, prompt: str | None, source: str | None) -> Iter
     before the flow started, the run is recorded failed with why instead of staying queued."""
     from miner_core.catalogue.db import open_catalogue
     from miner_core.catalogue.lifecycle import fail_unfinished, queue_run
-    from miner_core.run_names import check_run_name
+    from miner_core.pipeline.run_names import check_run_name
     from miner_core.settings import get_settings
 
     check_run_name(name)
@@ -63,7 +63,7 @@ def mine(
     """Mine shapes through the Prefect flow (ephemeral Prefect API unless PREFECT_API_URL is set)."""
     if (folder is None) == (prompt is None):
         raise typer.BadParameter("give exactly one of --folder, --prompt", param_hint="--folder/--prompt")
-    from miner_core.run_names import default_run_name, slug
+    from miner_core.pipeline.run_names import default_run_name, slug
     from miner_core.settings import get_settings
 
     if folder is not None and not folder.is_dir():
@@ -103,21 +103,21 @@ def demo(
     """Generate a synthetic world, mine it through the flow on the embedded defaults, score it against the
     truth (NMI, F1 per shape) and draw the clusters, the error-vs-F1 filter and the mesh turntables."""
     from flows.mining import mine_folder
-    from miner_core.demo import demo_report, demo_world
-    from miner_core.mining import export_manifest
+    from miner_core.pipeline.demo import demo_report, demo_world
+    from miner_core.pipeline.mining import export_manifest
 
-    st = _settings()
+    st = load_settings()
     target = (out or st.data_dir / "demo").resolve()
     if target.exists() and any(target.iterdir()) and not (target / "summary.json").exists():
         raise ShapeMinerError(f"{target}: exists and is not a demo folder; give --out")
     name = f"demo-{target.name}-s{seed}-{shapes}x{views}"
-    with _progress() as update:
+    with progress() as update:
         scene = demo_world(target / "world", shapes, views, size, seed, junk, progress=update)
     err_console.print(f"mining {len(scene.truth.images)} images through the flow (run {name}) ...")
     with queued(name, "folder", None, str(scene.root / "images")):
         summary = mine_folder(str(scene.root / "images"), str(scene.root / "masks"), name, min(5, views), iters)
     manifest = export_manifest(st.database_url, st.store_url, name, target / "manifest.json")
-    with _progress() as update:
+    with progress() as update:
         rep = demo_report(manifest, scene, target, st.accept_max_loss, progress=update)
     sc = rep.score
     t = Table("cluster", "images", "truth", "purity", "shape", "reproj. loss", "accepted", "F1@0.05",
@@ -146,7 +146,7 @@ def demo(
             soft_wrap=True,
         )
     else:
-        from miner_core.pretrained import MODELS
+        from miner_core.pretrained.catalog import MODELS
 
         lic = f"; {MODELS.get(st.backbone).licence}" if st.backbone in MODELS else ""
         console.print(f"backbone: {st.backbone}{lic} (clusters and co-part keypoints)", soft_wrap=True)

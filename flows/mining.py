@@ -1,4 +1,4 @@
-"""Prefect flows of a mining run: thin tasks over :mod:`miner_core.mining` (no method code here).
+"""Prefect flows of a mining run: thin tasks over :mod:`miner_core.pipeline.mining` (no method code here).
 
 ``mine_folder`` and ``mine_prompt`` share one body: [acquire ->] masks -> embed + cluster -> one
 ``reconstruct`` task per cluster (tag ``gpu``, for a Prefect concurrency limit on GPU workers) -> file
@@ -28,9 +28,9 @@ from prefect.cache_policies import INPUTS, TASK_SOURCE
 from prefect.task_runners import ThreadPoolTaskRunner
 
 from miner_core.errors import ShapeMinerError
+from miner_core.pipeline.run_names import default_run_name
+from miner_core.pipeline.run_names import run_dir as run_dir_of
 from miner_core.recon.resources import available_cores, recon_plan
-from miner_core.run_names import default_run_name
-from miner_core.run_names import run_dir as run_dir_of
 from miner_core.settings import Settings, get_settings
 
 if TYPE_CHECKING:
@@ -68,11 +68,11 @@ def acquire_task(
     from miner_core.acquire.download import DownloadConfig, acquire
     from miner_core.acquire.guard import HostGuard
     from miner_core.acquire.mix import MixedSearch, parse_source_mix
-    from miner_core.atomic import atomic_path
     from miner_core.catalogue.db import open_catalogue
     from miner_core.catalogue.lifecycle import RunTracker
-    from miner_core.mining import fail_run
-    from miner_core.store.base import open_store
+    from miner_core.io.atomic import atomic_path
+    from miner_core.pipeline.mining import fail_run
+    from miner_core.store.schemes import open_store
 
     st = Settings.from_params(settings)
     out = Path(run_dir) / "acquired"
@@ -100,7 +100,7 @@ def acquire_task(
 def preflight_task(settings: dict[str, Any]) -> None:
     """Fail before any compute when the catalogue is unreachable or behind its migrations, or the store is
     not writable (hours of reconstruction must not end in a filing error)."""
-    from miner_core.mining import preflight
+    from miner_core.pipeline.mining import preflight
 
     st = Settings.from_params(settings)
     preflight(st.database_url, st.store_url)
@@ -114,7 +114,7 @@ def masks_task(
     run ``run_name``). ``fingerprint`` (of the folders) is only a cache input."""
     from miner_core.catalogue.db import open_catalogue
     from miner_core.catalogue.lifecycle import RunTracker
-    from miner_core.mining import prepare_masks
+    from miner_core.pipeline.mining import prepare_masks
 
     if masks_dir is not None:
         return {"masks": masks_dir, "refused": [], "fallbacks": []}
@@ -134,7 +134,7 @@ def group_task(
     the embedding's progress written to run ``run_name``."""
     from miner_core.catalogue.db import open_catalogue
     from miner_core.catalogue.lifecycle import RunTracker
-    from miner_core.features.cluster import ClusterConfig
+    from miner_core.features.clusterers import ClusterConfig
     from miner_core.features.grouping import group_folder
 
     st = Settings.from_params(settings)
@@ -171,7 +171,7 @@ def reconstruct_task(
     ``torch_threads`` > 0: torch's intra-op threads in this process (:mod:`miner_core.recon.resources`; not a
     cache input)."""
     from miner_core.features.backbones import resolve_backbone
-    from miner_core.mining import reconstruct_one
+    from miner_core.pipeline.mining import reconstruct_one
 
     if torch_threads > 0:
         import torch
@@ -191,7 +191,7 @@ def file_task(
     settings: dict[str, Any], prompt: str | None,
 ) -> dict[str, Any]:  # fmt: skip
     """File the run into the catalogue and the store (objects first, one transaction per cluster)."""
-    from miner_core.mining import file_run
+    from miner_core.pipeline.mining import file_run
 
     st = Settings.from_params(settings)
     return file_run(st.database_url, st.store_url, run_name, source_kind, Path(images_dir), grouping, results,
@@ -206,7 +206,7 @@ def _settings_json() -> dict[str, Any]:
 
 def _count_images(folder: str) -> int | None:
     """How many images ``folder`` holds (None when it cannot be listed: the masks task then says why)."""
-    from miner_core.image_io import list_images
+    from miner_core.io.images import list_images
 
     try:
         return len(list_images(Path(folder)))
@@ -258,7 +258,7 @@ def _body(images_dir: str, masks: str | None, name: str, source_kind: str, promp
           track: RunTracker) -> dict[str, Any]:  # fmt: skip
     import dask
 
-    from miner_core.mining import cluster_timings, code_fingerprint, folder_fingerprint
+    from miner_core.pipeline.mining import cluster_timings, code_fingerprint, folder_fingerprint
 
     run_dir = str(run_dir_of(settings["data_dir"], name))
     preflight_task(settings)

@@ -7,6 +7,7 @@ PostgreSQL and ``SHAPEMINER_STORE_URL`` at ``s3://bucket/prefix``.
 
 from __future__ import annotations
 
+import os
 import re
 from functools import lru_cache
 from pathlib import Path
@@ -275,11 +276,9 @@ class Settings(BaseSettings):
         return {"model": self.isnet_model, "weights_dir": self.weights_dir, "device": device}
 
     def model_cache_dir(self) -> Path:
-        """The pretrained-model download cache (:func:`miner_core.pretrained.default_cache_dir` when unset)."""
+        """The pretrained-model download cache (:func:`default_cache_dir` when unset)."""
         if self.model_cache is not None:
             return self.model_cache
-        from miner_core.pretrained import default_cache_dir
-
         return default_cache_dir()
 
     def resolved_device(self) -> str:
@@ -374,3 +373,10 @@ def is_placeholder(value: str) -> bool:
 def get_settings() -> Settings:
     """The process-wide settings, read once from the environment."""
     return Settings()
+
+
+def default_cache_dir() -> Path:
+    """``$XDG_CACHE_HOME/shapeminer/models``, else ``~/.cache/shapeminer/models`` (the setting
+    ``SHAPEMINER_MODEL_CACHE`` overrides it: :meth:`Settings.model_cache_dir`)."""
+    base = Path(os.environ["XDG_CACHE_HOME"]) if os.environ.get("XDG_CACHE_HOME") else Path.home() / ".cache"
+    return base / "shapeminer" / "models"

@@ -9,8 +9,8 @@ from typing import Any
 
 import pytest
 
-from miner_core.scene import Scene, load_scene
 from miner_core.synthetic.families import FAMILIES
+from miner_core.synthetic.scene import Scene, load_scene
 from miner_core.synthetic.world import SynthConfig, generate_world
 
 

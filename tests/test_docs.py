@@ -180,7 +180,7 @@ def test_design_notes_hold_what_the_code_cites() -> None:
     text = (DOCS / "design.md").read_text()
     for heading in ("The pipeline", "Camera convention", "One image from acquisition to the catalogue"):
         assert re.search(rf"^## {heading}", text, flags=re.MULTILINE), heading
-    cameras = (ROOT / "miner_core" / "cameras.py").read_text()
+    cameras = (ROOT / "miner_core" / "geometry" / "cameras.py").read_text()
     for rule in ("x_cam = R @ x_world + t", "-R.T @ t", "(W - 1) / 2", "K @ x_cam / z"):
         assert rule in cameras and rule in text, rule
 

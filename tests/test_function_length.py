@@ -1,6 +1,6 @@
-"""No function in ``miner_core`` is longer than ``MAX_LINES`` lines, except today's offenders on ``LONG``: a
-ratchet (issue 18). A listed function may not grow beyond its recorded length; once it is split to
-``MAX_LINES`` lines or fewer (or removed) its entry must go, so that the list only ever shrinks.
+"""No function in ``miner_core`` is longer than ``MAX_LINES`` lines (under 80): a function that does
+several things is split into named steps (issue 18; the last offenders were split and the allow-list is
+gone).
 
 Length is ``end_lineno - lineno + 1`` of the ``def`` (decorators not counted), for functions and methods,
 nested ones included. Names are ``module:qualname``, with ``<locals>`` for nested functions as in Python's
@@ -13,20 +13,7 @@ import ast
 from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "miner_core"
-MAX_LINES = 80
-
-# function -> its length when it was listed; do not add to this list: split the function instead
-LONG = {
-    "miner_core.bench_features:bench_features": 89,
-    "miner_core.bench_real:bench_real": 87,
-    "miner_core.bench_service:run_service_bench": 91,
-    "miner_core.catalogue.migrations.versions.0001_initial:upgrade": 104,
-    "miner_core.features.onnx_dinov2:dinov2_state_dict_from_onnx": 91,
-    "miner_core.geometry.factorization:rigid_factorization": 92,
-    "miner_core.mining:file_run": 92,
-    "miner_core.recon.cluster:reconstruct_cluster": 188,
-    "miner_core.render.rasterize:rasterize": 87,
-}
+MAX_LINES = 79
 
 
 def _lengths(tree: ast.AST, module: str) -> dict[str, int]:
@@ -65,19 +52,5 @@ def test_lengths_are_measured() -> None:
 
 
 def test_no_function_is_longer_than_the_limit() -> None:
-    over = {name: n for name, n in function_lengths().items() if n > MAX_LINES and name not in LONG}
+    over = {name: n for name, n in function_lengths().items() if n > MAX_LINES}
     assert not over, f"functions longer than {MAX_LINES} lines (split them into named steps): {over}"
-
-
-def test_listed_functions_do_not_grow() -> None:
-    lengths = function_lengths()
-    grown = {name: (limit, lengths[name]) for name, limit in LONG.items() if lengths.get(name, 0) > limit}
-    assert not grown, f"listed functions grew beyond their recorded length (recorded, now): {grown}"
-
-
-def test_no_stale_entries() -> None:
-    lengths = function_lengths()
-    stale = {name: lengths.get(name) for name in LONG if lengths.get(name, 0) <= MAX_LINES}
-    assert not stale, (
-        f"remove these from LONG: now {MAX_LINES} lines or fewer, or gone (length now, None when gone): {stale}"
-    )

@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 
 from miner_core.errors import UnknownNameError
+from miner_core.features.weights import CHECKPOINTS
 from miner_core.registry import Registry
-from miner_core.weights import CHECKPOINTS
 
 
 def test_register_and_get() -> None:

@@ -1,16 +1,24 @@
 """cProfile of one cluster end to end (reconstruct_cluster: co-part keypoints, factorization, pose search,
 bundle adjustment, meshing, scoring) with the pipeline defaults on a 12-view 128 px cluster."""
-import cProfile, pstats, io, shutil, sys, tempfile, time
+import cProfile
+import io
+import pstats
+import shutil
+import sys
+import tempfile
+import time
 from pathlib import Path
+
 import torch
-from miner_core.bench import _geometry_world
+
+from miner_core.bench.common import geometry_world
 from miner_core.features.backbones import resolve_backbone
-from miner_core.recon.cluster import reconstruct_cluster
+from miner_core.recon.cluster_reconstruction import reconstruct_cluster
 from miner_core.recon.optimize import ReconConfig
 
 torch.set_num_threads(2)
 tmp = Path(tempfile.mkdtemp())
-scene = _geometry_world(tmp)
+scene = geometry_world(tmp)
 inst = [i for i in scene.truth.instances if len(i.parts) >= 5][0]
 ims = scene.images_of(inst.id)
 (tmp / "c/images").mkdir(parents=True); (tmp / "c/masks").mkdir(parents=True)
@@ -26,5 +34,5 @@ pr.enable()
 res = reconstruct_cluster(tmp / "c/images", tmp / "out", ReconConfig(device="cpu"), masks_dir=tmp / "c/masks", backbone=rb.backbone)
 pr.disable()
 print("wall", time.perf_counter() - t0)
-print("timings", res.report.get("timings_s"))
+print("timings", res.report.timings_s)
 s = io.StringIO(); pstats.Stats(pr, stream=s).sort_stats("cumulative").print_stats(45); print(s.getvalue()[:9000])

@@ -53,8 +53,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from miner_core.atomic import atomic_path
 from miner_core.errors import InputError
+from miner_core.io.atomic import atomic_path
 
 if TYPE_CHECKING:
     from miner_core.acquire.download import Item
@@ -253,7 +253,8 @@ def build_index(
     return IndexInfo(index_path, rows, len(files), seconds, fp, skipped)
 
 
-def _connect(index_path: Path) -> sqlite3.Connection:
+def connect_read_only(index_path: Path) -> sqlite3.Connection:
+    """A read-only SQLite connection to the caption index at ``index_path``."""
     return sqlite3.connect(f"{Path(index_path).resolve().as_uri()}?mode=ro", uri=True)
 
 
@@ -267,7 +268,7 @@ def index_info(index_path: Path) -> IndexInfo:
     if not index_path.is_file():
         raise InputError(index_path, "caption index not found")
     try:
-        con = _connect(index_path)
+        con = connect_read_only(index_path)
         try:
             m = _meta(con)
         finally:
@@ -430,7 +431,7 @@ def _search(index_path: Path, text: str, limit: int) -> list[Hit]:
     terms = query_terms(text)
     if not terms or limit <= 0:
         return []
-    con = _connect(index_path)
+    con = connect_read_only(index_path)
     try:
         meta = _meta(con)
         licence = bool(meta.get("licence"))
@@ -463,7 +464,7 @@ def caption_search(text: str, num_images: int, settings: Settings) -> Iterator[I
 
 
 def _need_spec(settings: Settings) -> list[Path]:
-    from miner_core.acquire.sources import SourceError
+    from miner_core.acquire.http_json import SourceError
 
     if not settings.caption_index.strip():
         raise SourceError(
@@ -476,7 +477,7 @@ def _need_spec(settings: Settings) -> list[Path]:
 
 
 def _index_or_source_error(settings: Settings) -> Path:
-    from miner_core.acquire.sources import SourceError
+    from miner_core.acquire.http_json import SourceError
 
     _need_spec(settings)
     try:
@@ -489,7 +490,7 @@ def caption_probe(settings: Settings) -> str:
     """Whether the captions source can answer: the index is there (``"index of N captions from K files"``)
     or can be built (every file readable with a url and a caption column; the index is then built on the
     first search, not here, since a large collection takes minutes). SourceError otherwise."""
-    from miner_core.acquire.sources import SourceError
+    from miner_core.acquire.http_json import SourceError
 
     files = _need_spec(settings)
     path = index_path_for(settings.caption_index, files, index_dir(settings))

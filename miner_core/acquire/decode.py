@@ -15,7 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 from PIL import Image
 
-from miner_core.image_io import to_rgb
+from miner_core.io.images import to_rgb
 
 MAGIC = {
     "jpeg": (b"\xff\xd8\xff",),

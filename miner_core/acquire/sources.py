@@ -37,7 +37,7 @@ from miner_core.acquire.knn import KnnQuery, knn_items
 from miner_core.acquire.openverse import openverse_items
 from miner_core.acquire.wikimedia import DEFAULT_WIKIMEDIA_ENDPOINT, wikimedia_items
 from miner_core.errors import InputError
-from miner_core.image_io import IMAGE_EXTENSIONS
+from miner_core.io.images import IMAGE_EXTENSIONS
 from miner_core.registry import Registry
 from miner_core.settings import Settings
 

@@ -400,7 +400,7 @@ def page_shapes(factory: sessionmaker[Session], q: ShapeQuery) -> ShapePage:
 def shape_mesh_bytes(factory: sessionmaker[Session], store: Any, shape_id: int, fmt: str) -> bytes:
     """The shape's mesh as ``fmt`` (glb | ply | obj): the stored object, or converted from a stored format
     (the first in sorted order) exactly as ``shapeminer shapes export`` does."""
-    from miner_core.mesh_io import EXPORT_FORMATS, decode_mesh, encode_mesh
+    from miner_core.io.meshes import EXPORT_FORMATS, decode_mesh, encode_mesh
 
     if fmt not in EXPORT_FORMATS:
         raise InputError("format", f"must be one of {', '.join(EXPORT_FORMATS)}, got {fmt!r}")

@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 
 from miner_core.errors import InputError
 from miner_core.features.masks import Masker, ProvidedMasks, compute_mask
-from miner_core.image_io import list_images, read_rgb
+from miner_core.io.images import list_images, read_rgb
 
 
 @dataclass

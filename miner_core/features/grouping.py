@@ -15,7 +15,7 @@ from typing import Any
 
 from miner_core.errors import InputError
 from miner_core.features.backbones import Backbone, Fallback, resolve_backbone
-from miner_core.features.cluster import ClusterConfig, ClusteringResult, cluster_embeddings
+from miner_core.features.clusterers import ClusterConfig, ClusteringResult, cluster_embeddings
 from miner_core.features.collection import Collection, load_collection
 from miner_core.features.embed import Embeddings, embed_collection
 from miner_core.features.masks import DEFAULT_MASK_METHOD, resolve_masker

@@ -34,7 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from miner_core.errors import InputError, WeightsMissingError
-from miner_core.image_io import masks_by_stem, read_mask
+from miner_core.io.images import masks_by_stem, read_mask
 from miner_core.registry import Registry
 
 DEFAULT_MASK_METHOD = "u2net"  # chosen by IoU on real photos and a synthetic world (benchmarks/real.md)
@@ -173,7 +173,7 @@ class OnnxSaliencyMasks:
     first output's first channel (the fused map) min-max normalised, resized back (bilinear) and thresholded.
 
     Subclasses set the model's name, size and normalisation. A subclass with a ``pretrained`` entry runs
-    ``<weights_dir>/<that entry's file>`` (:mod:`miner_core.pretrained`; ``shapeminer models fetch``) when
+    ``<weights_dir>/<that entry's file>`` (:mod:`miner_core.pretrained.catalog`; ``shapeminer models fetch``) when
     ``weights_dir`` is given; otherwise (and for ``isnet``) the file ``model``.
     """
 
@@ -181,7 +181,7 @@ class OnnxSaliencyMasks:
     input_size = 320
     mean: tuple[float, float, float] = (0.485, 0.456, 0.406)
     std: tuple[float, float, float] = (0.229, 0.224, 0.225)
-    pretrained: str | None = None  # the miner_core.pretrained entry whose file it runs
+    pretrained: str | None = None  # the miner_core.pretrained.catalog entry whose file it runs
 
     def __init__(
         self,
@@ -208,7 +208,7 @@ class OnnxSaliencyMasks:
 
     def _model_file(self, model: Path | None, weights_dir: Path | None) -> Path:
         if self.pretrained is not None and weights_dir is not None:
-            from miner_core.pretrained import installed_path
+            from miner_core.pretrained.catalog import installed_path
 
             found = installed_path(self.pretrained, Path(weights_dir))
             if found.is_file():

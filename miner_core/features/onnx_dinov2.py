@@ -26,6 +26,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -93,34 +94,84 @@ def dinov2_state_dict_from_onnx(path: Path, prefix: str = "backbone.") -> Conver
 
     model = _load(path)
     inits = {t.name: numpy_helper.to_array(t) for t in model.graph.initializer}
+    tensors = _Initializers(path, prefix, inits)
+    linear, module = _anonymous_linears(model.graph.node, inits)
+    depth = 1 + max((i for i, _ in linear), default=-1)
+    if depth == 0:
+        raise InputError(path, "no transformer blocks found (no /backbone/encoder/layer.N/.../MatMul nodes)")
 
-    def get(name: str) -> NDArray[np.float32]:
-        if name not in inits:
-            raise InputError(path, f"no tensor {name!r}: not an exported transformers Dinov2Model under {prefix!r}")
-        return np.asarray(inits[name], np.float32)
+    cls = tensors.get(f"{prefix}embeddings.cls_token")
+    d = cls.shape[-1]
+    pos_cls, pos_grid, g = _position_table(path, model.graph.node, inits, f"{prefix}embeddings.cls_token", d)
 
-    # anonymous Linear weights: the second input of each module's MatMul node
+    sd: dict[str, Tensor] = {}
+    _put(sd, "cls_token", cls)
+    _put(sd, "pos_embed", np.concatenate([pos_cls, pos_grid], axis=1))
+    _put(sd, "mask_token", np.zeros((1, d), np.float32))
+    proj = tensors.get(f"{prefix}embeddings.patch_embeddings.projection.weight")
+    _put(sd, "patch_embed.proj.weight", proj)
+    _put(sd, "patch_embed.proj.bias", tensors.get(f"{prefix}embeddings.patch_embeddings.projection.bias"))
+    for i in range(depth):
+        _put_block(sd, tensors, i, linear, module)
+    _put(sd, "norm.weight", tensors.get(f"{prefix}layernorm.weight"))
+    _put(sd, "norm.bias", tensors.get(f"{prefix}layernorm.bias"))
+    return ConvertedDinov2(sd, depth, d, int(proj.shape[-1]), g)
+
+
+@dataclass(frozen=True)
+class _Initializers:
+    """The initializer tensors of an ONNX graph by name, with the file and backbone prefix for errors.
+
+    Attributes:
+        path: the ONNX file (named by errors).
+        prefix: the module path of the ``Dinov2Model`` inside the exported model.
+        arrays: initializer name -> its array, as stored.
+    """
+
+    path: Path
+    prefix: str
+    arrays: dict[str, NDArray[Any]]
+
+    def get(self, name: str) -> NDArray[np.float32]:
+        """The tensor ``name`` as float32; InputError naming the file when the graph has none."""
+        if name not in self.arrays:
+            raise InputError(
+                self.path, f"no tensor {name!r}: not an exported transformers Dinov2Model under {self.prefix!r}"
+            )
+        return np.asarray(self.arrays[name], np.float32)
+
+
+def _put(sd: dict[str, Tensor], name: str, arr: NDArray[np.float32]) -> None:
+    """Store a float32 copy of ``arr`` in ``sd`` under ``name``."""
+    sd[name] = torch.from_numpy(np.array(arr, dtype=np.float32, copy=True))
+
+
+def _anonymous_linears(
+    nodes: Any, inits: dict[str, NDArray[Any]]
+) -> tuple[dict[tuple[int, str], NDArray[np.float32]], dict[tuple[int, str], str]]:
+    """The anonymous Linear weights: the second input of each module's MatMul node.
+
+    Returns (block, our name) -> the weight (in, out) as float32, and (block, our name) -> the module's
+    state-dict name (``attention.attention.query``, ...).
+    """
     linear: dict[tuple[int, str], NDArray[np.float32]] = {}
     module: dict[tuple[int, str], str] = {}  # (block, our name) -> the module's state-dict name
-    for node in model.graph.node:
+    for node in nodes:
         m = _NODE_RE.match(node.name)
         if node.op_type == "MatMul" and m and m.group(2) in _LINEARS and node.input[1] in inits:
             ours, theirs = _LINEARS[m.group(2)]
             linear[(int(m.group(1)), ours)] = np.asarray(inits[node.input[1]], np.float32)
             module[(int(m.group(1)), ours)] = theirs
-    depth = 1 + max((i for i, _ in linear), default=-1)
-    if depth == 0:
-        raise InputError(path, "no transformer blocks found (no /backbone/encoder/layer.N/.../MatMul nodes)")
+    return linear, module
 
-    cls = get(f"{prefix}embeddings.cls_token")
-    d = cls.shape[-1]
-    # position table: the (1, 1, D) and (1, G*G, D) tensors the embedding nodes read, other than cls_token
-    emb_inputs = {i for n in model.graph.node if n.name.startswith("/backbone/embeddings/") for i in n.input}
-    pos_cls = [
-        inits[n]
-        for n in emb_inputs
-        if n in inits and n != f"{prefix}embeddings.cls_token" and inits[n].shape == (1, 1, d)
-    ]
+
+def _position_table(
+    path: Path, nodes: Any, inits: dict[str, NDArray[Any]], cls_name: str, d: int
+) -> tuple[NDArray[Any], NDArray[Any], int]:
+    """The position table: the (1, 1, D) and (1, G*G, D) tensors the embedding nodes read, other than the
+    cls token ``cls_name``, as stored, and the grid side G."""
+    emb_inputs = {i for n in nodes if n.name.startswith("/backbone/embeddings/") for i in n.input}
+    pos_cls = [inits[n] for n in emb_inputs if n in inits and n != cls_name and inits[n].shape == (1, 1, d)]
     pos_grid = [
         inits[n]
         for n in emb_inputs
@@ -135,41 +186,38 @@ def dinov2_state_dict_from_onnx(path: Path, prefix: str = "backbone.") -> Conver
     g = round(float(np.sqrt(pos_grid[0].shape[1])))
     if g * g != pos_grid[0].shape[1]:
         raise InputError(path, f"position table of {pos_grid[0].shape[1]} entries is not a square grid")
+    return pos_cls[0], pos_grid[0], g
 
-    sd: dict[str, Tensor] = {}
 
-    def put(name: str, arr: NDArray[np.float32]) -> None:
-        sd[name] = torch.from_numpy(np.array(arr, dtype=np.float32, copy=True))
-
-    put("cls_token", cls)
-    put("pos_embed", np.concatenate([pos_cls[0], pos_grid[0]], axis=1))
-    put("mask_token", np.zeros((1, d), np.float32))
-    proj = get(f"{prefix}embeddings.patch_embeddings.projection.weight")
-    put("patch_embed.proj.weight", proj)
-    put("patch_embed.proj.bias", get(f"{prefix}embeddings.patch_embeddings.projection.bias"))
-    for i in range(depth):
-        src = f"{prefix}encoder.layer.{i}."
-        try:
-            wq, wk, wv = (linear[(i, k)] for k in ("q", "k", "v"))
-        except KeyError:
-            raise InputError(path, f"block {i}: query, key or value projection missing") from None
-        dst = f"blocks.{i}."
-        put(dst + "norm1.weight", get(src + "norm1.weight"))
-        put(dst + "norm1.bias", get(src + "norm1.bias"))
-        put(dst + "attn.qkv.weight", np.concatenate([wq.T, wk.T, wv.T], axis=0))
-        put(dst + "attn.qkv.bias", np.concatenate([get(src + f"{module[(i, k)]}.bias") for k in ("q", "k", "v")]))
-        for ours in ("attn.proj", "mlp.fc1", "mlp.fc2"):
-            if (i, ours) not in linear:
-                raise InputError(path, f"block {i}: {ours} weight missing")
-            put(dst + f"{ours}.weight", linear[(i, ours)].T)
-            put(dst + f"{ours}.bias", get(src + f"{module[(i, ours)]}.bias"))
-        put(dst + "ls1.gamma", get(src + "layer_scale1.lambda1"))
-        put(dst + "ls2.gamma", get(src + "layer_scale2.lambda1"))
-        put(dst + "norm2.weight", get(src + "norm2.weight"))
-        put(dst + "norm2.bias", get(src + "norm2.bias"))
-    put("norm.weight", get(f"{prefix}layernorm.weight"))
-    put("norm.bias", get(f"{prefix}layernorm.bias"))
-    return ConvertedDinov2(sd, depth, d, int(proj.shape[-1]), g)
+def _put_block(
+    sd: dict[str, Tensor],
+    tensors: _Initializers,
+    i: int,
+    linear: dict[tuple[int, str], NDArray[np.float32]],
+    module: dict[tuple[int, str], str],
+) -> None:
+    """Store block ``i`` in ``sd`` in the official layout: norm1, attn.qkv (3D, D) = q | k | v, attn.proj,
+    mlp.fc1, mlp.fc2 (Linear weights transposed to (out, in)), the layer scales and norm2."""
+    src = f"{tensors.prefix}encoder.layer.{i}."
+    get = tensors.get
+    try:
+        wq, wk, wv = (linear[(i, k)] for k in ("q", "k", "v"))
+    except KeyError:
+        raise InputError(tensors.path, f"block {i}: query, key or value projection missing") from None
+    dst = f"blocks.{i}."
+    _put(sd, dst + "norm1.weight", get(src + "norm1.weight"))
+    _put(sd, dst + "norm1.bias", get(src + "norm1.bias"))
+    _put(sd, dst + "attn.qkv.weight", np.concatenate([wq.T, wk.T, wv.T], axis=0))
+    _put(sd, dst + "attn.qkv.bias", np.concatenate([get(src + f"{module[(i, k)]}.bias") for k in ("q", "k", "v")]))
+    for ours in ("attn.proj", "mlp.fc1", "mlp.fc2"):
+        if (i, ours) not in linear:
+            raise InputError(tensors.path, f"block {i}: {ours} weight missing")
+        _put(sd, dst + f"{ours}.weight", linear[(i, ours)].T)
+        _put(sd, dst + f"{ours}.bias", get(src + f"{module[(i, ours)]}.bias"))
+    _put(sd, dst + "ls1.gamma", get(src + "layer_scale1.lambda1"))
+    _put(sd, dst + "ls2.gamma", get(src + "layer_scale2.lambda1"))
+    _put(sd, dst + "norm2.weight", get(src + "norm2.weight"))
+    _put(sd, dst + "norm2.bias", get(src + "norm2.bias"))
 
 
 def onnx_tokens(path: Path, images: NDArray[np.float32], node: str | None = None) -> NDArray[np.float32]:

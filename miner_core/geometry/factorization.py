@@ -30,6 +30,8 @@ from miner_core.errors import InputError
 
 F64 = NDArray[np.float64]
 _J = np.diag([1.0, 1.0, -1.0])
+# one fit: motion M (F, 2, 3), translation t (F, 2), structure S (P, 3), residuals (F, P) in pixels
+_Fit = tuple[F64, F64, F64, F64]
 
 
 @dataclass(frozen=True)
@@ -201,6 +203,38 @@ def rigid_factorization(
     W = np.asarray(W, dtype=np.float64)
     visible = np.asarray(visible, dtype=bool)
     F, P = _validate(W, visible, names)
+    Wz, Vt = _zero_filled_and_svd_basis(W, visible)
+    rng = np.random.default_rng(seed)
+    best: tuple[float, int, _Fit, NDArray[np.bool_]] | None = None
+    sigma0 = 0.0  # robust residual scale, fixed by the first restart so that restarts compare fairly
+    for r in range(restarts):
+        S0 = Vt[:3].T.copy() if r == 0 else rng.normal(size=(P, 3))
+        w = visible.astype(np.float64)
+        fit = _fit(Wz, w, S0, max_iter, tol)
+        if r == 0:
+            sigma0 = max(float(np.median(fit[3][visible])) / 1.1774, 1e-9)  # Rayleigh median -> sigma
+        inl = visible.copy()
+        if robust:
+            # graduated non-convexity: Cauchy IRLS with a shrinking scale, then hard rejection
+            fit = _graduated_nonconvexity(Wz, w, visible, fit, max(min_outlier_px, 2.5 * sigma0))
+            fit, inl = _reject_outliers(Wz, visible, fit, outlier_sigma, min_outlier_px, max_iter, tol)
+        # truncated least squares over every observed entry, with a threshold common to all restarts
+        trunc = max(outlier_sigma * 1.7 * sigma0, min_outlier_px)
+        score = float(np.minimum(fit[3][visible], trunc).__pow__(2).sum())
+        if best is None or score < best[0] - 1e-12:
+            best = (score, r, fit, inl)
+    assert best is not None
+    _, r, fit, inl = best
+    return _result(fit, visible, inl, F, P, restarts, r)
+
+
+def _zero_filled_and_svd_basis(W: F64, visible: NDArray[np.bool_]) -> tuple[F64, F64]:
+    """``W`` (2F, P) with missing entries zeroed, and the right singular vectors Vt (min(2F, P), P) of the
+    centred row-mean-filled matrix (its first 3 rows seed the first restart).
+
+    Raises:
+        InputError: the filled matrix has rank below 3.
+    """
     obs2 = np.repeat(visible, 2, axis=0)
     Wz = np.where(obs2, W, 0.0)
     row_mean = (Wz.sum(1) / obs2.sum(1))[:, None]
@@ -209,42 +243,58 @@ def rigid_factorization(
     if len(sv) < 3 or sv[2] <= 1e-9 * sv[0]:
         raise InputError("measurements", "rank-deficient (the points are collinear or coplanar, or the views agree)")
     _, _, Vt = np.linalg.svd(Wfill - Wfill.mean(1, keepdims=True), full_matrices=False)
-    rng = np.random.default_rng(seed)
-    best: tuple[float, int, F64, F64, F64, F64, NDArray[np.bool_]] | None = None
-    sigma0 = 0.0  # robust residual scale, fixed by the first restart so that restarts compare fairly
-    for r in range(restarts):
-        S0 = Vt[:3].T.copy() if r == 0 else rng.normal(size=(P, 3))
-        w = visible.astype(np.float64)
-        M, t, S, res = _fit(Wz, w, S0, max_iter, tol)
-        if r == 0:
-            sigma0 = max(float(np.median(res[visible])) / 1.1774, 1e-9)  # Rayleigh median -> sigma
-        inl = visible.copy()
-        if robust:
-            # graduated non-convexity: Cauchy IRLS with a shrinking scale, then hard rejection
-            c_final = max(min_outlier_px, 2.5 * sigma0)
-            for c in np.geomspace(max(float(np.percentile(res[visible], 90)), 4 * c_final), c_final, 6):
-                M, t, S, res = _fit(Wz, w, S, 300, 1e-9, cauchy=float(c))
-            for _ in range(5):
-                sigma = 1.4826 * float(np.median(res[inl]))  # robust scale of inlier residuals
-                thr = max(outlier_sigma * sigma, min_outlier_px)
-                new = visible & (res <= thr)
-                # never reject below the minimum support of a frame (3) or a point (2)
-                for f in np.nonzero(new.sum(1) < 3)[0]:
-                    new[f] = inl[f]
-                for p in np.nonzero(new.sum(0) < 2)[0]:
-                    new[:, p] = inl[:, p]
-                changed = not np.array_equal(new, inl)
-                inl = new
-                M, t, S, res = _fit(Wz, inl.astype(np.float64), S, max_iter, tol)  # plain LS on the inliers
-                if not changed:
-                    break
-        # truncated least squares over every observed entry, with a threshold common to all restarts
-        trunc = max(outlier_sigma * 1.7 * sigma0, min_outlier_px)
-        score = float(np.minimum(res[visible], trunc).__pow__(2).sum())
-        if best is None or score < best[0] - 1e-12:
-            best = (score, r, M, t, S, res, inl)
-    assert best is not None
-    _, r, M, t, S, res, inl = best
+    return Wz, Vt
+
+
+def _graduated_nonconvexity(Wz: F64, w: F64, visible: NDArray[np.bool_], fit: _Fit, c_final: float) -> _Fit:
+    """Cauchy-weighted refits from ``fit`` with the scale shrinking geometrically (6 steps) from the 90th
+    percentile of the residuals (at least 4 ``c_final``) down to ``c_final`` pixels."""
+    M, t, S, res = fit
+    for c in np.geomspace(max(float(np.percentile(res[visible], 90)), 4 * c_final), c_final, 6):
+        M, t, S, res = _fit(Wz, w, S, 300, 1e-9, cauchy=float(c))
+    return M, t, S, res
+
+
+def _reject_outliers(
+    Wz: F64,
+    visible: NDArray[np.bool_],
+    fit: _Fit,
+    outlier_sigma: float,
+    min_outlier_px: float,
+    max_iter: int,
+    tol: float,
+) -> tuple[_Fit, NDArray[np.bool_]]:
+    """Hard rejection: up to 5 rounds of dropping entries beyond ``outlier_sigma`` robust standard deviations
+    (and ``min_outlier_px``) and refitting plain least squares on the rest; returns the fit and inliers (F, P)."""
+    M, t, S, res = fit
+    inl = visible.copy()
+    for _ in range(5):
+        sigma = 1.4826 * float(np.median(res[inl]))  # robust scale of inlier residuals
+        thr = max(outlier_sigma * sigma, min_outlier_px)
+        new = visible & (res <= thr)
+        # never reject below the minimum support of a frame (3) or a point (2)
+        for f in np.nonzero(new.sum(1) < 3)[0]:
+            new[f] = inl[f]
+        for p in np.nonzero(new.sum(0) < 2)[0]:
+            new[:, p] = inl[:, p]
+        changed = not np.array_equal(new, inl)
+        inl = new
+        M, t, S, res = _fit(Wz, inl.astype(np.float64), S, max_iter, tol)  # plain LS on the inliers
+        if not changed:
+            break
+    return (M, t, S, res), inl
+
+
+def _result(
+    fit: _Fit, visible: NDArray[np.bool_], inl: NDArray[np.bool_], F: int, P: int, restarts: int, best_restart: int
+) -> FactorizationResult:
+    """The :class:`FactorizationResult` of the winning fit: per-image inlier RMS residuals and the refilled
+    (2F, P) matrix.
+
+    Raises:
+        InputError: the structure is coplanar (third singular value below 1e-6).
+    """
+    M, t, S, res = fit
     if np.linalg.svd(S, compute_uv=False)[2] < 1e-6:
         raise InputError("measurements", "rank-deficient structure (the points are coplanar)")
     per_image = np.sqrt((res**2 * inl).sum(1) / np.maximum(inl.sum(1), 1))
@@ -258,7 +308,7 @@ def rigid_factorization(
         rejected=visible & ~inl,
         filled=filled,
         restarts=restarts,
-        best_restart=r,
+        best_restart=best_restart,
     )
 
 

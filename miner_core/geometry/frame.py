@@ -16,8 +16,8 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from miner_core.cameras import Camera
 from miner_core.errors import InputError
+from miner_core.geometry.cameras import Camera
 
 
 def silhouette_centre(masks: Sequence[NDArray[np.bool_]], cameras: Sequence[Camera]) -> NDArray[np.float64]:

@@ -26,9 +26,8 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from miner_core.cameras import Camera
+from miner_core.geometry.cameras import Camera
 from miner_core.geometry.factorization import F64, FactorizationResult, rotation_from_motion
-from miner_core.geometry.priors import check_camera_prior
 
 
 @dataclass(frozen=True)
@@ -131,33 +130,3 @@ def refine_keypoints(
     X = x[6 * F :].reshape(P, 3)
     new = [Camera(R=R[k], t=tt[k], K=cams[k].K, width=cams[k].width, height=cams[k].height) for k in range(F)]
     return PerspectiveInit(new, X, perspective_residuals(new, X, W, inliers), init.reflected, True)
-
-
-def initialise_cameras(
-    fact: FactorizationResult,
-    W: F64,
-    width: int,
-    height: int,
-    z: float = 5.0,
-    refine: bool = False,
-    center_from_translation: bool = True,
-    prior: str = "none",
-) -> PerspectiveInit:
-    """Perspective initialisation that settles the depth reversal: both twins are converted (and refined
-    when ``refine``); the one with the lower median perspective residual is kept. With ``prior`` =
-    ``"upright"`` the cameras are level instead (:func:`miner_core.geometry.upright.upright_cameras`,
-    which settles the reversal by its own robust cost)."""
-    if check_camera_prior(prior) == "upright":
-        from miner_core.geometry.upright import upright_cameras
-
-        return upright_cameras(fact, W, width, height, z=z)
-    best: PerspectiveInit | None = None
-    for reflected, fx in ((False, fact), (True, fact.mirrored())):
-        init = ortho_to_perspective(fx, W, width, height, z=z, center_from_translation=center_from_translation)
-        if refine:
-            init = refine_keypoints(init, W, fact.inliers)
-        init = PerspectiveInit(init.cameras, init.points, init.residuals, reflected, init.refined)
-        if best is None or np.median(init.residuals) < np.median(best.residuals):
-            best = init
-    assert best is not None
-    return best

@@ -1,4 +1,4 @@
-"""Names of the camera priors of :func:`miner_core.geometry.init.initialise_cameras` (a light module: the
+"""Names of the camera priors of :func:`miner_core.geometry.start.initialise_cameras` (a light module: the
 settings validate against it without importing the solvers)."""
 
 from __future__ import annotations

@@ -27,8 +27,8 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares
 from scipy.sparse import lil_matrix
 
-from miner_core.cameras import Camera
 from miner_core.errors import InputError
+from miner_core.geometry.cameras import Camera
 from miner_core.geometry.factorization import F64, FactorizationResult
 from miner_core.geometry.init import PerspectiveInit, ortho_to_perspective, perspective_residuals
 

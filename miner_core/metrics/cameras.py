@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from miner_core.cameras import rotation_angle_deg
+from miner_core.geometry.cameras import rotation_angle_deg
 
 _F = np.diag([1.0, 1.0, -1.0])
 

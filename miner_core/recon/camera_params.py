@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from miner_core.cameras import Camera
+from miner_core.geometry.cameras import Camera
 
 
 def gram_schmidt_rotation(a: Tensor) -> Tensor:
@@ -121,7 +121,7 @@ class CameraParams(nn.Module):
         return pixel_rays(uv, R, self.translations()[image], self.focal()[image], self.center[image])
 
     def to_cameras(self) -> list[Camera]:
-        """The current parameters as :class:`~miner_core.cameras.Camera` objects (float64)."""
+        """The current parameters as :class:`~miner_core.geometry.cameras.Camera` objects (float64)."""
         R = self.rotations().detach().double().cpu().numpy()
         t = self.translations().detach().double().cpu().numpy()
         f = self.focal().detach().double().cpu().numpy()

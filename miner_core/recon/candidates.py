@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from miner_core.cameras import Camera
+from miner_core.geometry.cameras import Camera
 from miner_core.recon.optimize import BundleAdjustment, ReconConfig, ReconResult
 from miner_core.recon.score import silhouette_bce
 

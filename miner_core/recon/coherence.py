@@ -39,7 +39,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from miner_core.cameras import Camera, rotation_angle_deg
+from miner_core.geometry.cameras import Camera, rotation_angle_deg
 from miner_core.geometry.init import PerspectiveInit
 from miner_core.geometry.upright import estimate_up, resection_costs, sphere_directions
 from miner_core.recon.optimize import object_radius

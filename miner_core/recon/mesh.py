@@ -14,9 +14,9 @@ from numpy.typing import NDArray
 from scipy.ndimage import binary_fill_holes, label
 from skimage.measure import marching_cubes
 
-from miner_core.cameras import Camera
+from miner_core.geometry.cameras import Camera
+from miner_core.geometry.voxels import VoxelGrid
 from miner_core.metrics.cameras import silhouette_iou
-from miner_core.oracle import VoxelGrid
 from miner_core.recon.fields import OccupancyField
 from miner_core.render.rasterize import rasterize
 

@@ -24,11 +24,11 @@ import torch
 import torch.nn.functional as F
 from numpy.typing import NDArray
 
-from miner_core.cameras import Camera
 from miner_core.errors import InputError
+from miner_core.geometry.cameras import Camera
 from miner_core.recon.camera_params import CameraParams
 from miner_core.recon.fields import FIELDS, FieldConfig, GridFieldConfig, OccupancyField
-from miner_core.recon.render import ray_box, render_rays
+from miner_core.recon.volume_render import ray_box, render_rays
 
 _DEFAULT_FIELD = GridFieldConfig()  # ReconConfig's default ``field``, told apart from a given one by identity
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from miner_core.cameras import Camera
+from miner_core.geometry.cameras import Camera
 from miner_core.render.rasterize import Raster, rasterize
 
 

@@ -18,13 +18,13 @@ import trimesh
 from fastapi import APIRouter, Depends, HTTPException, Path, Query, Response
 from sqlalchemy import select, text
 
-from miner_core import mesh_io
 from miner_core.acquire.mix import parse_source_mix
 from miner_core.catalogue import queries
 from miner_core.catalogue.models import Shape
 from miner_core.errors import InputError, ShapeMinerError
-from miner_core.mesh_io import decode_mesh
-from miner_core.run_names import default_run_name
+from miner_core.io import meshes as mesh_io
+from miner_core.io.meshes import decode_mesh
+from miner_core.pipeline.run_names import default_run_name
 from miner_core.service.auth import require_writer
 from miner_core.service.context import ServiceContext, get_ctx
 from miner_core.service.launcher import (

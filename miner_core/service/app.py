@@ -32,8 +32,9 @@ from miner_core.service.context import STATIC_DIR, ServiceContext
 from miner_core.service.launcher import LaunchContext, Launcher, resolve_launcher
 from miner_core.service.metrics import LatencyMiddleware, Metrics
 from miner_core.settings import Settings, get_settings
-from miner_core.store.base import Store, open_store
+from miner_core.store.base import Store
 from miner_core.store.s3 import StoreError
+from miner_core.store.schemes import open_store
 
 log = logging.getLogger("shapeminer.service")
 

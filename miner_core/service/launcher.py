@@ -33,8 +33,8 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from miner_core.catalogue.lifecycle import fail_unfinished, queue_run
 from miner_core.errors import InputError, ShapeMinerError
+from miner_core.pipeline.run_names import run_dir, slug
 from miner_core.registry import Registry
-from miner_core.run_names import run_dir, slug
 from miner_core.settings import Settings
 
 

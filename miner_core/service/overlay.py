@@ -14,8 +14,8 @@ import cv2
 import numpy as np
 import trimesh
 
-from miner_core.cameras import Camera
 from miner_core.errors import InputError
+from miner_core.geometry.cameras import Camera
 from miner_core.render.shading import silhouette
 
 

@@ -13,7 +13,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, Field
 
 from miner_core.acquire.sources import PROMPT_SOURCES
-from miner_core.run_names import RUN_NAME_PATTERN
+from miner_core.pipeline.run_names import RUN_NAME_PATTERN
 
 MAX_ID = 2**31 - 1
 MAX_PAGE = 200

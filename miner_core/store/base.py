@@ -63,12 +63,3 @@ class Store(Protocol):
 
 
 STORES: Registry[Callable[[str], Store]] = Registry("store scheme")
-
-
-def open_store(url: str) -> Store:
-    """The store for ``url`` (``file://PATH`` or ``s3://bucket/prefix``); an unknown scheme lists the valid ones."""
-    scheme = url.split("://", 1)[0] if "://" in url else ""
-    import miner_core.store.file
-    import miner_core.store.s3  # noqa: F401  (register the schemes)
-
-    return STORES.get(scheme)(url)

@@ -13,11 +13,11 @@ import numpy as np
 import trimesh
 from numpy.typing import NDArray
 
-from miner_core.cameras import Camera
-from miner_core.image_io import read_mask
-from miner_core.mesh_io import load_mesh
+from miner_core.geometry.cameras import Camera
+from miner_core.io.images import read_mask
+from miner_core.io.meshes import load_mesh
 from miner_core.metrics.cameras import silhouette_iou
-from miner_core.scene import Scene
+from miner_core.synthetic.scene import Scene
 
 
 def raycast_silhouette(mesh: trimesh.Trimesh, cam: Camera) -> NDArray[np.bool_]:

@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 
 from miner_core.errors import InputError
 from miner_core.features.grid import cell_means
-from miner_core.scene import ImageTruth, Scene
+from miner_core.synthetic.scene import ImageTruth, Scene
 
 
 def part_features(

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from miner_core.image_io import read_mask
-from miner_core.scene import ImageTruth, Scene
+from miner_core.io.images import read_mask
+from miner_core.synthetic.scene import ImageTruth, Scene
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@
 "watermark"}], "instances": [{"id", "family", "mesh", "parts_mesh", "variant",
 "parts": [{"id", "name", "anchor", "center", "faces"}]}],
 "config": {...}}``. Cameras are OpenCV world-to-camera (``x_cam = R x + t``, pixel ``K x_cam / z``) in the
-image's pixel frame with pixel centres at integers (:mod:`miner_core.cameras`). World frame: y up.
+image's pixel frame with pixel centres at integers (:mod:`miner_core.geometry.cameras`). World frame: y up.
 Part anchors are the centres of the parts' bounding boxes (object frame), or for a non-convex part (a
 ring, a slatted back) the surface point nearest to that centre; an anchor's keypoint is
 visible when its projection falls on its own part's pixels (within one pixel). Each part also records
@@ -35,8 +35,8 @@ import trimesh
 from numpy.typing import NDArray
 from PIL import Image
 
-from miner_core.cameras import Camera, intrinsics, look_at
 from miner_core.errors import InputError
+from miner_core.geometry.cameras import Camera, intrinsics, look_at
 from miner_core.render.rasterize import rasterize
 from miner_core.render.shading import face_normals, lambert
 from miner_core.synthetic import appearance

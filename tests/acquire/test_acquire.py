@@ -19,7 +19,7 @@ from miner_core.acquire.sources import KnnQuery, SourceError, knn_items, url_lis
 from miner_core.errors import InputError
 from miner_core.store.file import FileStore
 from tests.acquire.hosts import Host, Knn, make_handler, serve
-from tests.test_cli import run
+from tests.cli.runner import run
 
 FAST = FetchConfig(
     connect_timeout=1.0, read_timeout=1.5, total_timeout=4.0, max_bytes=2_000_000, retries=3, backoff=0.1

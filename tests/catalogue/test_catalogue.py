@@ -34,7 +34,7 @@ from miner_core.catalogue.filing import (
 from miner_core.catalogue.models import Base, Cluster, Image, Pose, Run, Shape
 from miner_core.store.file import FileStore
 from miner_core.store.s3 import S3Store, StoreError
-from tests.test_cli import run
+from tests.cli.runner import run
 
 TABLES = ["clusters", "images", "poses", "reviews", "runs", "shapes"]
 

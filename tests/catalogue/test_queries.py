@@ -19,11 +19,11 @@ from miner_core.catalogue.filing import (
     file_cluster,
     file_images,
 )
-from miner_core.mesh_io import decode_mesh, encode_mesh
+from miner_core.io.meshes import decode_mesh, encode_mesh
+from miner_core.render.figures import turntable_pngs
 from miner_core.store.file import FileStore
-from miner_core.viz import turntable_pngs
 from tests.catalogue.test_catalogue import db_url  # noqa: F401  (the sqlite / postgres fixture)
-from tests.test_cli import run
+from tests.cli.runner import run
 
 
 def file_world(db: str, store_url: str) -> dict[str, float]:

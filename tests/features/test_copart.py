@@ -10,9 +10,9 @@ import pytest
 from miner_core.errors import InputError
 from miner_core.features.copart import CopartConfig, copart_segments, keypoints_from_backbone
 from miner_core.features.standin import SilhouetteBackbone
-from miner_core.image_io import read_mask, read_rgb
-from miner_core.scene import Scene, load_scene
+from miner_core.io.images import read_mask, read_rgb
 from miner_core.synthetic.oracle_features import keypoint_recovery, part_features
+from miner_core.synthetic.scene import Scene, load_scene
 from miner_core.synthetic.world import SynthConfig, generate_world
 
 

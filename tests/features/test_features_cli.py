@@ -12,10 +12,10 @@ import torch
 from transformers import ViTConfig, ViTModel
 
 from miner_core.metrics.clustering import clustering_scores
-from miner_core.scene import load_scene
+from miner_core.synthetic.scene import load_scene
 from miner_core.synthetic.world import SynthConfig, generate_world
+from tests.cli.runner import run
 from tests.features.hf_reference import hf_to_official, randomise, rel_err
-from tests.test_cli import run
 
 
 def test_embed_dino_vits16_matches_transformers(tmp_path: Path) -> None:

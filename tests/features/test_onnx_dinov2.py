@@ -19,7 +19,8 @@ import torch
 from miner_core.errors import InputError
 from miner_core.features.onnx_dinov2 import dinov2_state_dict_from_onnx, max_relative_error, onnx_tokens
 from miner_core.features.vit import SPECS, ViTSpec, build_from_state_dict, load_backbone
-from miner_core.pretrained import MODELS, source_path
+from miner_core.pretrained.catalog import MODELS
+from miner_core.pretrained.fetch import source_path
 from miner_core.settings import Settings
 
 

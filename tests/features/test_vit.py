@@ -24,7 +24,7 @@ from miner_core.features.vit import (
     load_backbone,
     param_count,
 )
-from miner_core.weights import CHECKPOINTS
+from miner_core.features.weights import CHECKPOINTS
 from tests.features.hf_reference import hf_to_official, randomise, rel_err
 
 TOL = 1e-4

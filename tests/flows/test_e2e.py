@@ -22,11 +22,11 @@ from sqlalchemy import func, select
 from miner_core.catalogue.db import open_catalogue
 from miner_core.catalogue.models import Cluster, Image, Pose, Run, Shape
 from miner_core.metrics.clustering import clustering_scores
-from miner_core.scene import load_scene
 from miner_core.store.s3 import S3Store
+from miner_core.synthetic.scene import load_scene
 from miner_core.synthetic.world import SynthConfig, generate_world
+from tests.cli.runner import run
 from tests.conftest import S3Endpoint
-from tests.test_cli import run
 
 BIN = Path(sys.executable).parent
 

@@ -13,10 +13,10 @@ from sqlalchemy import func, select
 from miner_core.catalogue.db import open_catalogue
 from miner_core.catalogue.models import Cluster, Image, Pose, Shape
 from miner_core.metrics.clustering import clustering_scores
-from miner_core.scene import load_scene
 from miner_core.store.file import FileStore
+from miner_core.synthetic.scene import load_scene
 from miner_core.synthetic.world import SynthConfig, generate_world
-from tests.test_cli import run
+from tests.cli.runner import run
 
 
 @pytest.mark.slow
@@ -170,7 +170,7 @@ def test_unwritable_store_fails_before_any_compute(tmp_path: Path) -> None:
 
 
 def test_fingerprints_change_with_the_folder_and_not_otherwise(tmp_path: Path) -> None:
-    from miner_core.mining import code_fingerprint, folder_fingerprint
+    from miner_core.pipeline.mining import code_fingerprint, folder_fingerprint, package_root
 
     d = tmp_path / "images"
     d.mkdir()
@@ -183,6 +183,8 @@ def test_fingerprints_change_with_the_folder_and_not_otherwise(tmp_path: Path) -
     (d / "b.jpg").write_bytes(b"three")
     assert folder_fingerprint(d, None) != second  # rewritten (size changed)
     assert len(code_fingerprint()) == 64 and code_fingerprint() == code_fingerprint()
+    root = package_root()  # the whole package, every subpackage's sources (not this module's folder)
+    assert (root / "__init__.py").is_file() and (root / "recon" / "optimize.py").is_file()
 
 
 def test_importing_flows_creates_a_missing_prefect_home(tmp_path: Path) -> None:

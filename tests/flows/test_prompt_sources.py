@@ -21,7 +21,7 @@ from sqlalchemy import select
 from miner_core.catalogue.db import open_catalogue
 from miner_core.catalogue.models import Image, Run
 from miner_core.synthetic.world import SynthConfig, generate_world
-from tests.test_cli import run
+from tests.cli.runner import run
 
 
 class _Quiet(SimpleHTTPRequestHandler):

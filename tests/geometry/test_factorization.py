@@ -8,7 +8,8 @@ from scipy.spatial.transform import Rotation
 
 from miner_core.errors import InputError
 from miner_core.geometry.factorization import measurement_matrix, rigid_factorization, rotation_from_motion
-from miner_core.geometry.init import initialise_cameras, ortho_to_perspective
+from miner_core.geometry.init import ortho_to_perspective
+from miner_core.geometry.start import initialise_cameras
 from miner_core.metrics.cameras import rotation_errors
 
 

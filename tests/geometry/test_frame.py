@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from miner_core.cameras import Camera
 from miner_core.errors import InputError
+from miner_core.geometry.cameras import Camera
 from miner_core.geometry.frame import (
     pixel_scale_matrix,
     rescale_camera,

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from miner_core.cameras import Camera, intrinsics, look_at
 from miner_core.errors import InputError
+from miner_core.geometry.cameras import Camera, intrinsics, look_at
 from miner_core.geometry.factorization import measurement_matrix, rigid_factorization
-from miner_core.geometry.init import initialise_cameras
+from miner_core.geometry.start import initialise_cameras
 from miner_core.geometry.upright import (
     estimate_up,
     resect_upright,

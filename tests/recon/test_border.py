@@ -12,14 +12,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from miner_core.cameras import Camera
-from miner_core.mesh_io import load_mesh
+from miner_core.evaluation.oracle import visual_hull
+from miner_core.geometry.cameras import Camera
+from miner_core.io.meshes import load_mesh
 from miner_core.metrics.shape import evaluate_shape
-from miner_core.oracle import visual_hull
 from miner_core.recon.mesh import extract_mesh
 from miner_core.recon.optimize import ReconConfig, reconstruct
 from miner_core.render.shading import silhouette
-from miner_core.scene import Scene
+from miner_core.synthetic.scene import Scene
 
 
 def _cut(cam: Camera, shift_px: float) -> Camera:

@@ -9,10 +9,10 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from miner_core.cameras import Camera, intrinsics, look_at
+from miner_core.geometry.cameras import Camera, intrinsics, look_at
 from miner_core.recon.camera_params import CameraParams, gram_schmidt_rotation, pixel_rays, project_points
 from miner_core.recon.fields import FIELDS, GridField, MLPField
-from miner_core.recon.render import ray_box, render_rays
+from miner_core.recon.volume_render import ray_box, render_rays
 
 
 def test_gradcheck_projection_and_parameterisation() -> None:

@@ -9,7 +9,7 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from miner_core.cameras import Camera, look_at, rotation_angle_deg
+from miner_core.geometry.cameras import Camera, look_at, rotation_angle_deg
 from miner_core.geometry.init import PerspectiveInit
 from miner_core.geometry.upright import resection_costs, sphere_directions, upright_rotation
 from miner_core.metrics.cameras import rotation_errors

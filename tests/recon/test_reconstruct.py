@@ -7,8 +7,8 @@ import pytest
 import torch
 import trimesh
 
-from miner_core.cameras import Camera, intrinsics, look_at
 from miner_core.errors import InputError
+from miner_core.geometry.cameras import Camera, intrinsics, look_at
 from miner_core.metrics.cameras import silhouette_iou
 from miner_core.recon.fields import OccupancyField
 from miner_core.recon.mesh import extract_mesh, lattice_mesh

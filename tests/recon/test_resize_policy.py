@@ -8,9 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
-from miner_core.recon.cluster import reconstruct_cluster
+from miner_core.recon.cluster_reconstruction import reconstruct_cluster
 from miner_core.recon.optimize import ReconConfig
-from miner_core.scene import Scene
+from miner_core.synthetic.scene import Scene
 
 
 def test_frozen_cameras_come_back_as_given(world_oracle: Scene, tmp_path: Path) -> None:
@@ -28,8 +28,9 @@ def test_frozen_cameras_come_back_as_given(world_oracle: Scene, tmp_path: Path) 
     cfg = ReconConfig(iters=60, optimize_rotation=False, optimize_translation=False, optimize_focal=False)
     out = reconstruct_cluster(world_oracle.root / "images", tmp_path / "out", cfg,
                               masks_dir=world_oracle.root / "masks", cameras_file=cams_file, max_side=48)  # fmt: skip
-    assert out.report["working_size"] == [48, 48] and out.report["image_size"] == [96, 96]
-    centre = np.asarray(out.report["init"]["recentred_origin"])
+    assert out.report.working_size == (48, 48) and out.report.image_size == (96, 96)
+    assert set(out.report.to_json()["init"]) == {"source", "recentred_origin"}  # a given-cameras start's keys
+    centre = np.asarray(out.report.init.recentred_origin)
     assert np.linalg.norm(centre - (-offset)) < 0.1  # the object's centre in the given frame (near -offset)
     written = json.loads(out.cameras_json.read_text())["images"]
     for given, got in zip(listing, written, strict=True):  # frozen cameras pass through float32 parameters

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from miner_core.cameras import Camera, intrinsics, look_at
+from miner_core.geometry.cameras import Camera, intrinsics, look_at
 from miner_core.render import rasterize
 
 

@@ -16,9 +16,9 @@ from sqlalchemy import func, select
 
 from miner_core.catalogue.db import open_catalogue
 from miner_core.catalogue.models import Cluster, Image, Pose, Review, Shape
-from miner_core.store.base import open_store
+from miner_core.store.schemes import open_store
+from tests.cli.runner import run as cli
 from tests.service.conftest import RUN, TOKEN, Mined
-from tests.test_cli import run as cli
 
 
 def rows(mined: Mined) -> dict[str, list]:

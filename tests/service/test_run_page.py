@@ -13,7 +13,7 @@ from fastapi.testclient import TestClient
 from miner_core.catalogue.db import open_catalogue
 from miner_core.catalogue.lifecycle import RunTracker, start_run
 from miner_core.features.backbones import resolve_backbone
-from miner_core.mining import cluster_timings, file_run, reconstruct_one
+from miner_core.pipeline.mining import cluster_timings, file_run, reconstruct_one
 from miner_core.service.app import create_app
 from miner_core.settings import Settings
 from miner_core.synthetic.world import SynthConfig, generate_world

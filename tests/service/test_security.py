@@ -40,7 +40,7 @@ from miner_core.service.launcher import (
     resolve_launcher,
 )
 from miner_core.settings import Settings
-from miner_core.store.base import open_store
+from miner_core.store.schemes import open_store
 from tests.conftest import PG_ADMIN_URL
 from tests.service.conftest import TOKEN, Mined
 from tests.service.test_launcher import fake_prefect
@@ -519,7 +519,7 @@ def test_the_overlay_cache_is_bounded_in_bytes(mined_sqlite: Mined) -> None:
 
 
 def test_converted_meshes_are_cached(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from miner_core import mesh_io
+    from miner_core.io import meshes as mesh_io
 
     st = settings(tmp_path)
     factory = open_catalogue(st.database_url)

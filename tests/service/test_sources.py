@@ -14,7 +14,7 @@ from sqlalchemy import select
 from miner_core.catalogue.db import open_catalogue
 from miner_core.catalogue.filing import ImageRecord, ensure_run, file_images
 from miner_core.catalogue.models import Image, Pose, Run
-from miner_core.mining import fail_run
+from miner_core.pipeline.mining import fail_run
 from tests.service.conftest import Mined
 from tests.service.test_security import AUTH, RecordingLauncher, app_client, settings
 

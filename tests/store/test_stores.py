@@ -8,9 +8,10 @@ from pathlib import Path
 import pytest
 
 from miner_core.errors import InputError, UnknownNameError
-from miner_core.store.base import check_key, content_key, open_store
+from miner_core.store.base import check_key, content_key
 from miner_core.store.file import FileStore
 from miner_core.store.s3 import S3Store, StoreError
+from miner_core.store.schemes import open_store
 from tests.conftest import S3Endpoint
 
 

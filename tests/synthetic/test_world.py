@@ -11,10 +11,10 @@ import trimesh
 from PIL import Image
 
 from miner_core.errors import InputError, UnknownNameError
-from miner_core.mesh_io import load_mesh
-from miner_core.scene import Scene, load_scene
+from miner_core.io.meshes import load_mesh
 from miner_core.synthetic.checks import reprojection_check
 from miner_core.synthetic.families import FAMILIES
+from miner_core.synthetic.scene import Scene, load_scene
 from miner_core.synthetic.world import SynthConfig, generate_world
 from tests.conftest import tree_bytes
 

@@ -20,6 +20,15 @@ depends_on: str | Sequence[str] | None = None
 
 def upgrade() -> None:
     """Upgrade schema."""
+    _create_runs()
+    _create_clusters()
+    _create_images()
+    _create_shapes()
+    _create_poses()
+
+
+def _create_runs() -> None:
+    """Table ``runs`` (one mining run each) and its index on ``prompt``."""
     op.create_table(
         "runs",
         sa.Column("id", sa.Integer(), nullable=False),
@@ -40,6 +49,9 @@ def upgrade() -> None:
     with op.batch_alter_table("runs", schema=None) as batch_op:
         batch_op.create_index(batch_op.f("ix_runs_prompt"), ["prompt"], unique=False)
 
+
+def _create_clusters() -> None:
+    """Table ``clusters`` (image clusters of a run) and its index on ``run_id``."""
     op.create_table(
         "clusters",
         sa.Column("id", sa.Integer(), nullable=False),
@@ -54,6 +66,9 @@ def upgrade() -> None:
     with op.batch_alter_table("clusters", schema=None) as batch_op:
         batch_op.create_index(batch_op.f("ix_clusters_run_id"), ["run_id"], unique=False)
 
+
+def _create_images() -> None:
+    """Table ``images`` (the images of a run, each in at most one cluster) and its indexes."""
     op.create_table(
         "images",
         sa.Column("id", sa.Integer(), nullable=False),
@@ -81,6 +96,9 @@ def upgrade() -> None:
         batch_op.create_index(batch_op.f("ix_images_cluster_id"), ["cluster_id"], unique=False)
         batch_op.create_index(batch_op.f("ix_images_run_id"), ["run_id"], unique=False)
 
+
+def _create_shapes() -> None:
+    """Table ``shapes`` (at most one reconstructed shape per cluster) and its indexes."""
     op.create_table(
         "shapes",
         sa.Column("id", sa.Integer(), nullable=False),
@@ -104,6 +122,9 @@ def upgrade() -> None:
         batch_op.create_index("ix_shapes_accepted_error", ["accepted", "reprojection_loss"], unique=False)
         batch_op.create_index("ix_shapes_error", ["reprojection_loss"], unique=False)
 
+
+def _create_poses() -> None:
+    """Table ``poses`` (the camera of an image relative to a shape) and its indexes."""
     op.create_table(
         "poses",
         sa.Column("id", sa.Integer(), nullable=False),

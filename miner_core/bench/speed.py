@@ -1,0 +1,205 @@
+"""Benchmark suite ``speed`` (issue 17): seconds per cluster of the pose search and bundle adjustment beside
+the F1 they reach, as ratios against the previous code measured in the same run, and embedding throughput.
+
+* **Clusters.** The geometry bench's inputs (:func:`miner_core.bench.search_inputs`: 12 views at 128 px,
+  cameras factorized from corrupted oracle keypoints, both depth-reversal twins) on the geometry world
+  (seed 101, where the race's settings were chosen) and on a held-out world (seed 202), the first
+  ``n_instances`` instances with five or more parts of each. Each tree -- the previous code (``git archive``
+  of :data:`PREVIOUS_REVISION` into a temporary folder) and this one -- runs
+  :func:`~miner_core.recon.pose_search.search_poses` with its own defaults in a fresh process with the same
+  torch threads, one world after the other, alternating, so that both see the same machine; F1@0.05
+  after alignment as the geometry bench measures it.
+* **Embedding.** Seconds per image of :func:`~miner_core.features.embed.embed_arrays` with 0 and with 10
+  augmentations for each backbone whose weights are here (masked 640x480 images, batches of 32): the images
+  are resized and cropped to the backbone's size once, before the augmentations, and the augmentations of
+  several images share a forward pass.
+* **GPU.** With CUDA present, the same clusters and embeddings on the GPU (and the DINOv2 backbone in
+  float16); otherwise recorded as not measured.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pickle
+import subprocess
+import sys
+import tarfile
+import tempfile
+import time
+from io import BytesIO
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from miner_core.bench.common import geometry_world, search_inputs
+
+PREVIOUS_REVISION = "522bcec"
+"""The last commit before issue 17's changes to the pose search (the candidate race, batched coherence
+trials); ``SHAPEMINER_SPEED_PREVIOUS`` overrides it."""
+
+CHILD = r"""
+import json, pickle, sys, time
+import torch
+root, inputs, out, threads = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
+torch.set_num_threads(threads)
+import miner_core
+assert miner_core.__file__.startswith(root), (miner_core.__file__, root)
+from miner_core.metrics.shape import evaluate_shape
+from miner_core.recon.mesh import extract_mesh
+from miner_core.recon.optimize import ReconConfig
+from miner_core.recon.pose_search import search_poses
+torch.optim.Adam([torch.zeros(1, requires_grad=True)])  # its first use imports torch._dynamo (seconds): not timed
+rows = []
+for d in pickle.load(open(inputs, "rb")):
+    t0 = time.perf_counter()
+    found = search_poses(d["masks"], d["twins"], d["W"], d["inliers"], ReconConfig(device=d["device"]))
+    seconds = time.perf_counter() - t0
+    res = found.best.result
+    f1 = float(evaluate_shape(extract_mesh(res.field, d["masks"], res.cameras).mesh, d["gt"], align=True).f1)
+    rows.append({"instance": d["instance"], "seconds": round(seconds, 2), "f1": round(f1, 4),
+                 "chosen": found.best.chosen, "steps": int(sum(len(r.losses) for r in found.best.runs.values()))})
+json.dump(rows, open(out, "w"))
+"""
+
+
+def _repo_root() -> Path:
+    return Path(__file__).resolve().parents[2]  # miner_core/bench/speed.py -> the repository
+
+
+def previous_tree(rev: str, dest: Path) -> Path:
+    """``miner_core`` at git revision ``rev`` extracted under ``dest`` (returned); raises RuntimeError with
+    git's message when the repository or the revision is not there."""
+    proc = subprocess.run(
+        ["git", "-C", str(_repo_root()), "archive", rev, "miner_core"], capture_output=True, check=False
+    )
+    if proc.returncode != 0:
+        raise RuntimeError(f"git archive {rev}: {proc.stderr.decode(errors='replace').strip()}")
+    with tarfile.open(fileobj=BytesIO(proc.stdout)) as tar:
+        tar.extractall(dest, filter="data")
+    return dest
+
+
+def _run_tree(root: Path, inputs: Path, out: Path, threads: int) -> list[dict[str, Any]]:
+    """Run :data:`CHILD` with ``root``'s ``miner_core`` first on the path (``python -c`` puts its working
+    folder first, so it runs in ``root``)."""
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")])}
+    subprocess.run([sys.executable, "-c", CHILD, str(root), str(inputs), str(out), str(threads)], env=env,
+                   check=True, cwd=root)  # fmt: skip
+    rows: list[dict[str, Any]] = json.loads(out.read_text())
+    return rows
+
+
+def _clusters(n_instances: int, threads: int, device: str, tmp: Path) -> dict[str, Any]:
+    rev = os.environ.get("SHAPEMINER_SPEED_PREVIOUS", PREVIOUS_REVISION)
+    try:
+        prev_root = previous_tree(rev, tmp / "previous")
+    except RuntimeError as e:
+        return {"skipped": str(e)}
+    rows: list[dict[str, Any]] = []
+    for seed, role in ((101, "chosen on"), (202, "held out")):
+        scene = geometry_world(tmp / f"world-{seed}", seed=seed)
+        inputs = [
+            {**search_inputs(scene, inst), "instance": inst.id, "device": device}
+            for inst in [i for i in scene.truth.instances if len(i.parts) >= 5][:n_instances]
+        ]
+        pk = tmp / f"inputs-{seed}.pkl"
+        pk.write_bytes(pickle.dumps([d for d in inputs if "error" not in d]))
+        prev = _run_tree(prev_root, pk, tmp / f"prev-{seed}.json", threads)
+        now = _run_tree(_repo_root(), pk, tmp / f"now-{seed}.json", threads)
+        for a, b in zip(prev, now, strict=True):
+            rows.append({"world": seed, "role": role, "instance": a["instance"],
+                         "seconds_previous": a["seconds"], "seconds": b["seconds"],
+                         "ratio": round(b["seconds"] / a["seconds"], 3),
+                         "f1_previous": a["f1"], "f1": b["f1"], "f1_change": round(b["f1"] - a["f1"], 4),
+                         "steps_previous": a["steps"], "steps": b["steps"],
+                         "chosen_previous": a["chosen"], "chosen": b["chosen"]})  # fmt: skip
+    out: dict[str, Any] = {"previous_revision": rev, "rows": rows}
+    for role in ("chosen on", "held out"):
+        sel = [r for r in rows if r["role"] == role]
+        if not sel:
+            continue
+        key = role.replace(" ", "_")
+        out[key] = {
+            "seconds_per_cluster_previous": round(float(np.mean([r["seconds_previous"] for r in sel])), 2),
+            "seconds_per_cluster": round(float(np.mean([r["seconds"] for r in sel])), 2),
+            "ratio": round(
+                float(np.mean([r["seconds"] for r in sel]) / np.mean([r["seconds_previous"] for r in sel])), 3
+            ),
+            "f1_previous": round(float(np.mean([r["f1_previous"] for r in sel])), 4),
+            "f1": round(float(np.mean([r["f1"] for r in sel])), 4),
+        }
+        out[key]["f1_change"] = round(out[key]["f1"] - out[key]["f1_previous"], 4)
+    return out
+
+
+def _embedding(device: str, half: bool = False) -> dict[str, Any]:
+    """Seconds per image with 0 and 10 augmentations for each backbone whose weights are here."""
+    import torch
+
+    from miner_core.errors import WeightsMissingError
+    from miner_core.features.backbones import BACKBONES
+    from miner_core.features.embed import embed_arrays
+    from miner_core.settings import Settings
+
+    rng = np.random.default_rng(0)
+    imgs = [rng.integers(0, 255, size=(480, 640, 3), dtype=np.uint8) for _ in range(16)]
+    masks = [np.pad(np.ones((300, 360), bool), ((90, 90), (140, 140))) for _ in imgs]
+    out: dict[str, Any] = {"device": device, "threads": torch.get_num_threads(), "images": len(imgs)}
+    for name in ("silhouette", "dinov2_vits14_focus"):
+        try:
+            bb = BACKBONES.get(name)(None, Settings().weights_dir, device, False)
+        except WeightsMissingError as e:
+            out[name] = {"skipped": str(e)}
+            continue
+        per: dict[str, float] = {}
+        for n_aug in (0, 10):
+            with torch.autocast("cuda", dtype=torch.float16, enabled=half):
+                embed_arrays(imgs[:2], bb, n_aug, masks[:2], batch_size=32)  # warm-up
+                if device == "cuda":
+                    torch.cuda.synchronize()
+                t0 = time.perf_counter()
+                embed_arrays(imgs, bb, n_aug, masks, batch_size=32)
+                if device == "cuda":
+                    torch.cuda.synchronize()
+            per[f"seconds_per_image_{n_aug}_augmentations"] = round((time.perf_counter() - t0) / len(imgs), 4)
+        per["images_per_second_10_augmentations"] = round(1 / per["seconds_per_image_10_augmentations"], 2)
+        per["cost_of_10_augmentations_x"] = round(
+            per["seconds_per_image_10_augmentations"] / per["seconds_per_image_0_augmentations"], 2
+        )
+        out[name] = per
+    return out
+
+
+def bench_speed(n_instances: int = 3) -> dict[str, Any]:
+    """See the module docstring."""
+    import torch
+
+    threads = torch.get_num_threads()
+    with tempfile.TemporaryDirectory(prefix="shapeminer-speed-") as t:
+        clusters = _clusters(n_instances, threads, "cpu", Path(t))
+        gpu: dict[str, Any] = {"skipped": "no CUDA device on this machine"}
+        if torch.cuda.is_available():
+            gpu = {"clusters": _clusters(n_instances, threads, "cuda", Path(t) / "gpu"),
+                   "embedding": _embedding("cuda"), "embedding_float16": _embedding("cuda", half=True),
+                   "device_name": torch.cuda.get_device_name(0)}  # fmt: skip
+    embedding = _embedding("cpu")
+    summary: dict[str, Any] = {"torch_threads": threads}
+    for key in ("chosen_on", "held_out"):
+        if key in clusters:
+            summary[f"clusters_{key}"] = clusters[key]
+    if "skipped" in clusters:
+        summary["clusters"] = f"not measured: {clusters['skipped']}"
+    for name in ("silhouette", "dinov2_vits14_focus"):
+        e = embedding.get(name, {})
+        summary[f"embedding_{name}"] = e if "skipped" not in e else f"not measured: {e['skipped']}"
+    summary["gpu"] = gpu.get("device_name", gpu.get("skipped"))
+    return {
+        "summary": summary,
+        "instances": clusters.get("rows", []),
+        "clusters": clusters,
+        "embedding": embedding,
+        "gpu": gpu,
+        "targets": {"clusters_held_out": "f1 within 0.01 of the previous code"},
+    }

@@ -1,0 +1,484 @@
+"""The stages of one mining run over a folder of images, as plain functions (the flows wrap them).
+
+1. :func:`prepare_masks` -- masks for every image: the provided folder, or computed with the configured
+   mask method and written to ``run_dir/masks/<stem>.png`` (refused masks recorded).
+2. grouping -- embeddings and clustering (:func:`miner_core.features.grouping.group_folder`).
+3. per cluster -- :func:`cluster_folder` links its images and masks under ``run_dir/clusters/<id>/`` and
+   :func:`miner_core.recon.cluster_reconstruction.reconstruct_cluster` runs co-part keypoints, factorization, bundle
+   adjustment, meshing and reprojection error there.
+4. :func:`file_run` -- images, clusters, shapes and poses into the catalogue and the store, one cluster
+   per transaction (:mod:`miner_core.catalogue.filing`); a shape is accepted when its converged
+   reprojection loss is at most ``accept_max_loss``.
+5. :func:`export_manifest` -- the run as the JSON manifest of docs/design.md.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import os
+import shutil
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import asdict
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import cv2
+import numpy as np
+from sqlalchemy import select
+
+from miner_core.acquire.download import Report
+from miner_core.catalogue.db import open_catalogue
+from miner_core.catalogue.filing import (
+    ClusterRecord,
+    ImageRecord,
+    PoseRecord,
+    ShapeRecord,
+    ensure_run,
+    file_cluster,
+    file_images,
+)
+from miner_core.catalogue.lifecycle import RunTracker, record_failure, running
+from miner_core.catalogue.models import Cluster, Image, Pose, Run, Shape, utcnow
+from miner_core.errors import InputError, ShapeMinerError
+from miner_core.features.masks import compute_mask, resolve_masker
+from miner_core.io.images import list_images, read_rgb
+from miner_core.io.meshes import encode_mesh, load_mesh
+from miner_core.pipeline import run_names
+from miner_core.recon.report import ClusterReport
+from miner_core.render.figures import turntable_pngs
+from miner_core.settings import Settings
+from miner_core.store.base import Store
+from miner_core.store.schemes import open_store
+
+if TYPE_CHECKING:
+    from miner_core.features.backbones import ResolvedBackbone
+
+
+def preflight(database_url: str, store_url: str) -> None:
+    """Raise (naming the URL) unless the catalogue opens at the code's revision and the store takes a write."""
+    open_catalogue(database_url)
+    store = open_store(store_url)
+    store.delete(store.put(f"preflight {uuid.uuid4()}".encode(), "preflight", ".txt"))  # unique: runs may overlap
+
+
+def folder_fingerprint(*folders: Path | None) -> str:
+    """A sha256 over the names, sizes and modification times (ns) of the files below ``folders`` (None
+    skipped): a cache input that changes when an image or mask is added, removed or rewritten, without
+    reading the files (the rule make and rsync use)."""
+    h = hashlib.sha256()
+    for folder in folders:
+        if folder is None:
+            continue
+        h.update(f"{folder.resolve()}\0".encode())
+        for p in sorted(q for q in folder.rglob("*") if q.is_file()):
+            st = p.stat()
+            h.update(f"{p.relative_to(folder)}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+    return h.hexdigest()
+
+
+@functools.cache
+def code_fingerprint() -> str:
+    """A sha256 over the source of the installed :mod:`miner_core` (every ``.py`` file, by relative path):
+    a cache input that changes with any change to the method code, which Prefect's ``TASK_SOURCE`` (the
+    task function's own source only) would not see. Computed once per process (about 100 small files)."""
+    root = package_root()
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*.py")):
+        h.update(f"{p.relative_to(root)}\0".encode())
+        h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def package_root() -> Path:
+    """The folder of the installed :mod:`miner_core` package, whose sources :func:`code_fingerprint` hashes."""
+    import miner_core
+
+    return Path(miner_core.__file__).resolve().parent
+
+
+def prepare_masks(
+    images_dir: Path,
+    run_dir: Path,
+    mask_method: str,
+    mask_options: dict[str, Any],
+    strict: bool,
+    progress: Callable[[int, int], None] | None = None,
+) -> tuple[Path, list[dict[str, str]], list[dict[str, Any]]]:
+    """Compute and write a mask per image; returns (mask folder, refused [{file, reason}], fallbacks).
+    ``progress(done, total)`` after each image."""
+    rm = resolve_masker(mask_method, strict=strict, **mask_options)
+    out = run_dir / "masks"
+    out.mkdir(parents=True, exist_ok=True)
+    refused = []
+    paths = list_images(images_dir)
+    for n, p in enumerate(paths):
+        if progress is not None and n:
+            progress(n, len(paths))
+        try:
+            outcome = compute_mask(rm.masker, read_rgb(p), p.name)
+        except InputError as e:
+            refused.append({"file": p.name, "reason": e.problem})
+            continue
+        if outcome.mask is None:
+            refused.append({"file": p.name, "reason": str(outcome.reason)})
+            continue
+        cv2.imwrite(str(out / f"{p.stem}.png"), outcome.mask.astype(np.uint8) * 255)
+    if progress is not None:
+        progress(len(paths), len(paths))
+    return out, refused, [asdict(rm.fallback)] if rm.fallback is not None else []
+
+
+def cluster_folder(run_dir: Path, cluster_id: int, files: list[str], images_dir: Path, masks_dir: Path) -> Path:
+    """``run_dir/clusters/<id>/{images,masks}`` holding links (copies where links fail) to the cluster's files."""
+    base = run_dir / "clusters" / f"{cluster_id:03d}"
+    for sub, src_dir, names in (
+        ("images", images_dir, files),
+        ("masks", masks_dir, [f"{Path(f).stem}.png" for f in files]),
+    ):
+        d = base / sub
+        if d.exists():
+            shutil.rmtree(d)
+        d.mkdir(parents=True)
+        for n in names:
+            src = (src_dir / n).resolve()
+            try:
+                os.symlink(src, d / n)
+            except OSError:
+                shutil.copy2(src, d / n)
+    return base
+
+
+def file_run(
+    database_url: str,
+    store_url: str,
+    run_name: str,
+    source_kind: str,
+    images_dir: Path,
+    grouping: dict[str, Any],
+    results: dict[int, dict[str, Any]],
+    accept_max_loss: float,
+    prompt: str | None = None,
+    settings: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """File the run (see the module docstring); ``results`` maps cluster id -> reconstruction outcome
+    (``{"out": dir, "report": {...}}`` or ``{"error": reason}``). Returns the run summary."""
+    from miner_core import __version__
+
+    factory = open_catalogue(database_url)
+    store = open_store(store_url)
+    run_id = ensure_run(
+        factory,
+        run_name,
+        source_kind,
+        prompt=prompt,
+        source=str(images_dir),
+        settings=settings,
+        versions={"shapeminer": __version__},
+    )
+    acquired = acquisition_report(images_dir) if source_kind == "prompt" else None
+    recs, sha = image_records(images_dir, grouping, store, acquired)
+    file_images(factory, run_id, recs)
+    stem_to_file = {Path(f).stem: f for f in sha}
+    shapes = accepted = 0
+    for c in grouping["clusters"]:
+        res = results.get(c["id"], {})
+        shape = None
+        if "report" in res:
+            report = ClusterReport.model_validate(res["report"])  # a task's result: JSON again
+            shape = shape_record(Path(res["out"]), report, {st: sha[f] for st, f in stem_to_file.items()},
+                                 accept_max_loss)  # fmt: skip
+            shapes += 1
+            accepted += int(shape.accepted)
+        file_cluster(
+            factory, store, run_id, ClusterRecord(c["id"], grouping["threshold"], [sha[f] for f in c["files"]], shape)
+        )
+    failed = {str(k): v["error"] for k, v in results.items() if "error" in v}
+    counts = {"images": len(recs), "clusters": len(grouping["clusters"]), "shapes": shapes, "accepted": accepted}
+    with factory() as s, s.begin():
+        run = s.scalars(select(Run).where(Run.id == run_id)).one()
+        run.status, run.ended_at = "succeeded", utcnow()
+        run.counts = {**counts, "reconstruction_failures": failed,
+                      **({"acquisition": acquisition_yields(images_dir, acquired)} if acquired else {})}  # fmt: skip
+        run.fallbacks = grouping.get("fallbacks", [])
+    return {"run": run_name, **counts, "failed_clusters": failed}
+
+
+def image_records(
+    images_dir: Path, grouping: dict[str, Any], store: Store, acquired: Report | None
+) -> tuple[list[ImageRecord], dict[str, str]]:
+    """The catalogue rows of the run's images (each ok image put in the store under its content key; a
+    prompt run's image with its URL, caption, licence and attribution) and each file's sha256."""
+    origin = {Path(r.path).name: r for r in acquired.items.values() if r.path} if acquired else {}
+    sha: dict[str, str] = {}
+    recs = []
+    for im in grouping["images"]:
+        p = images_dir / im["file"]
+        if not p.is_file():
+            continue
+        data = p.read_bytes()  # read once: hashed for the row, put in the store under the same content key
+        sha[im["file"]] = hashlib.sha256(data).hexdigest()
+        status, reason = ("skipped", im["skipped"]) if im.get("skipped") else ("ok", None)
+        key = store.put(data, "images", p.suffix.lower()) if status == "ok" else None
+        got = origin.get(im["file"])
+        recs.append(
+            ImageRecord(source=got.url if got else str(p.resolve()), sha256=sha[im["file"]], store_key=key,
+                        status=status, reason=reason, caption=got.caption if got else None,
+                        licence=got.licence if got else None, attribution=got.attribution if got else None)
+        )  # fmt: skip
+    return recs, sha
+
+
+def shape_record(out: Path, report: ClusterReport, sha_of_stem: dict[str, str], accept_max_loss: float) -> ShapeRecord:
+    """The catalogue row of a reconstructed cluster's shape from its outputs in ``out`` (mesh, cameras) and
+    its report; accepted when its reprojection loss is at most ``accept_max_loss``."""
+    mesh = load_mesh(out / "mesh.ply")
+    cams = json.loads((out / "cameras.json").read_text())["images"]
+    poses = []
+    for e in cams:
+        score = report.image(e["file"])
+        loss, miss = (score.reprojection_loss, score.one_minus_iou) if score else (None, None)
+        poses.append(PoseRecord(sha_of_stem[e["file"]], e["R"], e["t"], e["K"], loss, miss))
+    loss = report.cluster.reprojection_loss
+    return ShapeRecord(
+        meshes={f: encode_mesh(mesh, f) for f in ("glb", "ply")},
+        reprojection_loss=loss,
+        one_minus_iou=report.cluster.one_minus_iou,
+        accepted=loss <= accept_max_loss,
+        field_backend=report.field_backend,
+        thumbnails=turntable_pngs(mesh, 128, 4),
+        timings=report.timings_s.model_dump(),
+        poses=poses,
+    )
+
+
+def acquisition_report(images_dir: Path) -> Report | None:
+    """The downloader's report of a prompt run whose images are ``images_dir`` (``acquired/images``; the
+    report is ``acquired/report.json``), or None when there is none."""
+    path = images_dir.parent / "report.json"
+    return Report.load(path) if path.is_file() else None
+
+
+def acquisition_yields(images_dir: Path, report: Report) -> dict[str, Any]:
+    """Each source's yield of a prompt run: ``acquired/acquisition.json`` (quota asked, images named, statuses,
+    error; written by the acquisition task), else the report's statuses per source."""
+    path = images_dir.parent / "acquisition.json"
+    if path.is_file():
+        return dict(json.loads(path.read_text()).get("sources", {}))
+    return dict(report.counts_by_source())
+
+
+def fail_run(
+    database_url: str,
+    run_name: str,
+    source_kind: str,
+    stage: str,
+    reason: str,
+    prompt: str | None = None,
+    settings: dict[str, Any] | None = None,
+    counts: dict[str, Any] | None = None,
+) -> None:
+    """Record run ``run_name`` as ``failed`` at ``stage`` with ``reason`` (created when new), so that a run that
+    ends early -- a prompt whose sources answered nothing -- is seen failed with why, not missing or
+    ``succeeded`` with zero images. ``counts`` (e.g. the acquisition yield per source) are kept with it."""
+    from miner_core import __version__
+
+    factory = open_catalogue(database_url)
+    ensure_run(factory, run_name, source_kind, prompt=prompt, settings=settings, versions={"shapeminer": __version__})
+    record_failure(factory, run_name, stage, reason, counts)
+
+
+def export_manifest(database_url: str, store_url: str, run_name: str, out: Path) -> dict[str, Any]:
+    """The run as JSON (docs/design.md): images with cluster, pose and error; clusters with their shape, whose
+    mesh is also written next to the manifest (``mesh_path``) and named by its store URI (``mesh_uri``)."""
+    factory = open_catalogue(database_url)
+    store = open_store(store_url)
+    mesh_dir = out.parent / f"{out.stem}_meshes"
+    with factory() as s:
+        run = s.scalars(select(Run).where(Run.name == run_name)).one_or_none()
+        if run is None:
+            raise InputError(f"run {run_name}", "no such run in the catalogue")
+        clusters = list(s.scalars(select(Cluster).where(Cluster.run_id == run.id).order_by(Cluster.label)))
+        label_of = {c.id: c.label for c in clusters}
+        images = list(s.scalars(select(Image).where(Image.run_id == run.id).order_by(Image.id)))
+        shapes = {
+            sh.cluster_id: sh for sh in s.scalars(select(Shape).where(Shape.cluster_id.in_([c.id for c in clusters])))
+        }
+        poses = {
+            p.image_id: p for p in s.scalars(select(Pose).where(Pose.shape_id.in_([sh.id for sh in shapes.values()])))
+        }
+        img_rows = []
+        for im in images:
+            p = poses.get(im.id)
+            img_rows.append(
+                {
+                    "id": im.id,
+                    "file": Path(im.source).name,
+                    "source": im.source,
+                    "cluster": label_of.get(im.cluster_id) if im.cluster_id is not None else None,
+                    "pose": {"R": p.R, "t": p.t, "K": p.K} if p is not None else None,
+                    "reprojection_error": p.reprojection_loss if p is not None else None,
+                }
+            )
+        cl_rows = []
+        for c in clusters:
+            sh = shapes.get(c.id)
+            shape = None
+            if sh is not None:
+                key = sh.mesh_keys.get("glb") or next(iter(sh.mesh_keys.values()))
+                mesh_dir.mkdir(parents=True, exist_ok=True)
+                path = mesh_dir / f"shape_{sh.id}{Path(key).suffix}"
+                path.write_bytes(store.get(key))
+                shape = {
+                    "id": sh.id,
+                    "mesh_path": str(path.resolve()),
+                    "mesh_uri": f"{store_url.rstrip('/')}/{key}",
+                    "reprojection_error": sh.reprojection_loss,
+                    "accepted": sh.accepted,
+                }
+            cl_rows.append(
+                {"id": c.label, "images": [i["id"] for i in img_rows if i["cluster"] == c.label], "shape": shape}
+            )
+        manifest = {
+            "run": {
+                "name": run.name,
+                "source_kind": run.source_kind,
+                "prompt": run.prompt,
+                "source": run.source,
+                "status": run.status,
+                "counts": run.counts,
+                "fallbacks": run.fallbacks,
+            },
+            "images": img_rows,
+            "clusters": cl_rows,
+        }
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(json.dumps(manifest, indent=1))
+    tmp.replace(out)
+    return manifest
+
+
+def reconstruct_one(
+    run_dir: Path,
+    cluster_id: int,
+    files: list[str],
+    images_dir: Path,
+    masks_dir: Path,
+    settings: Settings,
+    iters: int,
+    backbone: ResolvedBackbone,
+) -> dict[str, Any]:
+    """One cluster end to end (:func:`cluster_folder`, then
+    :func:`~miner_core.recon.cluster_reconstruction.reconstruct_cluster` with ``backbone``'s co-part keypoints): returns
+    ``{"out": dir, "report": {...}}``, or ``{"error": reason}`` -- a failed cluster is recorded, the run
+    goes on -- each with ``seconds`` (wall time) and the ``device`` it ran on."""
+    from miner_core.recon.cluster_reconstruction import reconstruct_cluster
+    from miner_core.recon.optimize import ReconConfig
+
+    t0 = time.perf_counter()
+    base = cluster_folder(run_dir, cluster_id, files, images_dir, masks_dir)
+    fallbacks = [asdict(backbone.fallback)] if backbone.fallback is not None else []
+    cfg = ReconConfig(iters=iters, seed=settings.seed, device=settings.device)
+    ran = {"device": settings.resolved_device()}
+    try:
+        res = reconstruct_cluster(base / "images", base / "out", cfg, masks_dir=base / "masks",
+                                  backbone=backbone.backbone, fallbacks=fallbacks,
+                                  camera_prior=settings.camera_prior, pose_search=settings.pose_search,
+                                  max_side=settings.recon_max_side)  # fmt: skip
+    except ShapeMinerError as e:
+        return {"error": str(e), "seconds": time.perf_counter() - t0, **ran}
+    return {"out": str(base / "out"), "report": res.report.to_json(), "seconds": time.perf_counter() - t0, **ran}
+
+
+def mine_sequential(
+    images_dir: Path,
+    masks_dir: Path | None,
+    run_name: str,
+    settings: Settings,
+    min_size: int = 5,
+    iters: int = 800,
+    progress: Callable[[str, int, int], None] | None = None,
+) -> dict[str, Any]:
+    """The mining flow's stages one after the other in this process, without Prefect (benchmarks and
+    scripts; the service runs :mod:`flows.mining`, which composes the same functions as tasks), with the same
+    lifecycle in the catalogue: the run ``running`` from its start with a heartbeat, each stage's progress and
+    seconds, ``failed`` at the stage that raised. Returns the run summary of :func:`file_run`."""
+    from miner_core import __version__
+
+    factory = open_catalogue(settings.database_url)
+
+    def report(stage: str, done: int, total: int) -> None:
+        if progress:
+            progress(stage, done, total)
+
+    with running(factory, run_name, "folder", settings.heartbeat_s, source=str(images_dir),
+                 settings=settings.without_secrets(), versions={"shapeminer": __version__}) as track:  # fmt: skip
+        return _mine_stages(images_dir, masks_dir, run_name, settings, min_size, iters, track, report)
+
+
+def _mine_stages(
+    images_dir: Path,
+    masks_dir: Path | None,
+    run_name: str,
+    settings: Settings,
+    min_size: int,
+    iters: int,
+    track: RunTracker,
+    progress: Callable[[str, int, int], None],
+) -> dict[str, Any]:
+    """The stages of :func:`mine_sequential`, each bracketed by ``track``."""
+    from miner_core.features.backbones import resolve_backbone
+    from miner_core.features.clusterers import ClusterConfig
+    from miner_core.features.grouping import group_folder
+
+    run_dir = run_names.run_dir(settings.data_dir, run_name)
+    preflight(settings.database_url, settings.store_url)
+    fallbacks: list[dict[str, Any]] = []
+    n_images = len(list_images(images_dir))
+    track.begin("masks", total=n_images)
+    refused: list[dict[str, str]] = []
+    if masks_dir is None:
+        mask_opts = settings.mask_options()
+        masks_dir, refused, fallbacks = prepare_masks(images_dir, run_dir, settings.mask_method, mask_opts,
+                                                      settings.strict, track.callback("masks"))  # fmt: skip
+    track.end("masks", done=n_images - len(refused), refused=len(refused))
+    device = settings.resolved_device()
+    track.begin("group", total=n_images)
+    embedded = track.callback("group")
+
+    def grouping_progress(stage: str, done: int, total: int) -> None:
+        progress(stage, done, total)
+        if stage == "embed":
+            embedded(done, total)
+
+    g = group_folder(images_dir, mask_dir=masks_dir, backbone=settings.backbone, weights_dir=settings.weights_dir,
+                     device=device, strict=settings.strict, cluster=ClusterConfig(min_size=min_size),
+                     seed=settings.seed, progress=grouping_progress).to_json()  # fmt: skip
+    g["fallbacks"] = [*fallbacks, *g["fallbacks"]]
+    used = sum(1 for im in g["images"] if not im.get("skipped"))
+    track.end("group", done=used, total=len(g["images"]), clusters_found=len(g["clusters"]))
+    rb = resolve_backbone(g["backbone"], None, settings.weights_dir, device, strict=settings.strict)
+    results: dict[int, dict[str, Any]] = {}
+    track.begin("reconstruct", total=len(g["clusters"]), unit="clusters")
+    for n, c in enumerate(g["clusters"]):
+        results[c["id"]] = reconstruct_one(run_dir, c["id"], c["files"], images_dir, masks_dir, settings, iters, rb)
+        progress("reconstruct", n + 1, len(g["clusters"]))
+        track.advance("reconstruct", n + 1)
+    track.end("reconstruct", done=sum(1 for r in results.values() if "error" not in r),
+              clusters=cluster_timings(results))  # fmt: skip
+    track.begin("file", total=len(g["clusters"]), unit="clusters")
+    summary = file_run(settings.database_url, settings.store_url, run_name, "folder", images_dir, g, results,
+                       settings.accept_max_loss, settings=settings.without_secrets())  # fmt: skip
+    track.end("file", done=len(g["clusters"]))
+    return summary
+
+
+def cluster_timings(results: dict[int, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per cluster id (as text): the seconds its reconstruction took, the device, whether it succeeded (what
+    the reconstruct stage keeps in ``runs.stages``)."""
+    return {str(k): {"seconds": r.get("seconds"), "device": r.get("device"), "ok": "error" not in r}
+            for k, r in sorted(results.items())}  # fmt: skip

@@ -1,0 +1,483 @@
+"""One cluster end to end, as ``shapeminer reconstruct`` runs it: images and masks from folders, initial
+cameras from a cameras file or from keypoints (rigid factorization + Eq. 4), bundle-adjusting occupancy
+reconstruction, meshing, reprojection error, and the outputs ``mesh.ply``, ``mesh.glb``, ``cameras.json``
+and ``report.json``.
+
+File formats (cameras in the OpenCV convention, world-to-camera, each image's pixel frame):
+
+* cameras: ``{"images": [{"file", "R": 3x3, "t": 3, "K": 3x3}]}``
+* keypoints: ``{"images": [{"file", "points": [[u, v] or null, ...]}]}`` (the same point order in every image)
+* report: :class:`~miner_core.recon.report.ClusterReport`
+
+The images of the cluster are those the file lists; masks match images by file stem. With neither file,
+every image of the folder is in the cluster and the keypoints come from the co-part stage
+(:mod:`miner_core.features.copart`) on the configured backbone (the weights-free stand-in when its
+weights are missing, recorded in the report); images with fewer than 3 keypoints are left out (listed in
+the report with the reason) and points seen in fewer than 2 images are dropped.
+
+The stages, each with a named result: :func:`read_cluster` (:class:`ClusterInputs`), :func:`working_frame`
+(:class:`WorkingFrame`), :func:`start_from_cameras` or :func:`start_from_keypoints` (:class:`CameraStart`),
+:func:`optimise` (:class:`Optimised`), :func:`mesh_and_score` (:class:`ScoredShape`) and
+:func:`write_outputs` (:class:`ClusterOutputs`).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import cv2
+import numpy as np
+import trimesh
+from numpy.typing import NDArray
+
+from miner_core.errors import InputError
+from miner_core.geometry.cameras import Camera
+from miner_core.geometry.factorization import FactorizationResult, measurement_matrix, rigid_factorization
+from miner_core.geometry.frame import (
+    pixel_scale_matrix,
+    rescale_camera,
+    shift_cameras,
+    silhouette_centre,
+    working_size,
+)
+from miner_core.geometry.init import PerspectiveInit
+from miner_core.geometry.priors import check_camera_prior
+from miner_core.geometry.start import initialise_cameras
+from miner_core.geometry.upright import cheapest_twin, upright_twins
+from miner_core.io.images import IMAGE_EXTENSIONS, image_size, list_images, read_mask
+from miner_core.io.meshes import save_mesh
+from miner_core.recon.mesh import FieldMesh, extract_mesh
+from miner_core.recon.optimize import ReconConfig, ReconResult, reconstruct
+from miner_core.recon.pose_search import pose_search_report, search_poses
+from miner_core.recon.report import ClusterReport, ClusterScore, ImageScore, InitReport, LeftOut, Timings
+from miner_core.recon.score import ReprojectionError, reprojection_error
+
+Progress = Callable[[int, int, float], None]
+
+
+@dataclass
+class ClusterOutputs:
+    """Paths written by :func:`reconstruct_cluster` and the report it wrote."""
+
+    mesh_ply: Path
+    mesh_glb: Path
+    cameras_json: Path
+    report_json: Path
+    report: ClusterReport
+
+
+@dataclass
+class ClusterInputs:
+    """The cluster as read: image names (file stems), masks (H, W) at the images' common size ``width`` x
+    ``height`` (pixels), and what the cameras start from.
+
+    Attributes:
+        source: ``cameras`` (a cameras file), ``keypoints`` (a keypoints file) or ``copart`` (the co-part
+            stage on the backbone).
+        src: the file (or, for co-part keypoints, the folder) that errors name.
+        cameras: the given cameras (OpenCV, world-to-camera, each image's pixel frame), for ``cameras``.
+        keypoints: (N, P, 2) keypoints in each image's pixel frame, NaN where missing, for the others.
+        left_out: images of the folder left out (co-part keypoints: fewer than 3).
+        copart: what the co-part stage reports (segments, kept segments, backbone), for ``copart``.
+    """
+
+    source: Literal["cameras", "keypoints", "copart"]
+    src: Path
+    stems: list[str]
+    masks: list[NDArray[np.bool_]]
+    width: int
+    height: int
+    cameras: list[Camera] | None = None
+    keypoints: NDArray[np.float64] | None = None
+    left_out: list[LeftOut] = field(default_factory=list)
+    copart: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class WorkingFrame:
+    """The pixel frame the reconstruction works in: the images' ``full_width`` x ``full_height`` scaled to
+    ``width`` x ``height`` by ``to_work`` (3, 3) (:func:`~miner_core.geometry.frame.pixel_scale_matrix`), and
+    the masks resized to it."""
+
+    width: int
+    height: int
+    full_width: int
+    full_height: int
+    to_work: NDArray[np.float64]
+    masks: list[NDArray[np.bool_]]
+
+
+@dataclass
+class CameraStart:
+    """The cameras the bundle adjustment starts from (working frame) and what the report says of them.
+
+    Attributes:
+        centre: (3,) the world point moved to the origin (given cameras; undone on output), else None.
+        twins: for the pose search, both depth-reversal twins' level cameras, else None.
+        keypoint_twin: the twin the keypoints alone prefer (the pose search's starting guess).
+        fact: the rigid factorization (keypoint starts); W its (2N, P) measurement matrix.
+    """
+
+    cameras: list[Camera]
+    init: InitReport
+    centre: NDArray[np.float64] | None = None
+    twins: list[PerspectiveInit] | None = None
+    keypoint_twin: PerspectiveInit | None = None
+    fact: FactorizationResult | None = None
+    W: NDArray[np.float64] | None = None
+
+
+@dataclass
+class Optimised:
+    """The bundle adjustment's result and, after a pose search, each image's loss under the chosen poses."""
+
+    result: ReconResult
+    image_losses: NDArray[np.float64] | None
+
+
+@dataclass
+class ScoredShape:
+    """The mesh and the cameras in the output frame (the given cameras' world, each image's pixel frame),
+    with the mesh extraction and the reprojection error in the working frame."""
+
+    mesh: trimesh.Trimesh
+    cameras: list[Camera]
+    field_mesh: FieldMesh
+    error: ReprojectionError
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise InputError(path, "missing")
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise InputError(path, f"not valid JSON ({e.msg} at line {e.lineno})") from None
+    if not isinstance(data, dict) or not isinstance(data.get("images"), list) or not data["images"]:
+        raise InputError(path, 'expected {"images": [...]} with at least one image')
+    return data
+
+
+def _find(folder: Path, stem: str, exts: tuple[str, ...], what: str) -> Path:
+    for ext in exts:
+        p = folder / f"{stem}{ext}"
+        if p.is_file():
+            return p
+    raise InputError(folder / stem, f"no {what} with this name in {folder}")
+
+
+def _matrix(entry: dict[str, Any], key: str, shape: tuple[int, ...], src: Path) -> NDArray[np.float64]:
+    try:
+        arr = np.asarray(entry[key], dtype=np.float64)
+    except (KeyError, TypeError, ValueError):
+        raise InputError(src, f"{entry.get('file')}: missing or malformed {key!r}") from None
+    if arr.shape != shape or not np.all(np.isfinite(arr)):
+        raise InputError(src, f"{entry.get('file')}: {key!r} must be a finite {shape} array")
+    return arr
+
+
+def load_cluster(
+    folder: Path, masks_dir: Path, listing: dict[str, Any], src: Path
+) -> tuple[list[str], list[NDArray[np.bool_]], int, int]:
+    """Names (file stems), masks (H, W) and the common image size of the images a file lists."""
+    if not folder.is_dir():
+        raise InputError(folder, "not a folder")
+    if not masks_dir.is_dir():
+        raise InputError(masks_dir, "not a folder (pass --masks)")
+    stems, masks = [], []
+    size: tuple[int, int] | None = None
+    for entry in listing["images"]:
+        if not isinstance(entry, dict) or "file" not in entry:
+            raise InputError(src, 'every image entry needs a "file"')
+        stem = Path(str(entry["file"])).stem
+        img_path = _find(folder, stem, IMAGE_EXTENSIONS, "image")
+        wh = image_size(img_path)
+        if size is None:
+            size = wh
+        elif wh != size:
+            raise InputError(img_path, f"is {wh[0]}x{wh[1]} but the cluster's images are {size[0]}x{size[1]}")
+        m = read_mask(_find(masks_dir, stem, (".png",), "mask"))
+        if m.shape != (wh[1], wh[0]):
+            raise InputError(
+                masks_dir / f"{stem}.png", f"mask is {m.shape[1]}x{m.shape[0]} but its image is {wh[0]}x{wh[1]}"
+            )
+        stems.append(stem)
+        masks.append(m)
+    assert size is not None
+    return stems, masks, size[0], size[1]
+
+
+def copart_keypoints(
+    folder: Path, stems: list[str], masks: list[NDArray[np.bool_]], backbone: Any
+) -> tuple[NDArray[np.float64], dict[str, Any]]:
+    """(N, P, 2) keypoints of the cluster's images from the co-part stage (each image's pixel frame; a point
+    with any non-finite coordinate is NaN in both) and what to report of the stage."""
+    from miner_core.features.copart import keypoints_from_backbone
+    from miner_core.io.images import read_rgb
+
+    imgs = [read_rgb(_find(folder, st, IMAGE_EXTENSIONS, "image")) for st in stems]
+    kp = keypoints_from_backbone(imgs, backbone, masks)
+    pts = np.array(kp.points, dtype=np.float64)
+    pts[~np.isfinite(pts).all(-1)] = np.nan
+    info = {"segments": kp.copart.n_segments, "kept_segments": kp.copart.kept.tolist(), "backbone": backbone.name}
+    return pts, info
+
+
+def parse_keypoints(listing: dict[str, Any], src: Path) -> NDArray[np.float64]:
+    """(N, P, 2) keypoints of a keypoints listing (NaN for null), validated; errors name ``src``."""
+    rows = []
+    for e in listing["images"]:
+        pts = e.get("points")
+        if not isinstance(pts, list):
+            raise InputError(src, f"{e['file']}: missing 'points'")
+        row = [[np.nan, np.nan] if p is None else p for p in pts]
+        try:
+            arr_row = np.asarray(row, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise InputError(src, f"{e['file']}: points must be [u, v] pairs or null") from None
+        given = np.array([p is not None for p in pts], dtype=bool)
+        if arr_row.ndim != 2 or arr_row.shape[1:] != (2,):
+            raise InputError(src, f"{e['file']}: points must be [u, v] pairs or null")
+        if not np.all(np.isfinite(arr_row[given])):
+            raise InputError(src, f"{e['file']}: NaN or infinite keypoint (use null for a missing point)")
+        rows.append(row)
+    if len({len(r) for r in rows}) != 1:
+        raise InputError(src, "every image must list the same number of points")
+    arr = np.asarray(rows, dtype=np.float64)
+    if arr.ndim != 3 or arr.shape[2] != 2:
+        raise InputError(src, "points must be [u, v] pairs or null")
+    return arr
+
+
+def parse_cameras(listing: dict[str, Any], src: Path, width: int, height: int) -> list[Camera]:
+    """The cameras of a cameras listing (each image's pixel frame, ``width`` x ``height``), validated."""
+    return [
+        Camera(
+            R=_matrix(e, "R", (3, 3), src),
+            t=_matrix(e, "t", (3,), src),
+            K=_matrix(e, "K", (3, 3), src),
+            width=width,
+            height=height,
+        )
+        for e in listing["images"]
+    ]
+
+
+def _copart_inputs(folder: Path, masks_dir: Path, backbone: Any) -> ClusterInputs:
+    """Every image of ``folder``, keypoints from the co-part stage; images with fewer than 3 keypoints among
+    the points seen twice or more are left out, and those points are the cluster's."""
+    if backbone is None:
+        raise InputError("--backbone", "co-part keypoints need a backbone")
+    listing = {"images": [{"file": p.name} for p in list_images(folder)]}
+    if not listing["images"]:
+        raise InputError(folder, "no images in this folder")
+    stems, masks, width, height = load_cluster(folder, masks_dir, listing, folder)
+    pts, info = copart_keypoints(folder, stems, masks, backbone)
+    seen = np.asarray(np.isfinite(pts).all(2), dtype=bool)
+    good_pts = np.asarray(seen.sum(0) >= 2, dtype=bool)
+    keep = [i for i in range(len(stems)) if seen[i, good_pts].sum() >= 3]
+    left_out = [
+        LeftOut(file=stems[i], reason=f"{int(seen[i, good_pts].sum())} co-part keypoints (need 3)")
+        for i in sorted(set(range(len(stems))) - set(keep))
+    ]
+    if len(keep) < 3:
+        raise InputError(folder, f"only {len(keep)} images have 3 or more co-part keypoints; need 3")
+    return ClusterInputs(
+        "copart", folder, [stems[i] for i in keep], [masks[i] for i in keep], width, height,
+        keypoints=pts[keep][:, good_pts], left_out=left_out, copart=info,
+    )  # fmt: skip
+
+
+def read_cluster(
+    folder: Path,
+    masks_dir: Path,
+    cameras_file: Path | None = None,
+    keypoints_file: Path | None = None,
+    backbone: Any = None,
+) -> ClusterInputs:
+    """The cluster's images, masks and camera source (the module docstring): the images a cameras or
+    keypoints file lists, else every image of ``folder`` with co-part keypoints from ``backbone``."""
+    if cameras_file is not None and keypoints_file is not None:
+        raise InputError("--cameras/--keypoints", "give at most one of them")
+    src = cameras_file or keypoints_file
+    if src is None:
+        return _copart_inputs(folder, masks_dir, backbone)
+    listing = _read_json(src)
+    stems, masks, width, height = load_cluster(folder, masks_dir, listing, src)
+    if cameras_file is not None:
+        cams = parse_cameras(listing, src, width, height)
+        return ClusterInputs("cameras", src, stems, masks, width, height, cameras=cams)
+    return ClusterInputs("keypoints", src, stems, masks, width, height, keypoints=parse_keypoints(listing, src))
+
+
+def working_frame(inputs: ClusterInputs, max_side: int | None) -> WorkingFrame:
+    """The resize policy: the longer side at most ``max_side`` pixels (None: as they are), masks resized
+    with area averaging and thresholded at 0.5."""
+    width, height = working_size(inputs.width, inputs.height, max_side)
+    masks = inputs.masks
+    if (width, height) != (inputs.width, inputs.height):
+        masks = [
+            np.asarray(cv2.resize(m.astype(np.float32), (width, height), interpolation=cv2.INTER_AREA) >= 0.5)
+            for m in masks
+        ]
+    to_work = pixel_scale_matrix(width / inputs.width, height / inputs.height)
+    return WorkingFrame(width, height, inputs.width, inputs.height, to_work, masks)
+
+
+def start_from_cameras(cameras: list[Camera], frame: WorkingFrame) -> CameraStart:
+    """The given cameras in the working frame, with the world origin moved to where they look at the object:
+    the field is a cube around the origin, and a calibration rig's origin may lie at the object's foot or
+    beside it (undone on output)."""
+    cams = [Camera(R=c.R, t=c.t, K=frame.to_work @ c.K, width=frame.width, height=frame.height) for c in cameras]
+    centre = silhouette_centre(frame.masks, cams)
+    init = InitReport(source="cameras", recentred_origin=centre.tolist())
+    return CameraStart(shift_cameras(cams, centre), init, centre=centre)
+
+
+def start_from_keypoints(
+    inputs: ClusterInputs,
+    frame: WorkingFrame,
+    cfg: ReconConfig,
+    z: float,
+    camera_prior: str,
+    pose_search: bool,
+    fallbacks: list[dict[str, Any]],
+) -> CameraStart:
+    """Cameras from the keypoints: rigid factorization, then the prior's initialisation (Eq. 4, or level
+    cameras); with the pose search, both level twins go on to it."""
+    assert inputs.keypoints is not None
+    arr = inputs.keypoints * frame.to_work[[0, 1], [0, 1]] + frame.to_work[:2, 2]  # into the working frame
+    W, vis = measurement_matrix(arr)
+    fact = rigid_factorization(W, vis, names=inputs.stems, seed=cfg.seed)
+    twins = None
+    if pose_search and camera_prior == "upright":
+        pairs = upright_twins(fact, W, frame.width, frame.height, z=z)
+        twins = [tw for _, tw in pairs]
+        init = cheapest_twin(pairs)  # what initialise_cameras(prior="upright") gives
+    else:
+        init = initialise_cameras(fact, W, frame.width, frame.height, z=z, prior=camera_prior)
+    report = InitReport(
+        source="copart" if inputs.source == "copart" else "keypoints",
+        **inputs.copart,
+        left_out=inputs.left_out,
+        fallbacks=fallbacks,
+        rejected_entries=int(fact.rejected.sum()),
+        factorization_residual_px=fact.residuals.tolist(),
+        camera_prior=camera_prior,
+        reflected=init.reflected,
+        perspective_residual_px=init.residuals.tolist(),
+    )
+    if pose_search and twins is None:
+        report.pose_search = {"skipped": f"needs the upright camera prior (got {camera_prior!r})"}
+    return CameraStart(init.cameras, report, twins=twins, keypoint_twin=init, fact=fact, W=W)
+
+
+def optimise(
+    start: CameraStart, frame: WorkingFrame, cfg: ReconConfig, stems: list[str], progress: Progress | None
+) -> Optimised:
+    """Bundle adjustment from the start's cameras, or the pose search over both twins when it has them
+    (the report then records the search and the twin it kept)."""
+    if start.twins is None:
+        return Optimised(reconstruct(frame.masks, start.cameras, cfg, names=stems, progress=progress), None)
+    assert start.fact is not None and start.W is not None and start.keypoint_twin is not None
+    found = search_poses(frame.masks, start.twins, start.W, start.fact.inliers, cfg, names=stems, progress=progress)
+    start.init.pose_search = {
+        **pose_search_report(found, stems),
+        "twin_by_keypoint_cost": "reversed" if start.keypoint_twin.reflected else "direct",
+    }
+    start.init.reflected = found.init.reflected  # the twin the reconstruction started from
+    start.init.perspective_residual_px = found.init.residuals.tolist()
+    return Optimised(found.best.result, found.best.image_losses)
+
+
+def mesh_and_score(opt: Optimised, frame: WorkingFrame, centre: NDArray[np.float64] | None) -> ScoredShape:
+    """The field's mesh and its reprojection error; the mesh and cameras moved back into the frame of the
+    given cameras (``centre``) and each image's own pixel frame."""
+    res = opt.result
+    fm = extract_mesh(res.field, frame.masks, res.cameras)
+    err = reprojection_error(res.field, frame.masks, res.cameras, fm.ious, loss=opt.image_losses)
+    mesh, out_cams = fm.mesh, res.cameras
+    if centre is not None:
+        mesh = mesh.copy()
+        mesh.apply_translation(centre)
+        out_cams = shift_cameras(res.cameras, -centre)
+    out_cams = [rescale_camera(c, frame.full_width, frame.full_height) for c in out_cams]
+    return ScoredShape(mesh, out_cams, fm, err)
+
+
+def write_outputs(out: Path, stems: list[str], shape: ScoredShape, report: ClusterReport) -> ClusterOutputs:
+    """``mesh.ply``, ``mesh.glb``, ``cameras.json`` and ``report.json`` in ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    ply = save_mesh(shape.mesh, out / "mesh.ply")
+    glb = save_mesh(shape.mesh, out / "mesh.glb")
+    cams_json = out / "cameras.json"
+    cams = [{"file": s, **c.to_json()} for s, c in zip(stems, shape.cameras, strict=True)]
+    cams_json.write_text(json.dumps({"images": cams}, indent=1))
+    rep = out / "report.json"
+    rep.write_text(json.dumps(report.to_json(), indent=1))
+    return ClusterOutputs(ply, glb, cams_json, rep, report)
+
+
+def reconstruct_cluster(
+    folder: Path,
+    out: Path,
+    cfg: ReconConfig,
+    masks_dir: Path | None = None,
+    cameras_file: Path | None = None,
+    keypoints_file: Path | None = None,
+    z: float = 5.0,
+    progress: Progress | None = None,
+    backbone: Any = None,
+    fallbacks: list[dict[str, Any]] | None = None,
+    camera_prior: str = "upright",
+    pose_search: bool = True,
+    max_side: int | None = 160,
+) -> ClusterOutputs:
+    """Reconstruct one cluster and write its outputs to ``out`` (see the module docstring). ``backbone``
+    (a :class:`~miner_core.features.backbones.Backbone`) is needed when neither file is given.
+    ``camera_prior`` (:data:`~miner_core.geometry.priors.CAMERA_PRIORS`) shapes the cameras initialised from
+    keypoints; with ``pose_search`` and the upright prior, the silhouettes also settle the depth reversal and
+    choose the views' poses among their keypoint hypotheses, alternated with the bundle adjustment
+    (:mod:`miner_core.recon.pose_search`). Resize policy: the reconstruction works on the masks resized so
+    that the longer side is at most ``max_side`` pixels (None: as they are; cameras and keypoints are mapped
+    with :func:`~miner_core.geometry.frame.pixel_scale_matrix`), and writes cameras in each image's own pixel
+    frame."""
+    if cameras_file is not None and keypoints_file is not None:
+        raise InputError("--cameras/--keypoints", "give at most one of them")
+    check_camera_prior(camera_prior, "--camera-prior")
+    t0 = time.perf_counter()
+    inputs = read_cluster(folder, masks_dir or folder.parent / "masks", cameras_file, keypoints_file, backbone)
+    frame = working_frame(inputs, max_side)
+    if inputs.cameras is not None:
+        start = start_from_cameras(inputs.cameras, frame)
+    else:
+        start = start_from_keypoints(inputs, frame, cfg, z, camera_prior, pose_search, fallbacks or [])
+    t_init = time.perf_counter() - t0
+    opt = optimise(start, frame, cfg, inputs.stems, progress)
+    t1 = time.perf_counter()
+    shape = mesh_and_score(opt, frame, start.centre)
+    err = shape.error
+    report = ClusterReport(
+        images=[
+            ImageScore(file=s, reprojection_loss=float(lo), one_minus_iou=float(oi))
+            for s, lo, oi in zip(inputs.stems, err.loss, err.one_minus_iou, strict=True)
+        ],
+        cluster=ClusterScore(
+            reprojection_loss=err.cluster_loss,
+            one_minus_iou=err.cluster_one_minus_iou,
+            mesh_level=shape.field_mesh.level,
+            faces=len(shape.field_mesh.mesh.faces),
+        ),
+        init=start.init,
+        timings_s=Timings(init=t_init, optimise=opt.result.seconds, mesh_and_score=time.perf_counter() - t1),
+        working_size=(frame.width, frame.height),
+        image_size=(frame.full_width, frame.full_height),
+        device=opt.result.device,
+        settings=asdict(cfg),
+    )
+    return write_outputs(out, inputs.stems, shape, report)

@@ -1,0 +1,41 @@
+"""miner_core.bench.real's helpers: the real set's loading, the reference hull, track rigidity (closed forms)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from miner_core.bench.real import dino_set, load_cameras, reference_hull, track_residuals
+from miner_core.errors import InputError
+from miner_core.io.images import read_mask
+
+
+def test_rigid_tracks_leave_no_residual_and_moving_ones_do() -> None:
+    d = dino_set()
+    _, cams = load_cameras(d / "cameras.json", d / "images")
+    X = np.array([[0.0, 0.04, 0.0], [0.02, 0.06, -0.01], [-0.02, 0.03, 0.02]])
+    pts = np.stack([c.project(X).uv for c in cams[:8]])  # (8, 3, 2) exact projections
+    pts[0, 2] = np.nan  # unseen in one view
+    rows = track_residuals(pts, cams[:8])
+    assert [r["views"] for r in rows] == [8, 8, 7]
+    assert max(r["max_px"] for r in rows) < 1e-3
+    pts[::2, 1] += 30.0  # a "keypoint" that slides by 30 px in every other view is no rigid point
+    assert track_residuals(pts, cams[:8])[1]["median_px"] > 5
+
+
+def test_reference_hull_lies_in_the_box_the_set_states() -> None:
+    d = dino_set()
+    stems, cams = load_cameras(d / "cameras.json", d / "images")
+    hull = reference_hull([read_mask(d / "masks" / f"{s}.png") for s in stems], cams, resolution=64)
+    lo, hi = hull.bounds
+    # README of the set: about (-0.042, 0.002, -0.038) to (0.031, 0.089, 0.036); conservative masks dilate it
+    np.testing.assert_allclose(lo, [-0.042, 0.002, -0.038], atol=0.012)
+    np.testing.assert_allclose(hi, [0.031, 0.089, 0.036], atol=0.012)
+
+
+def test_missing_set_is_named(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("SHAPEMINER_REAL_DATA", str(tmp_path))
+    with pytest.raises(InputError, match="real-photo set not found"):
+        dino_set()
