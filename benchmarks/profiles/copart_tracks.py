@@ -67,8 +67,15 @@ def keypoints(seg: np.ndarray, kept: np.ndarray, rule: str) -> np.ndarray:
     return pts
 
 
-VARIANTS = [(-1, "bbox", {}), (-1, "centroid", {}), (-1, "largest", {}), (9, "bbox", {}), (9, "largest", {}),
-            (-1, "bbox", {"n_segments": 12, "n_keep": 12}), (-1, "largest", {"n_segments": 16, "n_keep": 16})]  # fmt: skip
+VARIANTS = [
+    (-1, "bbox", {}),
+    (-1, "centroid", {}),
+    (-1, "largest", {}),
+    (9, "bbox", {}),
+    (9, "largest", {}),
+    (-1, "bbox", {"n_segments": 12, "n_keep": 12}),
+    (-1, "largest", {"n_segments": 16, "n_keep": 16}),
+]
 cache = {layer: features(layer) for layer in {v[0] for v in VARIANTS}}
 m = machine_info()
 lines = ["# Co-part keypoint tracks on middlebury-dino under the true cameras", "",
