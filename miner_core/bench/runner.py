@@ -19,10 +19,10 @@ from miner_core.registry import Registry
 Suite = Callable[[], dict[str, Any]]
 SUITES: Registry[str] = Registry("benchmark suite")
 for _name, _target in (
-    ("synth", "miner_core.bench.world:bench_synth"),
-    ("metrics", "miner_core.bench.world:bench_metrics"),
+    ("synth", "miner_core.bench.synth:bench_synth"),
+    ("metrics", "miner_core.bench.metrics:bench_metrics"),
     ("geometry", "miner_core.bench.geometry:bench_geometry"),
-    ("perturbed", "miner_core.bench.geometry:bench_perturbed"),
+    ("perturbed", "miner_core.bench.perturbed:bench_perturbed"),
     ("speed", "miner_core.bench.speed:bench_speed"),
     ("features", "miner_core.bench.features:bench_features"),
     ("real", "miner_core.bench.real:bench_real"),
@@ -30,8 +30,8 @@ for _name, _target in (
     ("acquire", "miner_core.bench.acquire:bench_acquire"),
     ("captions", "miner_core.bench.captions:bench_captions"),
     ("service", "miner_core.bench.service:bench_service"),
-    ("lifecycle", "miner_core.bench.ops:bench_lifecycle"),
-    ("concurrency", "miner_core.bench.ops:bench_concurrency"),
+    ("lifecycle", "miner_core.bench.lifecycle:bench_lifecycle"),
+    ("concurrency", "miner_core.bench.concurrency:bench_concurrency"),
 ):
     SUITES.register(_name)(_target)
 
