@@ -67,7 +67,7 @@ def geometry_world(tmp: Path, seed: int = 101) -> Scene:
 
 
 def search_inputs(scene: Scene, inst: Any) -> dict[str, Any]:
-    """The geometry bench's start for one instance (12 views, 128 px): keypoints from the oracle, corrupted
+    """The geometry bench's start for one instance (its world: 12 views, 128 px): keypoints from the oracle, corrupted
     (2 px noise, 20 % drops on top of occlusion, 5 % outliers; seeded by the instance id), the views with 3
     or more, the points seen twice or more, the rigid factorization and both depth-reversal twins' level
     cameras. Keys: ``masks`` (of the kept views), ``twins`` (inits), ``twin_pairs`` (as
@@ -91,7 +91,7 @@ def search_inputs(scene: Scene, inst: Any) -> dict[str, Any]:
         fact = rigid_factorization(W, vis)
     except ShapeMinerError as e:
         return {**out, "error": str(e)}
-    pairs = upright_twins(fact, W, 128, 128)
+    pairs = upright_twins(fact, W, scene.size, scene.size)
     masks = [read_mask(scene.path(ims[k].mask)) for k in keep]
     return {**out, "fact": fact, "inliers": fact.inliers, "twin_pairs": pairs, "twins": [tw for _, tw in pairs],
             "masks": masks}  # fmt: skip

@@ -27,6 +27,7 @@ for _name, _target in (
     ("features", "miner_core.bench.features:bench_features"),
     ("real", "miner_core.bench.real:bench_real"),
     ("threshold", "miner_core.bench.threshold:threshold_suite"),
+    ("ladder", "miner_core.bench.ladder:bench_ladder"),
     ("acquire", "miner_core.bench.acquire:bench_acquire"),
     ("captions", "miner_core.bench.captions:bench_captions"),
     ("service", "miner_core.bench.service:bench_service"),

@@ -75,7 +75,7 @@ def bench(
         str,
         typer.Option(
             help="Benchmark suite: synth | metrics | geometry | perturbed | speed | features | real | threshold | "
-            "acquire | captions | service | lifecycle | concurrency (miner_core.bench.runner.SUITES)."
+            "ladder | acquire | captions | service | lifecycle | concurrency (miner_core.bench.runner.SUITES)."
         ),
     ],
     json_file: Annotated[Path | None, typer.Option("--json", help="Also write the JSON here.")] = None,

@@ -1,0 +1,326 @@
+"""The ``ladder`` suite (issue 16): where the quality is lost between the truth and the full pipeline.
+
+On held-out pipeline worlds (seeds :data:`LADDER_SEEDS`, which no test, demo or bench tunes on; mixed
+textures, occluders, watermarks and junk images), each rung changes one thing from the one above it:
+
+1. ``oracle``: the visual hull from the true cameras and masks;
+2. ``true_cameras``: the occupancy field fitted with the true cameras, frozen;
+3. ``oracle_keypoints``: the true cluster, cameras from the corrupted oracle keypoints of the geometry bench
+   (:func:`miner_core.bench.common.search_inputs`), then the pipeline's pose search and bundle adjustment;
+4. ``copart:<backbone>``: the true cluster, co-part keypoints from the backbone, then the pipeline's
+   camera stages (:func:`~miner_core.recon.cluster_reconstruction.reconstruct_cluster`);
+5. ``mined:<backbone>``: the full pipeline (:func:`~miner_core.pipeline.mining.mine_sequential` with the
+   world's masks): every instance is scored by the best shape of the clusters whose majority it is, and each
+   cluster records how many instances its images show (over-merging).
+
+Every rung's mesh is scored the same way, F1@0.05 and CD after CPD alignment to the true mesh
+(:func:`~miner_core.metrics.shape.evaluate_shape`), beside the median rotation error of its cameras
+(after a global rotation; none for the hull and the true cameras) and its mean per-image reprojection loss
+(the rendered silhouette's BCE against the masks; none for the hull). The suite writes the table,
+``benchmarks/ladder.png`` (F1 per rung, one line per shape) and ``benchmarks/ladder-turntables.png``
+(the first shapes at every rung beside the truth).
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import trimesh
+from numpy.typing import NDArray
+
+from miner_core.bench.common import peak_rss_mib, search_inputs
+from miner_core.evaluation.run_scoring import aligned_to_truth
+from miner_core.geometry.cameras import Camera
+from miner_core.io.images import read_mask
+from miner_core.io.meshes import load_mesh
+from miner_core.metrics.cameras import rotation_errors
+from miner_core.metrics.shape import evaluate_shape
+from miner_core.synthetic.scene import Scene, load_scene
+from miner_core.synthetic.world import SynthConfig, generate_world
+
+LADDER_SEEDS = (501,)
+"""Held-out worlds: no test, demo or benchmark chooses anything on these seeds."""
+LADDER_BACKBONES = ("silhouette", "dinov2_vits14_focus")
+TURNTABLE_SHAPES = 3
+
+Rung = dict[str, Any]
+
+
+def ladder_world(root: Path, seed: int, size: int, shapes: int = 6, views: int = 10) -> Scene:
+    """A pipeline world: ``shapes`` x ``views`` images of ``size`` px with mixed textures, 15 % occluders,
+    10 % watermarks and 5 % junk images (as the threshold bench's worlds)."""
+    cfg = SynthConfig(shapes=shapes, views=views, size=size, seed=seed, texture_mode="mixed", junk=0.05,
+                      occluders=0.15, watermarks=0.1)  # fmt: skip
+    generate_world(cfg, root)
+    return load_scene(root)
+
+
+def _scored(mesh: trimesh.Trimesh | None, gt: trimesh.Trimesh, **extra: Any) -> Rung:
+    """F1 and CD of ``mesh`` after CPD alignment to ``gt`` (None for both without a mesh), with ``extra``;
+    ``mesh`` is the aligned mesh in ``gt``'s frame, for the pictures."""
+    if mesh is None:
+        return {"f1": None, "cd": None, **extra}
+    m = evaluate_shape(mesh, gt, align=True)
+    return {"f1": float(m.f1), "cd": float(m.cd), **extra, "mesh": aligned_to_truth(mesh, gt, m.transform)}
+
+
+def _rotation_error(cameras: list[Camera], truth: list[Camera]) -> float:
+    """Median rotation error (degrees) of ``cameras`` against ``truth`` after one global rotation."""
+    est, gt = np.stack([c.R for c in cameras]), np.stack([c.R for c in truth])
+    return float(rotation_errors(est, gt, allow_reflection=False).median_deg)
+
+
+def _field_rungs(masks: list[NDArray[np.bool_]], cams: list[Camera], gt: trimesh.Trimesh) -> dict[str, Rung]:
+    """Rungs 1 and 2: the visual hull and the field fitted with the true cameras, frozen."""
+    from miner_core.evaluation.oracle import visual_hull
+    from miner_core.recon.mesh import extract_mesh
+    from miner_core.recon.optimize import ReconConfig, reconstruct
+    from miner_core.recon.score import reprojection_error
+
+    hull = visual_hull(masks, cams).to_mesh()
+    frozen = ReconConfig(optimize_rotation=False, optimize_translation=False, optimize_focal=False)
+    res = reconstruct(masks, cams, frozen)
+    fm = extract_mesh(res.field, masks, res.cameras)
+    loss = reprojection_error(res.field, masks, res.cameras, fm.ious).cluster_loss
+    return {
+        "oracle": _scored(hull, gt),
+        "true_cameras": _scored(fm.mesh, gt, loss=loss),
+    }
+
+
+def _oracle_keypoint_rung(scene: Scene, inst: Any, cams: list[Camera], gt: trimesh.Trimesh) -> Rung:
+    """Rung 3: cameras from the corrupted oracle keypoints, the pose search and bundle adjustment."""
+    from miner_core.recon.mesh import extract_mesh
+    from miner_core.recon.optimize import ReconConfig
+    from miner_core.recon.pose_search import search_poses
+    from miner_core.recon.score import reprojection_error
+
+    inp = search_inputs(scene, inst)
+    if "error" in inp:
+        return {**_scored(None, gt), "error": inp["error"]}
+    ms = inp["masks"]
+    best = search_poses(ms, inp["twins"], inp["W"], inp["fact"].inliers, ReconConfig()).best
+    res = best.result
+    fm = extract_mesh(res.field, ms, res.cameras)
+    loss = reprojection_error(res.field, ms, res.cameras, fm.ious, loss=best.image_losses).cluster_loss
+    rot = _rotation_error(res.cameras, [cams[k] for k in inp["keep"]])
+    return _scored(fm.mesh, gt, loss=loss, rotation_error_deg=rot)
+
+
+def _cluster_folder(scene: Scene, files: list[str], dest: Path) -> Path:
+    """``dest/images`` and ``dest/masks`` linking the world's files ``files`` (image names); returns images."""
+    for sub, src in (("images", scene.root / "images"), ("masks", scene.root / "masks")):
+        (dest / sub).mkdir(parents=True, exist_ok=True)
+        for f in files:
+            name = f if sub == "images" else Path(f).stem + ".png"
+            os.symlink((src / name).resolve(), dest / sub / name)
+    return dest / "images"
+
+
+def _copart_rung(scene: Scene, inst: Any, backbone: Any, tmp: Path, gt: trimesh.Trimesh) -> Rung:
+    """Rung 4: the true cluster's images, co-part keypoints from ``backbone``, the pipeline's camera stages."""
+    from miner_core.errors import ShapeMinerError
+    from miner_core.recon.cluster_reconstruction import reconstruct_cluster
+    from miner_core.recon.optimize import ReconConfig
+
+    ims = scene.images_of(inst.id)
+    images = _cluster_folder(scene, [Path(i.file).name for i in ims], tmp / f"copart-{inst.id}-{backbone.name}")
+    try:
+        out = reconstruct_cluster(images, images.parent / "out", ReconConfig(), backbone=backbone)
+    except ShapeMinerError as e:
+        return {**_scored(None, gt), "error": str(e)}
+    mesh = load_mesh(out.mesh_ply)
+    truth = {Path(i.file).stem: scene.camera(i) for i in ims}
+    used = [s.file for s in out.report.images]
+    est = [_camera(e, scene.size) for e in _cameras_json(out.cameras_json)]
+    rot = _rotation_error(est, [truth[s] for s in used])
+    extra = {"loss": out.report.cluster.reprojection_loss, "rotation_error_deg": rot, "views_used": len(used)}
+    return _scored(mesh, gt, **extra)
+
+
+def _camera(entry: dict[str, Any], size: int) -> Camera:
+    """A camera of a cameras file or a manifest pose (``R``, ``t``, ``K``) for a ``size`` px square image."""
+    R, t, K = (np.asarray(entry[k], dtype=np.float64) for k in ("R", "t", "K"))
+    return Camera(R=R, t=t, K=K, width=size, height=size)
+
+
+def _cameras_json(path: Path) -> list[dict[str, Any]]:
+    import json
+
+    images: list[dict[str, Any]] = json.loads(path.read_text())["images"]
+    return images
+
+
+def _mined_rungs(scene: Scene, backbone: str, tmp: Path) -> tuple[dict[int, Rung], list[dict[str, Any]]]:
+    """Rung 5 for every instance (the best-F1 shape among the clusters whose majority it is) and each mined
+    cluster's size, purity and the number of instances its images show."""
+    from miner_core.evaluation.run_scoring import score_manifest
+    from miner_core.pipeline.mining import export_manifest, mine_sequential
+    from miner_core.settings import Settings, get_settings
+
+    here = get_settings()
+    st = Settings(data_dir=tmp / f"data-{backbone}", database_url=f"sqlite:///{tmp}/cat-{backbone}.db",
+                  store_url=f"file://{tmp}/store-{backbone}", backbone=backbone, weights_dir=here.weights_dir,
+                  accept_max_loss=1e9, seed=0)  # fmt: skip
+    mine_sequential(scene.root / "images", scene.root / "masks", f"ladder-{backbone}", st, min_size=5)
+    manifest = export_manifest(st.database_url, st.store_url, f"ladder-{backbone}", tmp / f"manifest-{backbone}.json")
+    score = score_manifest(manifest, scene)
+    truth = {Path(im.file).name: im for im in scene.truth.images}
+    per: dict[int, Rung] = {}
+    clusters = []
+    for c in score.clusters:
+        ims = [im for im in manifest["images"] if im["cluster"] == c.cluster]
+        shown = Counter(truth[im["file"]].instance for im in ims if truth[im["file"]].instance is not None)
+        clusters.append({"cluster": c.cluster, "size": c.size, "purity": round(c.purity, 3), "instance": c.instance,
+                         "instances_shown": len(shown), "f1": c.f1, "loss": c.reprojection_error})  # fmt: skip
+        if c.instance is None or c.f1 is None or (c.instance in per and per[c.instance]["f1"] >= c.f1):
+            continue
+        mine = [im for im in ims if im["pose"] is not None and truth[im["file"]].instance == c.instance]
+        est = [_camera(im["pose"], scene.size) for im in mine]
+        rot = _rotation_error(est, [scene.camera(truth[im["file"]]) for im in mine]) if len(mine) >= 2 else None
+        mesh = _aligned(c.mesh_path, scene, c.instance, score.transforms.get(c.cluster))
+        per[c.instance] = {"f1": c.f1, "cd": c.cd, "loss": c.reprojection_error, "rotation_error_deg": rot,
+                           "purity": round(c.purity, 3), "instances_shown": len(shown), "mesh": mesh}  # fmt: skip
+    return per, clusters
+
+
+def _aligned(mesh_path: str | None, scene: Scene, instance: int, T: Any) -> trimesh.Trimesh | None:
+    """The mined mesh at ``mesh_path`` moved onto the truth of ``instance`` by its scoring alignment ``T``."""
+    if mesh_path is None or T is None:
+        return None
+    inst = next(i for i in scene.truth.instances if i.id == instance)
+    return aligned_to_truth(load_mesh(mesh_path), load_mesh(scene.path(inst.mesh)), T)
+
+
+RUNGS = (
+    ["oracle", "true_cameras", "oracle_keypoints"]
+    + [f"copart:{b}" for b in LADDER_BACKBONES]
+    + [f"mined:{b}" for b in LADDER_BACKBONES]
+)
+
+
+def _instance_rungs(scene: Scene, inst: Any, backbones: dict[str, Any], tmp: Path) -> dict[str, Rung]:
+    """Rungs 1 to 4 of one instance."""
+    ims = scene.images_of(inst.id)
+    gt = load_mesh(scene.path(inst.mesh))
+    masks = [read_mask(scene.path(i.mask)) for i in ims]
+    cams = [scene.camera(i) for i in ims]
+    rungs = _field_rungs(masks, cams, gt)
+    rungs["oracle_keypoints"] = _oracle_keypoint_rung(scene, inst, cams, gt)
+    for name, bb in backbones.items():
+        rungs[f"copart:{name}"] = _copart_rung(scene, inst, bb, tmp, gt)
+    return rungs
+
+
+def _turntables(scene: Scene, rows: list[dict[str, Any]], meshes: dict[tuple[int, str], Any], path: Path) -> Path:
+    """The first :data:`TURNTABLE_SHAPES` shapes: the truth, then each rung's mesh (blank where none)."""
+    from miner_core.render.figures import label, render_mesh_views, save_grid
+
+    size = max(scene.size, 96)
+    grid = []
+    for r in rows[:TURNTABLE_SHAPES]:
+        inst = next(i for i in scene.truth.instances if i.id == r["instance"])
+        tiles = [label(render_mesh_views(load_mesh(scene.path(inst.mesh)), size), f"truth {inst.family}")]
+        for rung in RUNGS:
+            mesh = meshes.get((r["instance"], rung))
+            tile = render_mesh_views(mesh, size) if mesh is not None else np.zeros((size, size, 3), np.uint8)
+            tiles.append(label(tile, rung.replace("dinov2_vits14_focus", "dinov2")))
+        grid.append(tiles)
+    return save_grid(grid, path)
+
+
+def _plot(rows: list[dict[str, Any]], path: Path) -> Path:
+    """F1 per rung, one line per shape."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(9, 4.5))
+    xs = np.arange(len(RUNGS))
+    for r in rows:
+        ys = [r[k]["f1"] if r[k]["f1"] is not None else np.nan for k in RUNGS]
+        ax.plot(xs, ys, marker="o", alpha=0.7, label=f"{r['seed']}/{r['instance']} {r['family']}")
+    means = [np.nanmean([r[k]["f1"] if r[k]["f1"] is not None else np.nan for r in rows]) for k in RUNGS]
+    ax.plot(xs, means, color="black", linewidth=3, label="mean")
+    ax.set_xticks(xs, [k.replace("dinov2_vits14_focus", "dinov2") for k in RUNGS], rotation=20)
+    ax.set_ylabel("F1@0.05 (after CPD)")
+    ax.set_ylim(0, 1)
+    ax.set_title("the attribution ladder: each rung changes one thing")
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _summary(rows: list[dict[str, Any]], clusters: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per rung: the mean and spread of F1, the mean ratio to the oracle hull's F1, the median rotation
+    error and reprojection loss; per mined backbone, instances shown per cluster."""
+    out: dict[str, Any] = {"shapes": len(rows)}
+    for k in RUNGS:
+        f1 = [r[k]["f1"] for r in rows if r[k]["f1"] is not None]
+        ratio = [r[k]["f1"] / r["oracle"]["f1"] for r in rows if r[k]["f1"] is not None and r["oracle"]["f1"]]
+        rot = [r[k]["rotation_error_deg"] for r in rows if r[k].get("rotation_error_deg") is not None]
+        loss = [r[k]["loss"] for r in rows if r[k].get("loss") is not None]
+        out[k] = {"f1_mean": float(np.mean(f1)) if f1 else None, "f1_std": float(np.std(f1)) if f1 else None,
+                  "scored": len(f1), "ratio_to_oracle_mean": float(np.mean(ratio)) if ratio else None,
+                  "rotation_error_median_deg": float(np.median(rot)) if rot else None,
+                  "loss_median": float(np.median(loss)) if loss else None}  # fmt: skip
+    for b in LADDER_BACKBONES:
+        mined = [c for c in clusters if c["backbone"] == b]
+        out[f"mined:{b}"]["clusters"] = len(mined)
+        out[f"mined:{b}"]["instances_shown_per_cluster_mean"] = (
+            float(np.mean([c["instances_shown"] for c in mined])) if mined else None
+        )
+    return out
+
+
+def bench_ladder(seeds: tuple[int, ...] = LADDER_SEEDS, size: int = 128) -> dict[str, Any]:
+    """The ladder on the worlds of ``seeds`` at ``size`` px (module docstring)."""
+    from miner_core.features.backbones import resolve_backbone
+    from miner_core.settings import get_settings
+
+    st = get_settings()
+    rows: list[dict[str, Any]] = []
+    clusters: list[dict[str, Any]] = []
+    meshes: dict[tuple[int, str], Any] = {}
+    device = st.resolved_device()
+    resolved = {b: resolve_backbone(b, None, st.weights_dir, device, strict=False) for b in LADDER_BACKBONES}
+    fallbacks = {b: r.fallback.reason for b, r in resolved.items() if r.fallback is not None}
+    out_dir = Path("benchmarks")
+    with tempfile.TemporaryDirectory() as tmp:
+        for seed in seeds:
+            scene = ladder_world(Path(tmp) / f"world-{seed}", seed, size)
+            mined = {}
+            for b in LADDER_BACKBONES:
+                mined[b], cl = _mined_rungs(scene, b, Path(tmp) / f"mine-{seed}")
+                clusters += [{"seed": seed, "backbone": b, **c} for c in cl]
+            for inst in scene.truth.instances:
+                rungs = _instance_rungs(scene, inst, {b: r.backbone for b, r in resolved.items()}, Path(tmp))
+                for b in LADDER_BACKBONES:
+                    rungs[f"mined:{b}"] = mined[b].get(inst.id) or {"f1": None, "cd": None, "error": "no cluster"}
+                for k, v in rungs.items():
+                    meshes[(inst.id, k)] = v.pop("mesh", None) if seed == seeds[0] else None
+                rows.append({"seed": seed, "instance": inst.id, "family": inst.family, **rungs})
+            if seed == seeds[0]:
+                turntables = _turntables(scene, rows, meshes, out_dir / "ladder-turntables.png")
+    for r in rows:
+        for k in RUNGS:
+            r[k].pop("mesh", None)
+    summary = {**_summary(rows, clusters), "seeds": list(seeds), "size": size, "fallbacks": fallbacks,
+               "peak_rss_mib": round(peak_rss_mib(), 1)}  # fmt: skip
+    table = [{"seed": r["seed"], "instance": r["instance"], "family": r["family"],
+              **{f"f1 {k}": r[k]["f1"] for k in RUNGS}} for r in rows]  # fmt: skip
+    return {
+        "summary": summary,
+        "figures": {"f1_per_rung": str(_plot(rows, out_dir / "ladder.png")), "turntables": str(turntables)},
+        "instances": table,
+        "rungs_per_shape": rows,
+        "clusters": clusters,
+    }

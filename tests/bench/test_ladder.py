@@ -1,0 +1,85 @@
+"""miner_core.bench.ladder: a rung's score and picture against the truth (closed forms), the summary against
+hand-computed means and ratios, and the first two rungs of a small world against its ground truth."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from miner_core.bench import ladder
+from miner_core.io.images import read_mask
+from miner_core.io.meshes import load_mesh
+from miner_core.metrics.shape import evaluate_shape
+
+
+def test_a_moved_copy_of_the_truth_scores_one_and_its_picture_lands_on_the_truth() -> None:
+    # an L of two boxes: no symmetry, so the alignment is unique
+    a, b = trimesh.creation.box(extents=(1.0, 0.4, 0.6)), trimesh.creation.box(extents=(0.2, 0.8, 0.2))
+    b.apply_translation((0.4, 0.6, 0.2))
+    gt = trimesh.util.concatenate([a, b])
+    moved = gt.copy()
+    M = np.eye(4)
+    M[:3, :3] = 1.7 * Rotation.from_euler("xyz", [20, -35, 50], degrees=True).as_matrix()
+    M[:3, 3] = (0.3, -2.0, 1.1)
+    moved.apply_transform(M)
+    r = ladder._scored(moved, gt, loss=0.25)
+    assert r["f1"] == pytest.approx(1.0, abs=1e-3)
+    # the CD of two independent surface samples of the truth itself is the floor; CPD between two samples
+    # leaves about 1 % of the size (measured: CD 0.0083 against the floor 0.0073, vertices 0.015 of 1.2)
+    floor = evaluate_shape(gt, gt, align=False).cd
+    assert floor <= r["cd"] < 1.25 * floor and r["loss"] == 0.25
+    # the picture's mesh is the truth again, vertex for vertex (the copy keeps the vertex order), where a
+    # wrong frame would be off by the 2-unit translation or the 1.7 scale
+    np.testing.assert_allclose(r["mesh"].vertices, gt.vertices, atol=0.03)
+
+
+def test_no_mesh_scores_none_and_keeps_the_reason() -> None:
+    r = ladder._scored(None, trimesh.creation.box(), error="no cluster")
+    assert r == {"f1": None, "cd": None, "error": "no cluster"}
+
+
+def _rung(f1: float | None, **extra: Any) -> dict[str, Any]:
+    return {"f1": f1, "cd": None if f1 is None else 1.0 - f1, **extra}
+
+
+def test_the_summary_gives_the_mean_spread_ratio_and_medians_of_each_rung() -> None:
+    rows = []
+    for oracle, mined, rot, loss in ((0.8, 0.4, 10.0, 0.1), (0.5, None, None, None), (1.0, 0.9, 30.0, 0.3)):
+        row: dict[str, Any] = {k: _rung(0.6) for k in ladder.RUNGS}
+        row["oracle"] = _rung(oracle)
+        row["mined:silhouette"] = _rung(mined, rotation_error_deg=rot, loss=loss)
+        rows.append(row)
+    clusters = [{"backbone": "silhouette", "instances_shown": n} for n in (1, 2, 4)]
+    clusters.append({"backbone": "dinov2_vits14_focus", "instances_shown": 1})
+    s = ladder._summary(rows, clusters)
+    assert s["shapes"] == 3
+    assert s["oracle"]["f1_mean"] == pytest.approx((0.8 + 0.5 + 1.0) / 3)
+    assert s["oracle"]["f1_std"] == pytest.approx(np.std([0.8, 0.5, 1.0]))
+    assert s["oracle"]["ratio_to_oracle_mean"] == pytest.approx(1.0)
+    m = s["mined:silhouette"]
+    assert m["scored"] == 2 and m["f1_mean"] == pytest.approx(0.65)
+    assert m["ratio_to_oracle_mean"] == pytest.approx((0.4 / 0.8 + 0.9 / 1.0) / 2)
+    assert m["rotation_error_median_deg"] == pytest.approx(20.0) and m["loss_median"] == pytest.approx(0.2)
+    assert m["clusters"] == 3 and m["instances_shown_per_cluster_mean"] == pytest.approx(7 / 3)
+    assert s["mined:dinov2_vits14_focus"]["clusters"] == 1
+    assert s["true_cameras"]["ratio_to_oracle_mean"] == pytest.approx(np.mean([0.6 / 0.8, 0.6 / 0.5, 0.6 / 1.0]))
+    assert s["true_cameras"]["rotation_error_median_deg"] is None
+
+
+def test_the_hull_and_the_field_from_the_true_cameras_recover_a_chair(tmp_path: Path) -> None:
+    scene = ladder.ladder_world(tmp_path / "w", seed=9, size=64, shapes=1, views=6)
+    inst = scene.truth.instances[0]
+    ims = scene.images_of(inst.id)
+    gt = load_mesh(scene.path(inst.mesh))
+    rungs = ladder._field_rungs([read_mask(scene.path(i.mask)) for i in ims], [scene.camera(i) for i in ims], gt)
+    # measured on this world (seed 9, a chair): hull 0.91, field 0.93, its bounding box 0.49
+    box = ladder._scored(trimesh.creation.box(extents=gt.extents), gt)["f1"]
+    assert box < 0.6
+    assert inst.family == "chair"
+    assert rungs["oracle"]["f1"] > 0.8 and rungs["true_cameras"]["f1"] > 0.8
+    assert rungs["true_cameras"]["loss"] > 0 and "loss" not in rungs["oracle"]
