@@ -46,6 +46,8 @@ from miner_core.synthetic.world import SynthConfig, generate_world
 LADDER_SEEDS = (501,)
 """Held-out worlds: no test, demo or benchmark chooses anything on these seeds."""
 LADDER_BACKBONES = ("silhouette", "dinov2_vits14_focus")
+LADDER_SIZES = (96, 128)
+"""The demo's image size and the benches'."""
 TURNTABLE_SHAPES = 3
 
 Rung = dict[str, Any]
@@ -115,21 +117,22 @@ def _oracle_keypoint_rung(scene: Scene, inst: Any, cams: list[Camera], gt: trime
 def _cluster_folder(scene: Scene, files: list[str], dest: Path) -> Path:
     """``dest/images`` and ``dest/masks`` linking the world's files ``files`` (image names); returns images."""
     for sub, src in (("images", scene.root / "images"), ("masks", scene.root / "masks")):
-        (dest / sub).mkdir(parents=True, exist_ok=True)
+        (dest / sub).mkdir(parents=True, exist_ok=False)
         for f in files:
             name = f if sub == "images" else Path(f).stem + ".png"
             os.symlink((src / name).resolve(), dest / sub / name)
     return dest / "images"
 
 
-def _copart_rung(scene: Scene, inst: Any, backbone: Any, tmp: Path, gt: trimesh.Trimesh) -> Rung:
-    """Rung 4: the true cluster's images, co-part keypoints from ``backbone``, the pipeline's camera stages."""
+def _copart_rung(scene: Scene, inst: Any, backbone: Any, folder: Path, gt: trimesh.Trimesh) -> Rung:
+    """Rung 4: the true cluster's images (linked under the new ``folder``), co-part keypoints from
+    ``backbone``, the pipeline's camera stages."""
     from miner_core.errors import ShapeMinerError
     from miner_core.recon.cluster_reconstruction import reconstruct_cluster
     from miner_core.recon.optimize import ReconConfig
 
     ims = scene.images_of(inst.id)
-    images = _cluster_folder(scene, [Path(i.file).name for i in ims], tmp / f"copart-{inst.id}-{backbone.name}")
+    images = _cluster_folder(scene, [Path(i.file).name for i in ims], folder)
     try:
         out = reconstruct_cluster(images, images.parent / "out", ReconConfig(), backbone=backbone)
     except ShapeMinerError as e:
@@ -176,7 +179,7 @@ def _mined_rungs(scene: Scene, backbone: str, tmp: Path) -> tuple[dict[int, Rung
     for c in score.clusters:
         ims = [im for im in manifest["images"] if im["cluster"] == c.cluster]
         shown = Counter(truth[im["file"]].instance for im in ims if truth[im["file"]].instance is not None)
-        clusters.append({"cluster": c.cluster, "size": c.size, "purity": round(c.purity, 3), "instance": c.instance,
+        clusters.append({"cluster": c.cluster, "images": c.size, "purity": round(c.purity, 3), "instance": c.instance,
                          "instances_shown": len(shown), "f1": c.f1, "loss": c.reprojection_error})  # fmt: skip
         if c.instance is None or c.f1 is None or (c.instance in per and per[c.instance]["f1"] >= c.f1):
             continue
@@ -213,7 +216,8 @@ def _instance_rungs(scene: Scene, inst: Any, backbones: dict[str, Any], tmp: Pat
     rungs = _field_rungs(masks, cams, gt)
     rungs["oracle_keypoints"] = _oracle_keypoint_rung(scene, inst, cams, gt)
     for name, bb in backbones.items():
-        rungs[f"copart:{name}"] = _copart_rung(scene, inst, bb, tmp, gt)
+        folder = tmp / f"copart-{scene.root.name}-{inst.id}-{name}"
+        rungs[f"copart:{name}"] = _copart_rung(scene, inst, bb, folder, gt)
     return rungs
 
 
@@ -235,24 +239,27 @@ def _turntables(scene: Scene, rows: list[dict[str, Any]], meshes: dict[tuple[int
 
 
 def _plot(rows: list[dict[str, Any]], path: Path) -> Path:
-    """F1 per rung, one line per shape."""
+    """F1 per rung, one line per shape, one panel per image size."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(9, 4.5))
+    sizes = sorted({r["px"] for r in rows})
+    fig, axes = plt.subplots(1, len(sizes), figsize=(7 * len(sizes), 4.5), squeeze=False, sharey=True)
     xs = np.arange(len(RUNGS))
-    for r in rows:
-        ys = [r[k]["f1"] if r[k]["f1"] is not None else np.nan for k in RUNGS]
-        ax.plot(xs, ys, marker="o", alpha=0.7, label=f"{r['seed']}/{r['instance']} {r['family']}")
-    means = [np.nanmean([r[k]["f1"] if r[k]["f1"] is not None else np.nan for r in rows]) for k in RUNGS]
-    ax.plot(xs, means, color="black", linewidth=3, label="mean")
-    ax.set_xticks(xs, [k.replace("dinov2_vits14_focus", "dinov2") for k in RUNGS], rotation=20)
-    ax.set_ylabel("F1@0.05 (after CPD)")
-    ax.set_ylim(0, 1)
-    ax.set_title("the attribution ladder: each rung changes one thing")
-    ax.legend(fontsize=7, ncol=2)
+    for ax, size in zip(axes[0], sizes, strict=True):
+        at = [r for r in rows if r["px"] == size]
+        f1 = np.array([[np.nan if r[k]["f1"] is None else r[k]["f1"] for k in RUNGS] for r in at], dtype=float)
+        for r, ys in zip(at, f1, strict=True):
+            ax.plot(xs, ys, marker="o", alpha=0.6, label=f"#{r['instance']} {r['family']}")
+        ax.plot(xs, np.nanmean(f1, axis=0), color="black", linewidth=3, label="mean")
+        ax.set_xticks(xs, [k.replace("dinov2_vits14_focus", "dinov2") for k in RUNGS], rotation=25)
+        ax.set_ylim(0, 1)
+        ax.set_title(f"{size} px")
+        ax.legend(fontsize=7, ncol=2)
+    axes[0][0].set_ylabel("F1@0.05 (after CPD)")
+    fig.suptitle("the attribution ladder: each rung changes one thing")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -281,41 +288,53 @@ def _summary(rows: list[dict[str, Any]], clusters: list[dict[str, Any]]) -> dict
     return out
 
 
-def bench_ladder(seeds: tuple[int, ...] = LADDER_SEEDS, size: int = 128) -> dict[str, Any]:
-    """The ladder on the worlds of ``seeds`` at ``size`` px (module docstring)."""
+def _world_rows(scene: Scene, seed: int, resolved: dict[str, Any], tmp: Path) -> tuple[list[Rung], list[Rung]]:
+    """Every rung of every instance of one world (meshes under ``mesh``) and its mined clusters."""
+    mined, clusters = {}, []
+    for b in LADDER_BACKBONES:
+        mined[b], cl = _mined_rungs(scene, b, tmp / f"mine-{seed}-{scene.size}")
+        clusters += [{"seed": seed, "px": scene.size, "backbone": b, **c} for c in cl]
+    rows = []
+    for inst in scene.truth.instances:
+        rungs = _instance_rungs(scene, inst, {b: r.backbone for b, r in resolved.items()}, tmp)
+        for b in LADDER_BACKBONES:
+            rungs[f"mined:{b}"] = mined[b].get(inst.id) or {"f1": None, "cd": None, "error": "no cluster"}
+        rows.append({"seed": seed, "px": scene.size, "instance": inst.id, "family": inst.family, **rungs})
+    return rows, clusters
+
+
+def bench_ladder(seeds: tuple[int, ...] = LADDER_SEEDS, sizes: tuple[int, ...] = LADDER_SIZES) -> dict[str, Any]:
+    """The ladder on the worlds of ``seeds`` at each of ``sizes`` px (module docstring); the turntables show
+    the first world at the last size."""
     from miner_core.features.backbones import resolve_backbone
     from miner_core.settings import get_settings
 
     st = get_settings()
-    rows: list[dict[str, Any]] = []
-    clusters: list[dict[str, Any]] = []
-    meshes: dict[tuple[int, str], Any] = {}
     device = st.resolved_device()
     resolved = {b: resolve_backbone(b, None, st.weights_dir, device, strict=False) for b in LADDER_BACKBONES}
     fallbacks = {b: r.fallback.reason for b, r in resolved.items() if r.fallback is not None}
     out_dir = Path("benchmarks")
+    rows: list[Rung] = []
+    clusters: list[Rung] = []
     with tempfile.TemporaryDirectory() as tmp:
-        for seed in seeds:
-            scene = ladder_world(Path(tmp) / f"world-{seed}", seed, size)
-            mined = {}
-            for b in LADDER_BACKBONES:
-                mined[b], cl = _mined_rungs(scene, b, Path(tmp) / f"mine-{seed}")
-                clusters += [{"seed": seed, "backbone": b, **c} for c in cl]
-            for inst in scene.truth.instances:
-                rungs = _instance_rungs(scene, inst, {b: r.backbone for b, r in resolved.items()}, Path(tmp))
-                for b in LADDER_BACKBONES:
-                    rungs[f"mined:{b}"] = mined[b].get(inst.id) or {"f1": None, "cd": None, "error": "no cluster"}
-                for k, v in rungs.items():
-                    meshes[(inst.id, k)] = v.pop("mesh", None) if seed == seeds[0] else None
-                rows.append({"seed": seed, "instance": inst.id, "family": inst.family, **rungs})
-            if seed == seeds[0]:
-                turntables = _turntables(scene, rows, meshes, out_dir / "ladder-turntables.png")
-    for r in rows:
-        for k in RUNGS:
-            r[k].pop("mesh", None)
-    summary = {**_summary(rows, clusters), "seeds": list(seeds), "size": size, "fallbacks": fallbacks,
-               "peak_rss_mib": round(peak_rss_mib(), 1)}  # fmt: skip
-    table = [{"seed": r["seed"], "instance": r["instance"], "family": r["family"],
+        for size in sizes:
+            for seed in seeds:
+                scene = ladder_world(Path(tmp) / f"world-{seed}-{size}", seed, size)
+                new, cl = _world_rows(scene, seed, resolved, Path(tmp))
+                if (seed, size) == (seeds[0], sizes[-1]):
+                    meshes = {(r["instance"], k): r[k].get("mesh") for r in new for k in RUNGS}
+                    turntables = _turntables(scene, new, meshes, out_dir / "ladder-turntables.png")
+                for r in new:
+                    for k in RUNGS:
+                        r[k].pop("mesh", None)
+                rows, clusters = rows + new, clusters + cl
+    summary: dict[str, Any] = {}
+    for size in sizes:
+        at = _summary([r for r in rows if r["px"] == size], [c for c in clusters if c["px"] == size])
+        summary |= {f"{k} @{size}px": v for k, v in at.items()}
+    summary |= {"seeds": list(seeds), "sizes": list(sizes), "fallbacks": fallbacks,
+                "peak_rss_mib": round(peak_rss_mib(), 1)}  # fmt: skip
+    table = [{"seed": r["seed"], "px": r["px"], "instance": r["instance"], "family": r["family"],
               **{f"f1 {k}": r[k]["f1"] for k in RUNGS}} for r in rows]  # fmt: skip
     return {
         "summary": summary,

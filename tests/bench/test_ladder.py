@@ -83,3 +83,35 @@ def test_the_hull_and_the_field_from_the_true_cameras_recover_a_chair(tmp_path: 
     assert inst.family == "chair"
     assert rungs["oracle"]["f1"] > 0.8 and rungs["true_cameras"]["f1"] > 0.8
     assert rungs["true_cameras"]["loss"] > 0 and "loss" not in rungs["oracle"]
+
+
+def test_the_suite_summarises_each_image_size_apart(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The suite's bookkeeping with the rungs replaced by known rows: one summary per size, one table row per
+    shape, the plot written."""
+
+    class World:
+        def __init__(self, size: int) -> None:
+            self.size = size
+
+    def rows_of(scene: World, seed: int, resolved: Any, tmp: Path) -> tuple[list[Any], list[Any]]:
+        f1 = scene.size / 200  # 0.48 at 96 px, 0.64 at 128 px
+        rows = [{"seed": seed, "px": scene.size, "instance": i, "family": "chair",
+                 **{k: _rung(f1 / (1 + i)) for k in ladder.RUNGS}} for i in range(2)]  # fmt: skip
+        clusters = [{"seed": seed, "px": scene.size, "backbone": "silhouette", "images": 9, "instances_shown": 3}]
+        return rows, clusters
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "benchmarks").mkdir()
+    monkeypatch.setattr(ladder, "ladder_world", lambda root, seed, size: World(size))
+    monkeypatch.setattr(ladder, "_world_rows", rows_of)
+    monkeypatch.setattr(ladder, "_turntables", lambda scene, rows, meshes, path: path)
+    out = ladder.bench_ladder(seeds=(3,), sizes=(96, 128))
+    s = out["summary"]
+    assert s["shapes @96px"] == 2 and s["shapes @128px"] == 2 and s["sizes"] == [96, 128]
+    assert s["copart:silhouette @96px"]["f1_mean"] == pytest.approx((0.48 + 0.24) / 2)
+    assert s["mined:dinov2_vits14_focus @128px"]["f1_mean"] == pytest.approx((0.64 + 0.32) / 2)
+    assert s["oracle_keypoints @128px"]["ratio_to_oracle_mean"] == pytest.approx(1.0)
+    assert s["mined:silhouette @96px"]["instances_shown_per_cluster_mean"] == 3.0
+    assert s["mined:dinov2_vits14_focus @96px"]["clusters"] == 0
+    assert [(r["px"], r["instance"]) for r in out["instances"]] == [(96, 0), (96, 1), (128, 0), (128, 1)]
+    assert (tmp_path / "benchmarks" / "ladder.png").stat().st_size > 10_000
