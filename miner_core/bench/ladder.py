@@ -23,8 +23,10 @@ Every rung's mesh is scored the same way, F1@0.05 and CD after CPD alignment to 
 
 from __future__ import annotations
 
+import logging
 import os
 import tempfile
+import time
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -51,6 +53,7 @@ LADDER_SIZES = (96, 128)
 TURNTABLE_SHAPES = 3
 
 Rung = dict[str, Any]
+log = logging.getLogger(__name__)
 
 
 def ladder_world(root: Path, seed: int, size: int, shapes: int = 6, views: int = 10) -> Scene:
@@ -266,6 +269,11 @@ def _plot(rows: list[dict[str, Any]], path: Path) -> Path:
     return path
 
 
+def _stat(fn: Any, xs: list[float]) -> float | None:
+    """``fn`` (a numpy reduction) of ``xs`` as a float; None when ``xs`` is empty."""
+    return float(fn(xs)) if xs else None
+
+
 def _summary(rows: list[dict[str, Any]], clusters: list[dict[str, Any]]) -> dict[str, Any]:
     """Per rung: the mean and spread of F1, the mean ratio to the oracle hull's F1, the median rotation
     error and reprojection loss; per mined backbone, instances shown per cluster."""
@@ -275,16 +283,20 @@ def _summary(rows: list[dict[str, Any]], clusters: list[dict[str, Any]]) -> dict
         ratio = [r[k]["f1"] / r["oracle"]["f1"] for r in rows if r[k]["f1"] is not None and r["oracle"]["f1"]]
         rot = [r[k]["rotation_error_deg"] for r in rows if r[k].get("rotation_error_deg") is not None]
         loss = [r[k]["loss"] for r in rows if r[k].get("loss") is not None]
-        out[k] = {"f1_mean": float(np.mean(f1)) if f1 else None, "f1_std": float(np.std(f1)) if f1 else None,
-                  "scored": len(f1), "ratio_to_oracle_mean": float(np.mean(ratio)) if ratio else None,
-                  "rotation_error_median_deg": float(np.median(rot)) if rot else None,
-                  "loss_median": float(np.median(loss)) if loss else None}  # fmt: skip
+        cd = [r[k]["cd"] for r in rows if r[k]["cd"] is not None]
+        out[k] = {
+            "f1_mean": _stat(np.mean, f1),
+            "f1_std": _stat(np.std, f1),
+            "cd_mean": _stat(np.mean, cd),
+            "scored": len(f1),
+            "ratio_to_oracle_mean": _stat(np.mean, ratio),
+            "rotation_error_median_deg": _stat(np.median, rot),
+            "loss_median": _stat(np.median, loss),
+        }
     for b in LADDER_BACKBONES:
         mined = [c for c in clusters if c["backbone"] == b]
         out[f"mined:{b}"]["clusters"] = len(mined)
-        out[f"mined:{b}"]["instances_shown_per_cluster_mean"] = (
-            float(np.mean([c["instances_shown"] for c in mined])) if mined else None
-        )
+        out[f"mined:{b}"]["instances_shown_per_cluster_mean"] = _stat(np.mean, [c["instances_shown"] for c in mined])
     return out
 
 
@@ -292,11 +304,16 @@ def _world_rows(scene: Scene, seed: int, resolved: dict[str, Any], tmp: Path) ->
     """Every rung of every instance of one world (meshes under ``mesh``) and its mined clusters."""
     mined, clusters = {}, []
     for b in LADDER_BACKBONES:
+        t0 = time.perf_counter()
         mined[b], cl = _mined_rungs(scene, b, tmp / f"mine-{seed}-{scene.size}")
+        log.info("ladder world %d at %d px: mined with %s in %.0f s", seed, scene.size, b, time.perf_counter() - t0)
         clusters += [{"seed": seed, "px": scene.size, "backbone": b, **c} for c in cl]
     rows = []
     for inst in scene.truth.instances:
+        t0 = time.perf_counter()
         rungs = _instance_rungs(scene, inst, {b: r.backbone for b, r in resolved.items()}, tmp)
+        log.info("ladder world %d at %d px: shape %d of %d (%s) in %.0f s", seed, scene.size, inst.id + 1,
+                 len(scene.truth.instances), inst.family, time.perf_counter() - t0)  # fmt: skip
         for b in LADDER_BACKBONES:
             rungs[f"mined:{b}"] = mined[b].get(inst.id) or {"f1": None, "cd": None, "error": "no cluster"}
         rows.append({"seed": seed, "px": scene.size, "instance": inst.id, "family": inst.family, **rungs})

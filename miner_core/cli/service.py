@@ -18,8 +18,10 @@ def acquire(
     prompt: Annotated[str | None, typer.Option(help="Text prompt for a search source.")] = None,
     source: Annotated[
         str | None,
-        typer.Option(help="Source(s) for --prompt: wikimedia | openverse | captions | clip-retrieval, or a mix with "
-                     "quotas, wikimedia:200,openverse:100 (default: SHAPEMINER_PROMPT_SOURCE)."),
+        typer.Option(
+            help="Source(s) for --prompt: wikimedia | openverse | captions | clip-retrieval, or a mix with "
+            "quotas, wikimedia:200,openverse:100 (default: SHAPEMINER_PROMPT_SOURCE)."
+        ),
     ] = None,
     num_images: Annotated[int, typer.Option(min=1, max=100_000, help="Images to ask the source for.")] = 200,
     urls: Annotated[Path | None, typer.Option(help="URL list: .txt, .csv, .tsv, .jsonl or .parquet.")] = None,
@@ -81,9 +83,16 @@ def bench(
     json_file: Annotated[Path | None, typer.Option("--json", help="Also write the JSON here.")] = None,
     out: Annotated[Path, typer.Option(help="Folder for <suite>.json and <suite>.md.")] = Path("benchmarks"),
 ) -> None:
-    """Run a benchmark suite and write its figures (JSON + Markdown, with the machine) to benchmarks/."""
+    """Run a benchmark suite and write its figures (JSON + Markdown, with the machine) to benchmarks/; the
+    suites' progress lines go to stderr."""
+    import logging
+    import sys
+
     from miner_core.bench.runner import run_suite
 
+    bench_log = logging.getLogger("miner_core.bench")
+    bench_log.setLevel(logging.INFO)
+    bench_log.addHandler(logging.StreamHandler(sys.stderr))
     res = run_suite(suite, out_dir=out, json_path=json_file)
     console.print_json(json.dumps(res["summary"]))
 

@@ -61,6 +61,7 @@ def test_the_summary_gives_the_mean_spread_ratio_and_medians_of_each_rung() -> N
     assert s["oracle"]["f1_mean"] == pytest.approx((0.8 + 0.5 + 1.0) / 3)
     assert s["oracle"]["f1_std"] == pytest.approx(np.std([0.8, 0.5, 1.0]))
     assert s["oracle"]["ratio_to_oracle_mean"] == pytest.approx(1.0)
+    assert s["oracle"]["cd_mean"] == pytest.approx(1.0 - (0.8 + 0.5 + 1.0) / 3)
     m = s["mined:silhouette"]
     assert m["scored"] == 2 and m["f1_mean"] == pytest.approx(0.65)
     assert m["ratio_to_oracle_mean"] == pytest.approx((0.4 / 0.8 + 0.9 / 1.0) / 2)
