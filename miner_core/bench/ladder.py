@@ -3,7 +3,8 @@
 On held-out pipeline worlds (seeds :data:`LADDER_SEEDS`, which no test, demo or bench tunes on; mixed
 textures, occluders, watermarks and junk images), each rung changes one thing from the one above it:
 
-1. ``oracle``: the visual hull from the true cameras and masks;
+1. ``oracle``: the visual hull from the true cameras and the masks of the views without an occluder (the
+   truth's ``occluded_fraction``; a hard hull loses what any one occluded mask misses);
 2. ``true_cameras``: the occupancy field fitted with the true cameras, frozen;
 3. ``oracle_keypoints``: the true cluster, cameras from the corrupted oracle keypoints of the geometry bench
    (:func:`miner_core.bench.common.search_inputs`), then the pipeline's pose search and bundle adjustment;
@@ -45,7 +46,7 @@ from miner_core.metrics.shape import evaluate_shape
 from miner_core.synthetic.scene import Scene, load_scene
 from miner_core.synthetic.world import SynthConfig, generate_world
 
-LADDER_SEEDS = (501,)
+LADDER_SEEDS = (501, 502)
 """Held-out worlds: no test, demo or benchmark chooses anything on these seeds."""
 LADDER_BACKBONES = ("silhouette", "dinov2_vits14_focus")
 LADDER_SIZES = (96, 128)
@@ -80,22 +81,27 @@ def _rotation_error(cameras: list[Camera], truth: list[Camera]) -> float:
     return float(rotation_errors(est, gt, allow_reflection=False).median_deg)
 
 
-def _field_rungs(masks: list[NDArray[np.bool_]], cams: list[Camera], gt: trimesh.Trimesh) -> dict[str, Rung]:
-    """Rungs 1 and 2: the visual hull and the field fitted with the true cameras, frozen."""
+def _field_rungs(
+    masks: list[NDArray[np.bool_]], cams: list[Camera], gt: trimesh.Trimesh, unoccluded: list[bool] | None = None
+) -> dict[str, Rung]:
+    """Rungs 1 and 2: the visual hull from the views the truth says are ``unoccluded`` (all when None; a
+    hard hull loses every part that one occluded mask misses, ``f1_all_views`` records it with all of them),
+    and the field fitted with the true cameras, frozen, on every view."""
     from miner_core.evaluation.oracle import visual_hull
     from miner_core.recon.mesh import extract_mesh
     from miner_core.recon.optimize import ReconConfig, reconstruct
     from miner_core.recon.score import reprojection_error
 
-    hull = visual_hull(masks, cams).to_mesh()
+    keep = [k for k in range(len(masks)) if unoccluded is None or unoccluded[k]]
+    hull = visual_hull([masks[k] for k in keep], [cams[k] for k in keep]).to_mesh()
+    oracle = _scored(hull, gt, views=len(keep))
+    if len(keep) < len(masks):
+        oracle["f1_all_views"] = _scored(visual_hull(masks, cams).to_mesh(), gt)["f1"]
     frozen = ReconConfig(optimize_rotation=False, optimize_translation=False, optimize_focal=False)
     res = reconstruct(masks, cams, frozen)
     fm = extract_mesh(res.field, masks, res.cameras)
     loss = reprojection_error(res.field, masks, res.cameras, fm.ious).cluster_loss
-    return {
-        "oracle": _scored(hull, gt),
-        "true_cameras": _scored(fm.mesh, gt, loss=loss),
-    }
+    return {"oracle": oracle, "true_cameras": _scored(fm.mesh, gt, loss=loss)}
 
 
 def _oracle_keypoint_rung(scene: Scene, inst: Any, cams: list[Camera], gt: trimesh.Trimesh) -> Rung:
@@ -216,7 +222,7 @@ def _instance_rungs(scene: Scene, inst: Any, backbones: dict[str, Any], tmp: Pat
     gt = load_mesh(scene.path(inst.mesh))
     masks = [read_mask(scene.path(i.mask)) for i in ims]
     cams = [scene.camera(i) for i in ims]
-    rungs = _field_rungs(masks, cams, gt)
+    rungs = _field_rungs(masks, cams, gt, [i.occluded_fraction == 0 for i in ims])
     rungs["oracle_keypoints"] = _oracle_keypoint_rung(scene, inst, cams, gt)
     for name, bb in backbones.items():
         folder = tmp / f"copart-{scene.root.name}-{inst.id}-{name}"

@@ -12,6 +12,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from miner_core.bench import ladder
+from miner_core.evaluation.oracle import visual_hull
 from miner_core.io.images import read_mask
 from miner_core.io.meshes import load_mesh
 from miner_core.metrics.shape import evaluate_shape
@@ -77,7 +78,11 @@ def test_the_hull_and_the_field_from_the_true_cameras_recover_a_chair(tmp_path: 
     inst = scene.truth.instances[0]
     ims = scene.images_of(inst.id)
     gt = load_mesh(scene.path(inst.mesh))
-    rungs = ladder._field_rungs([read_mask(scene.path(i.mask)) for i in ims], [scene.camera(i) for i in ims], gt)
+    masks, cams = [read_mask(scene.path(i.mask)) for i in ims], [scene.camera(i) for i in ims]
+    rungs = ladder._field_rungs(masks, cams, gt, unoccluded=[True] * 5 + [False])
+    assert rungs["oracle"]["views"] == 5 and rungs["oracle"]["f1_all_views"] == pytest.approx(
+        ladder._scored(visual_hull(masks, cams).to_mesh(), gt)["f1"]
+    )
     # measured on this world (seed 9, a chair): hull 0.91, field 0.93, its bounding box 0.49
     box = ladder._scored(trimesh.creation.box(extents=gt.extents), gt)["f1"]
     assert box < 0.6
