@@ -83,7 +83,8 @@ def test_the_hull_and_the_field_from_the_true_cameras_recover_a_chair(tmp_path: 
     assert rungs["oracle"]["views"] == 5 and rungs["oracle"]["f1_all_views"] == pytest.approx(
         ladder._scored(visual_hull(masks, cams).to_mesh(), gt)["f1"]
     )
-    # measured on this world (seed 9, a chair): hull 0.91, field 0.93, its bounding box 0.49
+    # measured on this world (seed 9, a chair, no occluder): hull 0.88 from 5 views, 0.91 from 6, field 0.93, its
+    # bounding box 0.49
     box = ladder._scored(trimesh.creation.box(extents=gt.extents), gt)["f1"]
     assert box < 0.6
     assert inst.family == "chair"
