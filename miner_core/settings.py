@@ -107,6 +107,14 @@ class Settings(BaseSettings):
         "truth by `shapeminer bench --suite threshold` (best F0.5 of accepting shapes with F1 >= 0.5 on held-out "
         "worlds; benchmarks/threshold.md); the paper's 0.4 is on its own loss scale and accepts every shape here.",
     )
+    accept_max_disagreeing: float = Field(
+        1.0,
+        ge=0,
+        le=1,
+        description="A shape is accepted only when at most this share of its views disagree with the visual hull of "
+        "the others under its cameras (more than 20 % of the view's mask unexplained; a mixed cluster or wrong "
+        "cameras). 1 turns the check off.",
+    )
     camera_prior: str = Field(
         "upright",
         description="Camera initialisation from keypoints: upright (level cameras around a common up direction; "

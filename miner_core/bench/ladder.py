@@ -81,6 +81,20 @@ def _rotation_error(cameras: list[Camera], truth: list[Camera]) -> float:
     return float(rotation_errors(est, gt, allow_reflection=False).median_deg)
 
 
+def _agreement(masks: list[NDArray[np.bool_]], cams: list[Camera]) -> dict[str, Any]:
+    """The views' agreement under ``cams`` (:func:`~miner_core.recon.agreement.view_agreement`, the field's
+    bound): the share of views that disagree, the median unexplained share of a mask and each view's; empty under 3
+    views."""
+    from miner_core.recon.agreement import view_agreement
+    from miner_core.recon.optimize import object_radius
+
+    if len(masks) < 3:
+        return {}
+    ag = view_agreement(masks, cams, 1.4 * object_radius(masks, cams))
+    return {"views_disagreeing": ag.fraction_disagreeing, "unexplained_median": ag.median_unexplained,
+            "unexplained": [round(float(u), 4) for u in ag.unexplained]}  # fmt: skip
+
+
 def _field_rungs(
     masks: list[NDArray[np.bool_]], cams: list[Camera], gt: trimesh.Trimesh, unoccluded: list[bool] | None = None
 ) -> dict[str, Rung]:
@@ -101,7 +115,7 @@ def _field_rungs(
     res = reconstruct(masks, cams, frozen)
     fm = extract_mesh(res.field, masks, res.cameras)
     loss = reprojection_error(res.field, masks, res.cameras, fm.ious).cluster_loss
-    return {"oracle": oracle, "true_cameras": _scored(fm.mesh, gt, loss=loss)}
+    return {"oracle": oracle, "true_cameras": _scored(fm.mesh, gt, loss=loss, **_agreement(masks, cams))}
 
 
 def _oracle_keypoint_rung(scene: Scene, inst: Any, cams: list[Camera], gt: trimesh.Trimesh) -> Rung:
@@ -120,7 +134,7 @@ def _oracle_keypoint_rung(scene: Scene, inst: Any, cams: list[Camera], gt: trime
     fm = extract_mesh(res.field, ms, res.cameras)
     loss = reprojection_error(res.field, ms, res.cameras, fm.ious, loss=best.image_losses).cluster_loss
     rot = _rotation_error(res.cameras, [cams[k] for k in inp["keep"]])
-    return _scored(fm.mesh, gt, loss=loss, rotation_error_deg=rot)
+    return _scored(fm.mesh, gt, loss=loss, rotation_error_deg=rot, **_agreement(ms, res.cameras))
 
 
 def _cluster_folder(scene: Scene, files: list[str], dest: Path) -> Path:
@@ -151,7 +165,8 @@ def _copart_rung(scene: Scene, inst: Any, backbone: Any, folder: Path, gt: trime
     used = [s.file for s in out.report.images]
     est = [_camera(e, scene.size) for e in _cameras_json(out.cameras_json)]
     rot = _rotation_error(est, [truth[s] for s in used])
-    extra = {"loss": out.report.cluster.reprojection_loss, "rotation_error_deg": rot, "views_used": len(used)}
+    extra = {"loss": out.report.cluster.reprojection_loss, "rotation_error_deg": rot, "views_used": len(used),
+             **_agreement([read_mask(scene.root / "masks" / f"{s}.png") for s in used], est)}  # fmt: skip
     return _scored(mesh, gt, **extra)
 
 
@@ -188,8 +203,11 @@ def _mined_rungs(scene: Scene, backbone: str, tmp: Path) -> tuple[dict[int, Rung
     for c in score.clusters:
         ims = [im for im in manifest["images"] if im["cluster"] == c.cluster]
         shown = Counter(truth[im["file"]].instance for im in ims if truth[im["file"]].instance is not None)
+        posed = [im for im in ims if im["pose"] is not None]
+        agree = _agreement([read_mask(scene.root / "masks" / f"{Path(im['file']).stem}.png") for im in posed],
+                           [_camera(im["pose"], scene.size) for im in posed])  # fmt: skip
         clusters.append({"cluster": c.cluster, "images": c.size, "purity": round(c.purity, 3), "instance": c.instance,
-                         "instances_shown": len(shown), "f1": c.f1, "loss": c.reprojection_error})  # fmt: skip
+                         "instances_shown": len(shown), "f1": c.f1, "loss": c.reprojection_error, **agree})  # fmt: skip
         if c.instance is None or c.f1 is None or (c.instance in per and per[c.instance]["f1"] >= c.f1):
             continue
         mine = [im for im in ims if im["pose"] is not None and truth[im["file"]].instance == c.instance]
@@ -197,7 +215,8 @@ def _mined_rungs(scene: Scene, backbone: str, tmp: Path) -> tuple[dict[int, Rung
         rot = _rotation_error(est, [scene.camera(truth[im["file"]]) for im in mine]) if len(mine) >= 2 else None
         mesh = _aligned(c.mesh_path, scene, c.instance, score.transforms.get(c.cluster))
         per[c.instance] = {"f1": c.f1, "cd": c.cd, "loss": c.reprojection_error, "rotation_error_deg": rot,
-                           "purity": round(c.purity, 3), "instances_shown": len(shown), "mesh": mesh}  # fmt: skip
+                           "purity": round(c.purity, 3), "instances_shown": len(shown), "mesh": mesh,
+                           **agree}  # fmt: skip
     return per, clusters
 
 
@@ -290,6 +309,7 @@ def _summary(rows: list[dict[str, Any]], clusters: list[dict[str, Any]]) -> dict
         rot = [r[k]["rotation_error_deg"] for r in rows if r[k].get("rotation_error_deg") is not None]
         loss = [r[k]["loss"] for r in rows if r[k].get("loss") is not None]
         cd = [r[k]["cd"] for r in rows if r[k]["cd"] is not None]
+        dis = [r[k]["views_disagreeing"] for r in rows if r[k].get("views_disagreeing") is not None]
         out[k] = {
             "f1_mean": _stat(np.mean, f1),
             "f1_std": _stat(np.std, f1),
@@ -298,6 +318,7 @@ def _summary(rows: list[dict[str, Any]], clusters: list[dict[str, Any]]) -> dict
             "ratio_to_oracle_mean": _stat(np.mean, ratio),
             "rotation_error_median_deg": _stat(np.median, rot),
             "loss_median": _stat(np.median, loss),
+            "views_disagreeing_mean": _stat(np.mean, dis),
         }
     for b in LADDER_BACKBONES:
         mined = [c for c in clusters if c["backbone"] == b]

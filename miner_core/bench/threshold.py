@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from miner_core.bench.common import peak_rss_mib
-from miner_core.evaluation.run_scoring import accept_scores, choose_accept_threshold, score_manifest
+from miner_core.evaluation.run_scoring import accept_scores, choose_accept_threshold, detector_scores, score_manifest
 from miner_core.pipeline.mining import export_manifest, mine_sequential
 from miner_core.render.figures import plot_error_vs_f1
 from miner_core.settings import Settings
@@ -52,8 +52,27 @@ def threshold_rows(seeds: tuple[int, ...], tmp: Path, shapes: int = 8, views: in
             if c.f1 is not None and c.reprojection_error is not None:
                 rows.append({"seed": seed, "cluster": c.cluster, "size": c.size, "purity": round(c.purity, 3),
                              "family": c.family, "reprojection_loss": c.reprojection_error, "f1": c.f1,
-                             "backbone": used})  # fmt: skip
+                             "views_disagreeing": c.views_disagreeing, "backbone": used})  # fmt: skip
     return rows
+
+
+def _with_agreement(
+    rows: list[dict[str, Any]], threshold: float, good_f1: float, beta: float, limit: float | None = None
+) -> dict[str, Any]:
+    """Precision, recall, F-beta and mean F1 of the accepted shapes when the loss ``threshold`` is joined by
+    the views' agreement check at ``limit`` (default: the settings' ``accept_max_disagreeing``;
+    :func:`~miner_core.pipeline.mining.rejection_reason`)."""
+    from miner_core.pipeline.mining import rejection_reason
+
+    if limit is None:
+        limit = float(Settings.model_fields["accept_max_disagreeing"].default)
+    acc = np.array([rejection_reason(r["reprojection_loss"], r["views_disagreeing"], threshold, limit) is None
+                    for r in rows])  # fmt: skip
+    f1 = np.array([r["f1"] for r in rows])
+    p, r, f = detector_scores(acc, f1 >= good_f1, beta)
+    return {"accept_max_disagreeing": limit, "precision_with_agreement": p, "recall_with_agreement": r,
+            "f05_with_agreement": f,
+            "mean_f1_accepted_with_agreement": float(f1[acc].mean()) if acc.any() else None}  # fmt: skip
 
 
 def threshold_suite(out_dir: Path = Path("benchmarks")) -> dict[str, Any]:
@@ -64,6 +83,7 @@ def threshold_suite(out_dir: Path = Path("benchmarks")) -> dict[str, Any]:
     choice = choose_accept_threshold(losses, f1s)
     x, good = np.asarray(losses), np.asarray(f1s) >= choice.good_f1
     p4, r4, f4 = accept_scores(x, good, PAPER_THRESHOLD, choice.beta)
+    agreement = _with_agreement(rows, choice.threshold, choice.good_f1, choice.beta)
     picture = plot_error_vs_f1(losses, f1s, out_dir / "threshold.png",
                                {"chosen": choice.threshold, "paper": PAPER_THRESHOLD})  # fmt: skip
     return {
@@ -81,6 +101,7 @@ def threshold_suite(out_dir: Path = Path("benchmarks")) -> dict[str, Any]:
             "f05_at_0.4": f4,
             "mean_f1_accepted_at_chosen": float(np.mean(np.asarray(f1s)[x <= choice.threshold])),
             "mean_f1_all": float(np.mean(f1s)),
+            **agreement,
             "peak_rss_mib": round(peak_rss_mib(), 1),
         },
         "choice": choice.to_json(),

@@ -111,7 +111,8 @@ class Cluster(Base):
 
 
 class Shape(Base):
-    """The mesh mined from a cluster: object keys per format, scores, whether it is accepted, timings."""
+    """The mesh mined from a cluster: object keys per format, scores, whether it is accepted (and why not),
+    timings."""
 
     __tablename__ = "shapes"
     __table_args__ = (
@@ -126,6 +127,9 @@ class Shape(Base):
     reprojection_loss: Mapped[float] = mapped_column(Float)  # converged loss (the paper's filter)
     one_minus_iou: Mapped[float] = mapped_column(Float)
     accepted: Mapped[bool] = mapped_column(default=False)
+    # share of the views the hull of the others leaves unexplained (None: filed before the check, or < 3 views)
+    views_disagreeing: Mapped[float | None] = mapped_column(Float)
+    rejected_reason: Mapped[str | None] = mapped_column(String(200))  # why it is not accepted
     field_backend: Mapped[str] = mapped_column(String(20))
     timings: Mapped[dict[str, Any]] = mapped_column(default=dict)
     metrics: Mapped[dict[str, Any] | None] = mapped_column(JSON)  # against ground truth, when known

@@ -43,6 +43,7 @@ class ClusterScore:
     shape_id: int | None
     reprojection_error: float | None
     accepted: bool | None
+    views_disagreeing: float | None
     f1: float | None
     cd: float | None
     mesh_path: str | None
@@ -117,6 +118,7 @@ def score_manifest(
                 shape_id=shape["id"] if shape else None,
                 reprojection_error=shape["reprojection_error"] if shape else None,
                 accepted=shape["accepted"] if shape else None,
+                views_disagreeing=shape.get("views_disagreeing") if shape else None,
                 f1=f1,
                 cd=cd,
                 mesh_path=shape["mesh_path"] if shape else None,
@@ -167,7 +169,11 @@ class ThresholdChoice:
 
 def accept_scores(losses: np.ndarray, good: np.ndarray, threshold: float, beta: float) -> tuple[float, float, float]:
     """(precision, recall, F-beta) of accepting ``losses <= threshold`` as a detector of ``good``."""
-    acc = losses <= threshold
+    return detector_scores(losses <= threshold, good, beta)
+
+
+def detector_scores(acc: np.ndarray, good: np.ndarray, beta: float) -> tuple[float, float, float]:
+    """(precision, recall, F-beta) of the accepted ``acc`` (bool) as a detector of ``good`` (bool)."""
     tp = float(np.sum(acc & good))
     p = tp / acc.sum() if acc.any() else 1.0
     r = tp / good.sum() if good.any() else 1.0

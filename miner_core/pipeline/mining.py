@@ -8,7 +8,9 @@
    adjustment, meshing and reprojection error there.
 4. :func:`file_run` -- images, clusters, shapes and poses into the catalogue and the store, one cluster
    per transaction (:mod:`miner_core.catalogue.filing`); a shape is accepted when its converged
-   reprojection loss is at most ``accept_max_loss``.
+   reprojection loss is at most ``accept_max_loss`` and at most ``accept_max_disagreeing`` of its views
+   disagree with the hull of the others (:mod:`miner_core.recon.agreement`); otherwise the catalogue records
+   why (:func:`rejection_reason`).
 5. :func:`export_manifest` -- the run as the JSON manifest of docs/design.md.
 """
 
@@ -163,6 +165,7 @@ def file_run(
     accept_max_loss: float,
     prompt: str | None = None,
     settings: dict[str, Any] | None = None,
+    accept_max_disagreeing: float = 1.0,
 ) -> dict[str, Any]:
     """File the run (see the module docstring); ``results`` maps cluster id -> reconstruction outcome
     (``{"out": dir, "report": {...}}`` or ``{"error": reason}``). Returns the run summary."""
@@ -190,7 +193,7 @@ def file_run(
         if "report" in res:
             report = ClusterReport.model_validate(res["report"])  # a task's result: JSON again
             shape = shape_record(Path(res["out"]), report, {st: sha[f] for st, f in stem_to_file.items()},
-                                 accept_max_loss)  # fmt: skip
+                                 accept_max_loss, accept_max_disagreeing)  # fmt: skip
             shapes += 1
             accepted += int(shape.accepted)
         file_cluster(
@@ -232,9 +235,27 @@ def image_records(
     return recs, sha
 
 
-def shape_record(out: Path, report: ClusterReport, sha_of_stem: dict[str, str], accept_max_loss: float) -> ShapeRecord:
+def rejection_reason(
+    loss: float, views_disagreeing: float | None, accept_max_loss: float, accept_max_disagreeing: float
+) -> str | None:
+    """Why a shape with reprojection ``loss`` and ``views_disagreeing`` (share of its views; None when not
+    measured) is not accepted, or None when it is."""
+    if loss > accept_max_loss:
+        return f"reprojection loss {loss:.4g} above {accept_max_loss:g}"
+    if views_disagreeing is not None and views_disagreeing > accept_max_disagreeing:
+        return (
+            f"{views_disagreeing:.0%} of its views disagree with the hull of the others "
+            f"(at most {accept_max_disagreeing:.0%})"
+        )
+    return None
+
+
+def shape_record(
+    out: Path, report: ClusterReport, sha_of_stem: dict[str, str], accept_max_loss: float,
+    accept_max_disagreeing: float = 1.0,
+) -> ShapeRecord:  # fmt: skip
     """The catalogue row of a reconstructed cluster's shape from its outputs in ``out`` (mesh, cameras) and
-    its report; accepted when its reprojection loss is at most ``accept_max_loss``."""
+    its report; accepted unless :func:`rejection_reason` gives a reason, which the row keeps."""
     mesh = load_mesh(out / "mesh.ply")
     cams = json.loads((out / "cameras.json").read_text())["images"]
     poses = []
@@ -243,11 +264,14 @@ def shape_record(out: Path, report: ClusterReport, sha_of_stem: dict[str, str], 
         loss, miss = (score.reprojection_loss, score.one_minus_iou) if score else (None, None)
         poses.append(PoseRecord(sha_of_stem[e["file"]], e["R"], e["t"], e["K"], loss, miss))
     loss = report.cluster.reprojection_loss
+    reason = rejection_reason(loss, report.cluster.views_disagreeing, accept_max_loss, accept_max_disagreeing)
     return ShapeRecord(
         meshes={f: encode_mesh(mesh, f) for f in ("glb", "ply")},
         reprojection_loss=loss,
         one_minus_iou=report.cluster.one_minus_iou,
-        accepted=loss <= accept_max_loss,
+        accepted=reason is None,
+        views_disagreeing=report.cluster.views_disagreeing,
+        rejected_reason=reason,
         field_backend=report.field_backend,
         thumbnails=turntable_pngs(mesh, 128, 4),
         timings=report.timings_s.model_dump(),
@@ -337,7 +361,9 @@ def export_manifest(database_url: str, store_url: str, run_name: str, out: Path)
                     "mesh_path": str(path.resolve()),
                     "mesh_uri": f"{store_url.rstrip('/')}/{key}",
                     "reprojection_error": sh.reprojection_loss,
+                    "views_disagreeing": sh.views_disagreeing,
                     "accepted": sh.accepted,
+                    "rejected_reason": sh.rejected_reason,
                 }
             cl_rows.append(
                 {"id": c.label, "images": [i["id"] for i in img_rows if i["cluster"] == c.label], "shape": shape}
@@ -472,7 +498,8 @@ def _mine_stages(
               clusters=cluster_timings(results))  # fmt: skip
     track.begin("file", total=len(g["clusters"]), unit="clusters")
     summary = file_run(settings.database_url, settings.store_url, run_name, "folder", images_dir, g, results,
-                       settings.accept_max_loss, settings=settings.without_secrets())  # fmt: skip
+                       settings.accept_max_loss, settings=settings.without_secrets(),
+                       accept_max_disagreeing=settings.accept_max_disagreeing)  # fmt: skip
     track.end("file", done=len(g["clusters"]))
     return summary
 

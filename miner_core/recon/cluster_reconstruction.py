@@ -51,6 +51,7 @@ from miner_core.geometry.start import initialise_cameras
 from miner_core.geometry.upright import cheapest_twin, upright_twins
 from miner_core.io.images import IMAGE_EXTENSIONS, image_size, list_images, read_mask
 from miner_core.io.meshes import save_mesh
+from miner_core.recon.agreement import ViewAgreement, view_agreement
 from miner_core.recon.mesh import FieldMesh, extract_mesh
 from miner_core.recon.optimize import ReconConfig, ReconResult, reconstruct
 from miner_core.recon.pose_search import pose_search_report, search_poses
@@ -149,6 +150,7 @@ class ScoredShape:
     cameras: list[Camera]
     field_mesh: FieldMesh
     error: ReprojectionError
+    agreement: ViewAgreement | None = None
 
 
 def _read_json(path: Path) -> dict[str, Any]:
@@ -396,18 +398,20 @@ def optimise(
 
 
 def mesh_and_score(opt: Optimised, frame: WorkingFrame, centre: NDArray[np.float64] | None) -> ScoredShape:
-    """The field's mesh and its reprojection error; the mesh and cameras moved back into the frame of the
-    given cameras (``centre``) and each image's own pixel frame."""
+    """The field's mesh, its reprojection error and the views' agreement under the final cameras (from 3
+    views; :mod:`miner_core.recon.agreement`); the mesh and cameras moved back into the frame of the given
+    cameras (``centre``) and each image's own pixel frame."""
     res = opt.result
     fm = extract_mesh(res.field, frame.masks, res.cameras)
     err = reprojection_error(res.field, frame.masks, res.cameras, fm.ious, loss=opt.image_losses)
+    agree = view_agreement(frame.masks, res.cameras, res.field.bound) if len(res.cameras) >= 3 else None
     mesh, out_cams = fm.mesh, res.cameras
     if centre is not None:
         mesh = mesh.copy()
         mesh.apply_translation(centre)
         out_cams = shift_cameras(res.cameras, -centre)
     out_cams = [rescale_camera(c, frame.full_width, frame.full_height) for c in out_cams]
-    return ScoredShape(mesh, out_cams, fm, err)
+    return ScoredShape(mesh, out_cams, fm, err, agree)
 
 
 def write_outputs(out: Path, stems: list[str], shape: ScoredShape, report: ClusterReport) -> ClusterOutputs:
@@ -461,17 +465,19 @@ def reconstruct_cluster(
     opt = optimise(start, frame, cfg, inputs.stems, progress)
     t1 = time.perf_counter()
     shape = mesh_and_score(opt, frame, start.centre)
-    err = shape.error
+    err, agree = shape.error, shape.agreement
+    unexplained = [None] * len(inputs.stems) if agree is None else [float(u) for u in agree.unexplained]
     report = ClusterReport(
         images=[
-            ImageScore(file=s, reprojection_loss=float(lo), one_minus_iou=float(oi))
-            for s, lo, oi in zip(inputs.stems, err.loss, err.one_minus_iou, strict=True)
+            ImageScore(file=s, reprojection_loss=float(lo), one_minus_iou=float(oi), unexplained=u)
+            for s, lo, oi, u in zip(inputs.stems, err.loss, err.one_minus_iou, unexplained, strict=True)
         ],
         cluster=ClusterScore(
             reprojection_loss=err.cluster_loss,
             one_minus_iou=err.cluster_one_minus_iou,
             mesh_level=shape.field_mesh.level,
             faces=len(shape.field_mesh.mesh.faces),
+            views_disagreeing=None if agree is None else agree.fraction_disagreeing,
         ),
         init=start.init,
         timings_s=Timings(init=t_init, optimise=opt.result.seconds, mesh_and_score=time.perf_counter() - t1),

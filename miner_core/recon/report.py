@@ -19,20 +19,25 @@ class _Model(BaseModel):
 
 
 class ImageScore(_Model):
-    """One image of the cluster: its reprojection loss and 1 - IoU."""
+    """One image of the cluster: its reprojection loss, 1 - IoU and the share of its mask that the hull of
+    the other views leaves unexplained (:mod:`miner_core.recon.agreement`; None under 3 views and in the
+    reports written before it)."""
 
     file: str
     reprojection_loss: float
     one_minus_iou: float
+    unexplained: float | None = None
 
 
 class ClusterScore(_Model):
-    """The cluster's scores (means over its images) and its mesh."""
+    """The cluster's scores (means over its images), its mesh and the share of its views that disagree
+    with the others (``unexplained`` above :data:`~miner_core.recon.agreement.DISAGREE_AT`)."""
 
     reprojection_loss: float
     one_minus_iou: float
     mesh_level: float
     faces: int
+    views_disagreeing: float | None = None
 
 
 class LeftOut(_Model):

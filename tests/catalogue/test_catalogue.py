@@ -66,8 +66,10 @@ def records(n: int = 4, seed: int = 0) -> tuple[list[ImageRecord], ClusterRecord
         meshes={"glb": b"glb-bytes-%d" % seed, "ply": b"ply-bytes-%d" % seed},
         reprojection_loss=0.05,
         one_minus_iou=0.12,
-        accepted=True,
+        accepted=False,
         field_backend="grid",
+        views_disagreeing=0.6,
+        rejected_reason="60% of its views disagree with the hull of the others (at most 40%)",
         thumbnails=[b"png-%d" % seed],
         poses=poses,
     )
@@ -142,6 +144,8 @@ class TestFiling:
             assert np.array_equal(np.array(pose.t), np.array(cl.shape.poses[2].t))
             shape = s.scalars(select(Shape)).one()
             assert store.get(shape.mesh_keys["glb"]) == b"glb-bytes-0"
+            assert (shape.accepted, shape.views_disagreeing) == (False, 0.6)
+            assert shape.rejected_reason == cl.shape.rejected_reason
 
     def test_cluster_of_unfiled_images_is_refused_before_any_row(self, tmp_path: Path) -> None:
         factory = open_catalogue(f"sqlite:///{tmp_path}/c.db")

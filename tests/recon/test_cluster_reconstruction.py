@@ -53,6 +53,8 @@ def test_cli_with_cameras(small_world: Scene, tmp_path: Path) -> None:
     rep = json.loads((out / "report.json").read_text())
     assert len(rep["images"]) == 6 and rep["init"]["source"] == "cameras"
     assert 0 <= rep["cluster"]["one_minus_iou"] < 0.3
+    # the true cameras of one object: every view is explained by the hull of the others
+    assert rep["cluster"]["views_disagreeing"] == 0.0 and max(i["unexplained"] for i in rep["images"]) < 0.1
     cj = json.loads((out / "cameras.json").read_text())
     np.testing.assert_allclose(cj["images"][0]["R"], small_world.images_of(0)[0].R, atol=1e-5)  # frozen
     assert len(load_mesh(out / "mesh.glb").faces) > 0

@@ -1,0 +1,27 @@
+"""The acceptance rule of a mined shape: the reprojection loss, then the views' agreement, each reason named."""
+
+from __future__ import annotations
+
+import pytest
+
+from miner_core.pipeline.mining import rejection_reason
+
+
+def test_a_shape_within_both_limits_is_accepted() -> None:
+    assert rejection_reason(0.05, 0.2, accept_max_loss=0.0677, accept_max_disagreeing=0.3) is None
+    assert rejection_reason(0.0677, 0.3, accept_max_loss=0.0677, accept_max_disagreeing=0.3) is None  # inclusive
+
+
+def test_a_loose_loss_is_named_first() -> None:
+    reason = rejection_reason(0.08, 0.9, accept_max_loss=0.0677, accept_max_disagreeing=0.3)
+    assert reason == "reprojection loss 0.08 above 0.0677"
+
+
+def test_views_that_disagree_reject_a_shape_of_low_loss() -> None:
+    reason = rejection_reason(0.01, 0.5, accept_max_loss=0.0677, accept_max_disagreeing=0.3)
+    assert reason == "50% of its views disagree with the hull of the others (at most 30%)"
+
+
+@pytest.mark.parametrize("disagreeing", [None, 1.0])
+def test_no_measure_or_the_check_off_accepts_on_the_loss_alone(disagreeing: float | None) -> None:
+    assert rejection_reason(0.01, disagreeing, accept_max_loss=0.0677, accept_max_disagreeing=1.0) is None
