@@ -91,8 +91,9 @@ def shape_detail(factory: sessionmaker[Session], shape_id: int) -> dict[str, Any
     # Core column selects, not ORM entities: the service's hottest read, and the rows are only read
     with factory() as s:
         row = s.execute(
-            select(Shape.id, Shape.reprojection_loss, Shape.one_minus_iou, Shape.accepted, Shape.field_backend,
-                   Shape.mesh_keys, Shape.thumbnail_keys, Shape.timings, Shape.metrics, Shape.created_at,
+            select(Shape.id, Shape.reprojection_loss, Shape.one_minus_iou, Shape.accepted, Shape.views_disagreeing,
+                   Shape.rejected_reason, Shape.field_backend, Shape.mesh_keys, Shape.thumbnail_keys, Shape.timings,
+                   Shape.metrics, Shape.created_at,
                    Cluster.id, Cluster.label, Cluster.threshold, Cluster.size, Run.name, Run.prompt)
             .join(Cluster, Shape.cluster_id == Cluster.id)
             .join(Run, Cluster.run_id == Run.id)
@@ -100,7 +101,7 @@ def shape_detail(factory: sessionmaker[Session], shape_id: int) -> dict[str, Any
         ).first()  # fmt: skip
         if row is None:
             raise InputError(f"shape {shape_id}", "no such shape in the catalogue")
-        (sid, loss, miou, accepted, backend, mesh_keys, thumbs, timings, metrics, created,
+        (sid, loss, miou, accepted, disagreeing, reason, backend, mesh_keys, thumbs, timings, metrics, created,
          cl_id, cl_label, cl_threshold, cl_size, run_name, run_prompt) = row  # fmt: skip
         poses = s.execute(
             select(Pose.R, Pose.t, Pose.K, Pose.reprojection_loss, Pose.one_minus_iou, Image.source, Image.id,
@@ -123,6 +124,8 @@ def shape_detail(factory: sessionmaker[Session], shape_id: int) -> dict[str, Any
             "reprojection_loss": loss,
             "one_minus_iou": miou,
             "accepted": accepted,
+            "views_disagreeing": disagreeing,
+            "rejected_reason": reason,
             "field_backend": backend,
             "mesh_keys": mesh_keys,
             "thumbnail_keys": thumbs,

@@ -147,6 +147,7 @@ def shape_view(ctx: ServiceContext, shape_id: int) -> dict[str, Any]:
         "id": d["id"], "run": d["run"], "prompt": d["prompt"],
         "cluster": {**cl, "url": f"/api/clusters/{cl['id']}"},
         "reprojection_loss": d["reprojection_loss"], "one_minus_iou": d["one_minus_iou"], "accepted": d["accepted"],
+        "views_disagreeing": d["views_disagreeing"], "rejected_reason": d["rejected_reason"],
         "field_backend": d["field_backend"], "formats": formats, "mesh_keys": d["mesh_keys"],
         "mesh_urls": {f: f"/api/shapes/{shape_id}/mesh.{f}" for f in formats},
         "thumbnail_urls": [f"/api/shapes/{shape_id}/thumbnails/{k}.png" for k in range(len(d["thumbnail_keys"]))],

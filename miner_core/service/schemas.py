@@ -116,6 +116,10 @@ class ShapeDetail(BaseModel):
     reprojection_loss: float
     one_minus_iou: float
     accepted: bool
+    views_disagreeing: float | None = Field(
+        description="Share of the views that the visual hull of the others cannot explain (null: not measured)."
+    )
+    rejected_reason: str | None = Field(description="Why the shape is not accepted (null when accepted).")
     field_backend: str
     formats: list[str]
     mesh_keys: dict[str, str] = Field(description="Store keys by format (content-addressed).")

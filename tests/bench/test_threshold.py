@@ -27,4 +27,5 @@ def test_the_agreement_check_joins_the_loss_threshold() -> None:
     assert out["f05_with_agreement"] == pytest.approx(1.25 * 0.5 / 3 / (0.25 * 0.5 + 1 / 3))
     assert out["mean_f1_accepted_with_agreement"] == pytest.approx(0.55)
     off = _with_agreement(rows, threshold=0.1, good_f1=0.5, beta=0.5, limit=1.0)
-    assert off["precision_with_agreement"] == pytest.approx(0.5) and off["recall_with_agreement"] == pytest.approx(2 / 3)
+    assert off["precision_with_agreement"] == pytest.approx(0.5)
+    assert off["recall_with_agreement"] == pytest.approx(2 / 3)

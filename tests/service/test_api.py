@@ -103,9 +103,11 @@ def test_injection_strings_are_plain_text(client: TestClient, mined: Mined, evil
 
 def test_shape_detail_matches_the_rows(client: TestClient, mined: Mined) -> None:
     r = rows(mined)
+    assert all(sh.views_disagreeing is not None for sh in r["shapes"])  # every mined shape is checked
     for sh in r["shapes"]:
         d = client.get(f"/api/shapes/{sh.id}").json()
         assert d["reprojection_loss"] == sh.reprojection_loss and d["accepted"] == sh.accepted
+        assert d["views_disagreeing"] == sh.views_disagreeing and d["rejected_reason"] == sh.rejected_reason
         cl = next(c for c in r["clusters"] if c.id == sh.cluster_id)
         assert d["cluster"]["id"] == cl.id and d["cluster"]["size"] == cl.size and d["cluster"]["label"] == cl.label
         poses = {p.image_id: p for p in r["poses"] if p.shape_id == sh.id}
