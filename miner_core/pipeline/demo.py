@@ -7,7 +7,8 @@ Prefect: the world, the scoring and the pictures).
 3. :func:`demo_report` -- NMI and per-shape F1 against the truth (:mod:`miner_core.evaluation.run_scoring`) and three
    pictures: ``clusters.png`` (a contact sheet per cluster, each image labelled with its true instance),
    ``error_vs_f1.png`` (the paper's filtering figure, with the acceptance threshold) and
-   ``turntables.png`` (per shape: the true mesh, then the mined mesh turning, with its scores).
+   ``turntables.png`` (per shape: the true mesh, then the mined mesh turning, with its scores, then the
+   first :data:`REPROJECTED` images of its cluster with the mesh's silhouette under their estimated cameras).
 """
 
 from __future__ import annotations
@@ -19,6 +20,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import trimesh
+from numpy.typing import NDArray
 from PIL import Image
 from scipy.spatial.transform import Rotation
 
@@ -28,6 +31,9 @@ from miner_core.io.meshes import load_mesh
 from miner_core.render.figures import label, plot_error_vs_f1, render_mesh_views, save_grid
 from miner_core.synthetic.scene import Scene, load_scene
 from miner_core.synthetic.world import SynthConfig, generate_world
+
+REPROJECTED = 3
+"""Images per shape in ``turntables.png`` with the reprojected silhouette."""
 
 
 def perturb_cameras(cameras: list[Camera], rng: np.random.Generator, rotation_deg: float, focal: float) -> list[Camera]:
@@ -71,6 +77,23 @@ class DemoReport:
     error_picture: Path
     turntables_picture: Path
     summary_json: Path
+
+
+def reprojections(
+    manifest: dict[str, Any], cluster: int, mesh: trimesh.Trimesh, images_dir: Path, count: int = REPROJECTED
+) -> list[NDArray[np.uint8]]:
+    """The first ``count`` posed images of ``cluster`` in ``manifest`` (files under ``images_dir``) with the
+    silhouette of its mined ``mesh`` (the mesh's own frame, as the poses) drawn over them."""
+    from miner_core.render.overlay import overlay
+
+    posed = sorted((im for im in manifest["images"] if im["cluster"] == cluster and im["pose"] is not None),
+                   key=lambda im: im["file"])[:count]  # fmt: skip
+    out = []
+    for im in posed:
+        rgb = np.asarray(Image.open(images_dir / im["file"]).convert("RGB"))
+        p = im["pose"]
+        out.append(label(overlay(rgb, mesh, p["R"], p["t"], p["K"]), "reprojected"))
+    return out
 
 
 def demo_report(
@@ -118,7 +141,7 @@ def demo_report(
         verdict = "accepted" if c.accepted else "rejected"
         tiles[1] = label(np.ascontiguousarray(tiles[1]), f"c{c.cluster} F1 {c.f1:.2f}")
         tiles[2] = label(np.ascontiguousarray(tiles[2]), f"err {c.reprojection_error:.3f} {verdict}")
-        turn.append(tiles)
+        turn.append(tiles + reprojections(manifest, c.cluster, load_mesh(c.mesh_path), scene.root / "images"))
     turntables_picture = save_grid(turn or [[np.zeros((size, size, 3), np.uint8)]], out_dir / "turntables.png")
 
     summary = out_dir / "summary.json"

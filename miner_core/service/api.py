@@ -25,6 +25,7 @@ from miner_core.errors import InputError, ShapeMinerError
 from miner_core.io import meshes as mesh_io
 from miner_core.io.meshes import decode_mesh
 from miner_core.pipeline.run_names import default_run_name
+from miner_core.render.overlay import overlay_png
 from miner_core.service.auth import require_writer
 from miner_core.service.context import ServiceContext, get_ctx
 from miner_core.service.launcher import (
@@ -36,7 +37,6 @@ from miner_core.service.launcher import (
     confine_folder,
     run_root_list,
 )
-from miner_core.service.overlay import overlay_png
 from miner_core.service.redact import (
     plain_text,
     public_reason,
