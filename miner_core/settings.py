@@ -113,7 +113,8 @@ class Settings(BaseSettings):
         le=1,
         description="A shape is accepted only when at most this share of its views disagree with the visual hull of "
         "the others under its cameras (more than 20 % of the view's mask unexplained; a mixed cluster or wrong "
-        "cameras). 1 turns the check off.",
+        "cameras). 1 turns the check off, the default: on the ladder's worlds no limit beats the loss alone "
+        "(benchmarks/profiles/agreement-choice.md).",
     )
     camera_prior: str = Field(
         "upright",
