@@ -118,8 +118,11 @@ def _field_rungs(
     return {"oracle": oracle, "true_cameras": _scored(fm.mesh, gt, loss=loss, **_agreement(masks, cams))}
 
 
-def _oracle_keypoint_rung(scene: Scene, inst: Any, cams: list[Camera], gt: trimesh.Trimesh) -> Rung:
-    """Rung 3: cameras from the corrupted oracle keypoints, the pose search and bundle adjustment."""
+def _oracle_keypoint_rung(
+    scene: Scene, inst: Any, cams: list[Camera], gt: trimesh.Trimesh, cfg: Any = None
+) -> Rung:
+    """Rung 3: cameras from the corrupted oracle keypoints, the pose search and bundle adjustment (``cfg``:
+    a :class:`~miner_core.recon.optimize.ReconConfig`, the defaults when None)."""
     from miner_core.recon.mesh import extract_mesh
     from miner_core.recon.optimize import ReconConfig
     from miner_core.recon.pose_search import search_poses
@@ -129,7 +132,7 @@ def _oracle_keypoint_rung(scene: Scene, inst: Any, cams: list[Camera], gt: trime
     if "error" in inp:
         return {**_scored(None, gt), "error": inp["error"]}
     ms = inp["masks"]
-    best = search_poses(ms, inp["twins"], inp["W"], inp["fact"].inliers, ReconConfig()).best
+    best = search_poses(ms, inp["twins"], inp["W"], inp["fact"].inliers, cfg or ReconConfig()).best
     res = best.result
     fm = extract_mesh(res.field, ms, res.cameras)
     loss = reprojection_error(res.field, ms, res.cameras, fm.ious, loss=best.image_losses).cluster_loss

@@ -73,6 +73,9 @@ class SilhouetteCoherence:
         resolution: voxels per side.
         margin: the cube's half-side in object radii.
         tolerance_px: dilation of the silhouettes used for carving, pixels (see :func:`carving_tolerance_px`).
+        misses: the share of the other views (rounded down) that may put a voxel outside their silhouette
+            before it is carved (0: every view carves, the hull of the module docstring; above 0 one
+            occluded or cut mask does not carve what the rest see).
     """
 
     def __init__(
@@ -82,9 +85,11 @@ class SilhouetteCoherence:
         resolution: int = 48,
         margin: float = 1.3,
         tolerance_px: int = 3,
+        misses: float = 0.0,
     ) -> None:
         if len(masks) != len(cameras):
             raise ValueError(f"{len(masks)} masks for {len(cameras)} cameras")
+        self.allowed = int(np.floor(misses * (len(masks) - 1)))
         B = margin * object_radius(masks, cameras)
         ax = (np.arange(resolution) + 0.5) / resolution * 2 * B - B
         self.points: F64 = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), axis=-1).reshape(-1, 3)
@@ -157,8 +162,18 @@ class SilhouetteCoherence:
             self._stacks[pad] = np.concatenate([np.pad(m, ((pad, pad), (0, 0))) for m in self._masks_u8])
         return self._stacks[pad]
 
+    def _kept(self, keeps: Sequence[NDArray[np.bool_]], extra: NDArray[np.bool_] | None = None) -> NDArray[np.bool_]:
+        """(V,) voxels carved by at most :attr:`allowed` of the views whose ``keeps`` are given (and ``extra``)."""
+        if self.allowed == 0:
+            kept = np.logical_and.reduce(keeps) if keeps else np.ones(len(self.points), dtype=bool)
+            return kept if extra is None else kept & extra
+        carved = np.zeros(len(self.points), dtype=np.int16)
+        for k in keeps if extra is None else [*keeps, extra]:
+            carved += ~k
+        return np.asarray(carved <= self.allowed)
+
     def _score(self, views: Sequence[_View]) -> F64:
-        return self._cover(views, np.flatnonzero(np.logical_and.reduce([v.keep for v in views])))
+        return self._cover(views, np.flatnonzero(self._kept([v.keep for v in views])))
 
     def view_scores(self) -> F64:
         """(F,) fraction of each view's silhouette covered by the hull's splat."""
@@ -178,12 +193,19 @@ class SilhouetteCoherence:
         """The score with view ``k``'s data replaced by each of ``views`` (from :meth:`project`), not
         committed: :meth:`trial` of each, sharing the carving by the other views."""
         others = [v.keep for j, v in enumerate(self._views) if j != k]
-        rest = np.logical_and.reduce(others) if others else np.ones(len(self.points), dtype=bool)
         trial = list(self._views)
         out = []
-        for v in views:
+        if self.allowed == 0:
+            rest = self._kept(others)
+            kept = (rest & v.keep for v in views)
+        else:
+            carved = np.zeros(len(self.points), dtype=np.int16)
+            for keep in others:
+                carved += ~keep
+            kept = (carved + ~v.keep <= self.allowed for v in views)
+        for v, occupied in zip(views, kept, strict=True):
             trial[k] = v
-            out.append(float(self._cover(trial, np.flatnonzero(rest & v.keep)).mean()))
+            out.append(float(self._cover(trial, np.flatnonzero(occupied)).mean()))
         return out
 
     def set_camera(self, k: int, cam: Camera, view: _View | None = None) -> None:
@@ -249,6 +271,7 @@ def select_poses(
     loss_scale_px: float = 2.0,
     min_gain: float = 1e-3,
     start: Sequence[Camera] | None = None,
+    misses: float = 0.0,
 ) -> PoseSelection:
     """Choose each view's level camera among its keypoint hypotheses by silhouette coherence (see the
     module docstring).
@@ -265,6 +288,7 @@ def select_poses(
         min_gain: the least rise of the coherence that moves a view (below it, voxelisation noise).
         start: the cameras the ascent starts from (default ``init``'s), e.g. bundle-adjusted ones in the
             frame of ``init``; the hypotheses still come from ``init``'s points and up direction.
+        misses: the coherence's carving tolerance in views (:class:`SilhouetteCoherence`).
     """
     t0 = time.perf_counter()
     R0 = np.stack([c.R for c in init.cameras])
@@ -273,7 +297,7 @@ def select_poses(
         raise ValueError("select_poses needs level cameras (initialise them with prior='upright')")
     tol = carving_tolerance_px(masks, tolerance)
     base = list(start) if start is not None else list(init.cameras)
-    coh = SilhouetteCoherence(masks, base, resolution=resolution, tolerance_px=tol)
+    coh = SilhouetteCoherence(masks, base, resolution=resolution, tolerance_px=tol, misses=misses)
     before = coh.score()
     grid = sphere_directions(directions)
     obs_all = W.reshape(-1, 2, W.shape[1]).transpose(0, 2, 1)  # (F, P, 2)

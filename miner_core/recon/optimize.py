@@ -61,6 +61,9 @@ class ReconConfig:
             the end and the lowest converged loss is kept).
         race_margin: at the race point, the starts whose training loss is within this fraction of the
             lowest go on too (near ties are settled by the converged loss).
+        coherence_misses: the pose search's silhouette coherence forgives this share of the other views
+            carving a voxel (:class:`~miner_core.recon.coherence.SilhouetteCoherence`; 0, the default: every
+            view carves).
         seed: seed of ray sampling and jitter.
         device: torch device ("cpu", "cuda", "auto").
     """
@@ -84,6 +87,7 @@ class ReconConfig:
     anneal_fraction: float = 0.2
     race_fraction: float = 0.25
     race_margin: float = 0.05
+    coherence_misses: float = 0.0
     seed: int = 0
     device: str = "auto"
 
@@ -101,6 +105,10 @@ class ReconConfig:
             raise InputError("reconstruction settings", "iters >= 1, rays >= 2 and samples >= 2 are required")
         if not 0 < self.race_fraction <= 1:
             raise InputError("reconstruction settings", f"race_fraction must be in (0, 1], got {self.race_fraction}")
+        if not 0 <= self.coherence_misses < 1:
+            raise InputError(
+                "reconstruction settings", f"coherence_misses must be in [0, 1), got {self.coherence_misses}"
+            )
         if self.race_margin < 0:
             raise InputError("reconstruction settings", f"race_margin must be >= 0, got {self.race_margin}")
 

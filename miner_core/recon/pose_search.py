@@ -96,7 +96,7 @@ def search_poses(
     if not twins:
         raise ValueError("no camera twins")
     t0 = time.perf_counter()
-    selections = [select_poses(masks, tw, W, inliers) for tw in twins]
+    selections = [select_poses(masks, tw, W, inliers, misses=cfg.coherence_misses) for tw in twins]
     k = int(np.argmax([s.coherence_after for s in selections]))  # the first of equal scores
     init, selection = twins[k], selections[k]
     coherence = {
@@ -118,7 +118,7 @@ def search_poses(
     done = 2 * cfg.iters
     history: list[SearchRound] = []
     for r in range(rounds):
-        again = select_poses(masks, init, W, inliers, start=best.result.cameras)
+        again = select_poses(masks, init, W, inliers, start=best.result.cameras, misses=cfg.coherence_misses)
         if not again.changed:
             history.append(SearchRound(again, None, False))
             break

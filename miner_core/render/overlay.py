@@ -46,7 +46,7 @@ def overlay_png(
     arr = cv2.imdecode(np.frombuffer(image_bytes, np.uint8), cv2.IMREAD_COLOR)
     if arr is None:
         raise InputError("image", "not decodable")
-    out8 = overlay(arr, mesh, R, t, K, color[::-1])  # OpenCV's BGR
+    out8 = overlay(np.asarray(arr, dtype=np.uint8), mesh, R, t, K, color[::-1])  # OpenCV's BGR
     ok, buf = cv2.imencode(".png", out8)
     if not ok:
         raise RuntimeError("PNG encoding failed")

@@ -201,10 +201,10 @@ def _dilate_diamond(mask: np.ndarray, r: int) -> np.ndarray:
     return binary_dilation(mask, iterations=r) if r > 0 else mask.copy()
 
 
-def _naive_score(coh: SilhouetteCoherence, views: list[tuple[np.ndarray, np.ndarray, int]]) -> float:
-    """Reference score: carve by every view, splat the kept centres into each view, dilate by the view's
-    radius and count the silhouette pixels covered."""
-    occ = np.logical_and.reduce([keep for keep, _, _ in views])
+def _naive_score(coh: SilhouetteCoherence, views: list[tuple[np.ndarray, np.ndarray, int]], allowed: int = 0) -> float:
+    """Reference score: carve by every view (a voxel survives at most ``allowed`` carvings), splat the kept
+    centres into each view, dilate by the view's radius and count the silhouette pixels covered."""
+    occ = np.sum([~keep for keep, _, _ in views], axis=0) <= allowed
     cover = []
     for (_, pix, r), m in zip(views, coh.masks, strict=True):
         img = np.zeros(coh.height * coh.width, dtype=bool)
@@ -238,3 +238,34 @@ def test_coherence_trials_match_a_naive_reference() -> None:
     want = [_naive_score(coh, [*ref[:k], _naive_view(coh, k, h), *ref[k + 1 :]]) for h in hyps]
     np.testing.assert_allclose(got, want, atol=1e-12)
     assert got[0] == coh.trial(k, hyps[0])[0]
+
+
+def test_tolerant_coherence_matches_the_naive_reference_and_forgives_an_occluded_mask() -> None:
+    """``misses``: a voxel survives one carving view in five (floor(0.25 x 4) = 1), the trials against the
+    reference; one mask with half the object hidden carves the strict hull, so the other views' coverage
+    drops, and the tolerant hull gives it back."""
+    mesh = l_shape()
+    cams = level_cameras(UP, 5, seed=4, size=64, dist=2.2)
+    masks = [silhouette(mesh.vertices, mesh.faces, c) for c in cams]
+    coh = SilhouetteCoherence(masks, cams, resolution=14, tolerance_px=1, misses=0.25)
+    assert coh.allowed == 1
+    ref = [_naive_view(coh, k, c) for k, c in enumerate(cams)]
+    assert coh.score() == pytest.approx(_naive_score(coh, ref, allowed=1), abs=1e-12)
+    k = 2
+    hyps = []
+    for deg in (15.0, 40.0, 120.0):
+        R, t = look_at(Rotation.from_rotvec(np.radians(deg) * UP).apply(cams[k].center), np.zeros(3), UP)
+        hyps.append(Camera(R=R, t=t, K=cams[k].K, width=64, height=64))
+    got = coh.trials(k, [coh.project(k, h) for h in hyps])
+    want = [_naive_score(coh, [*ref[:k], _naive_view(coh, k, h), *ref[k + 1 :]], allowed=1) for h in hyps]
+    np.testing.assert_allclose(got, want, atol=1e-12)
+
+    occluded = [m.copy() for m in masks]
+    cols = np.flatnonzero(occluded[0].any(0))
+    occluded[0][:, cols[len(cols) // 2] :] = False  # an occluder hides the right half of view 0's object
+    whole = SilhouetteCoherence(masks, cams, resolution=32, tolerance_px=1).view_scores()[1:]
+    strict = SilhouetteCoherence(occluded, cams, resolution=32, tolerance_px=1).view_scores()[1:]
+    tolerant = SilhouetteCoherence(occluded, cams, resolution=32, tolerance_px=1, misses=0.25).view_scores()[1:]
+    # measured: whole 1.0 everywhere, strict 0.43-0.68 for the other views, tolerant 1.0
+    assert whole.min() == 1.0 and strict.mean() < 0.75  # the occluded mask carves what the others see
+    assert tolerant.min() > 0.99
