@@ -162,15 +162,18 @@ class SilhouetteCoherence:
             self._stacks[pad] = np.concatenate([np.pad(m, ((pad, pad), (0, 0))) for m in self._masks_u8])
         return self._stacks[pad]
 
-    def _kept(self, keeps: Sequence[NDArray[np.bool_]], extra: NDArray[np.bool_] | None = None) -> NDArray[np.bool_]:
-        """(V,) voxels carved by at most :attr:`allowed` of the views whose ``keeps`` are given (and ``extra``)."""
-        if self.allowed == 0:
-            kept = np.logical_and.reduce(keeps) if keeps else np.ones(len(self.points), dtype=bool)
-            return kept if extra is None else kept & extra
+    def _carved(self, keeps: Sequence[NDArray[np.bool_]]) -> NDArray[np.int16]:
+        """(V,) how many of the views whose ``keeps`` are given carve each voxel."""
         carved = np.zeros(len(self.points), dtype=np.int16)
-        for k in keeps if extra is None else [*keeps, extra]:
-            carved += ~k
-        return np.asarray(carved <= self.allowed)
+        for keep in keeps:
+            carved += ~keep
+        return carved
+
+    def _kept(self, keeps: Sequence[NDArray[np.bool_]]) -> NDArray[np.bool_]:
+        """(V,) voxels carved by at most :attr:`allowed` of the views whose ``keeps`` are given."""
+        if self.allowed == 0:
+            return np.logical_and.reduce(keeps) if keeps else np.ones(len(self.points), dtype=bool)
+        return np.asarray(self._carved(keeps) <= self.allowed)
 
     def _score(self, views: Sequence[_View]) -> F64:
         return self._cover(views, np.flatnonzero(self._kept([v.keep for v in views])))
@@ -199,9 +202,7 @@ class SilhouetteCoherence:
             rest = self._kept(others)
             kept = (rest & v.keep for v in views)
         else:
-            carved = np.zeros(len(self.points), dtype=np.int16)
-            for keep in others:
-                carved += ~keep
+            carved = self._carved(others)
             kept = (carved + ~v.keep <= self.allowed for v in views)
         for v, occupied in zip(views, kept, strict=True):
             trial[k] = v
