@@ -215,6 +215,15 @@ def _naive_score(coh: SilhouetteCoherence, views: list[tuple[np.ndarray, np.ndar
     return float(np.mean(cover))
 
 
+def _turned(cam: Camera, degrees: tuple[float, ...]) -> list[Camera]:
+    """``cam`` moved about the up axis by each of ``degrees``, still looking at the origin (wrong hypotheses)."""
+    out = []
+    for deg in degrees:
+        R, t = look_at(Rotation.from_rotvec(np.radians(deg) * UP).apply(cam.center), np.zeros(3), UP)
+        out.append(Camera(R=R, t=t, K=cam.K, width=cam.width, height=cam.height))
+    return out
+
+
 def test_coherence_trials_match_a_naive_reference() -> None:
     """The vectorised projection and the batched trials (carving by the other views shared) against a
     per-voxel projection and a from-scratch score, on a coarse grid so the reference stays quick."""
@@ -230,10 +239,7 @@ def test_coherence_trials_match_a_naive_reference() -> None:
         assert v.radius_px == r
     assert coh.score() == pytest.approx(_naive_score(coh, ref), abs=1e-12)
     k = 2
-    hyps = []
-    for deg in (15.0, 40.0, 120.0):
-        R, t = look_at(Rotation.from_rotvec(np.radians(deg) * UP).apply(cams[k].center), np.zeros(3), UP)
-        hyps.append(Camera(R=R, t=t, K=cams[k].K, width=64, height=64))
+    hyps = _turned(cams[k], (15.0, 40.0, 120.0))
     got = coh.trials(k, [coh.project(k, h) for h in hyps])
     want = [_naive_score(coh, [*ref[:k], _naive_view(coh, k, h), *ref[k + 1 :]]) for h in hyps]
     np.testing.assert_allclose(got, want, atol=1e-12)
@@ -252,10 +258,7 @@ def test_tolerant_coherence_matches_the_naive_reference_and_forgives_an_occluded
     ref = [_naive_view(coh, k, c) for k, c in enumerate(cams)]
     assert coh.score() == pytest.approx(_naive_score(coh, ref, allowed=1), abs=1e-12)
     k = 2
-    hyps = []
-    for deg in (15.0, 40.0, 120.0):
-        R, t = look_at(Rotation.from_rotvec(np.radians(deg) * UP).apply(cams[k].center), np.zeros(3), UP)
-        hyps.append(Camera(R=R, t=t, K=cams[k].K, width=64, height=64))
+    hyps = _turned(cams[k], (15.0, 40.0, 120.0))
     got = coh.trials(k, [coh.project(k, h) for h in hyps])
     want = [_naive_score(coh, [*ref[:k], _naive_view(coh, k, h), *ref[k + 1 :]], allowed=1) for h in hyps]
     np.testing.assert_allclose(got, want, atol=1e-12)
