@@ -26,21 +26,13 @@ from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
-import torch
 from numpy.typing import NDArray
 from sklearn.cluster import KMeans
 
 from miner_core.errors import InputError
 from miner_core.features.backbones import Backbone
+from miner_core.features.dense import object_features
 from miner_core.features.grid import cell_centres
-from miner_core.features.preprocess import (
-    box_to_original,
-    crop_box,
-    object_box,
-    resize_crop,
-    to_original,
-    to_tensor,
-)
 
 log = logging.getLogger(__name__)
 
@@ -187,7 +179,6 @@ class ClusterKeypoints:
     copart: CopartResult
 
 
-@torch.inference_mode()
 def fitting_stride(stride: int, patch: int, size: int) -> int:
     """``stride`` when it divides both the patch and ``size - patch``; else the divisor of the patch that
     does, nearest to ``stride`` in ratio (the larger on a tie): DINO's stride 4 of patch 8 becomes 7 for a
@@ -214,29 +205,13 @@ def keypoints_from_backbone(
         log.info("stride %s does not fit %s (patch %d, input %d px); using %d", cfg.stride, backbone.name, patch,
                  size, stride)  # fmt: skip
     crop = cfg.object_crop if cfg.object_crop is not None else backbone.name != "silhouette"
-    boxes = [object_box(m, cfg.crop_margin) for m in masks] if masks is not None and crop else None
-    if boxes is not None:
-        assert masks is not None
-        prepared = [crop_box(img, bx, size) for img, bx in zip(images, boxes, strict=True)]
-        pmasks: list[NDArray[np.bool_] | None] = [
-            crop_box(m, bx, size, nearest=True) for m, bx in zip(masks, boxes, strict=True)
-        ]
-    else:
-        prepared = [resize_crop(img, size) for img in images]
-        pmasks = [resize_crop(m, size, nearest=True) for m in masks] if masks is not None else [None] * len(images)
-    feats, sals = [], []
-    for b in range(0, len(prepared), batch_size):
-        x = to_tensor(prepared[b : b + batch_size], pmasks[b : b + batch_size])
-        feats.append(backbone.dense_features(x, layer=cfg.layer, facet=cfg.facet, stride=stride).float().cpu())
-        sals.append(backbone.cls_saliency(x, stride=stride).float().cpu())
-    res = copart_segments(torch.cat(feats).numpy(), torch.cat(sals).numpy(), patch, stride, cfg)
+    dense = object_features(images, backbone, masks, cfg.layer, cfg.facet, stride, crop, cfg.crop_margin,
+                            batch_size=batch_size)  # fmt: skip
+    assert dense.saliency is not None
+    res = copart_segments(dense.features, dense.saliency, patch, stride, cfg)
     pts = np.full_like(res.points, np.nan)
-    for i, img in enumerate(images):
+    for i in range(len(images)):
         vis = np.isfinite(res.points[i]).all(1)
         if vis.any():
-            pts[i, vis] = (
-                box_to_original(res.points[i, vis], boxes[i], size)
-                if boxes is not None
-                else to_original(res.points[i, vis], img.shape[0], img.shape[1], size)
-            )
+            pts[i, vis] = dense.to_original(i, res.points[i, vis])
     return ClusterKeypoints(pts, res)
