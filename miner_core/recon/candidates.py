@@ -145,6 +145,45 @@ def reconstruct_best(
     )
 
 
+def warm_start(
+    masks: Sequence[NDArray[np.bool_]],
+    name: str,
+    cameras: Sequence[Camera],
+    kept: ReconResult,
+    cfg: ReconConfig,
+    names: Sequence[str] | None = None,
+    progress: Callable[[int, int, float], None] | None = None,
+) -> BestReconstruction:
+    """Bundle-adjust candidate ``name`` (one camera per mask) from the field of a ``kept`` run (its cube too)
+    for the rest of the schedule after ``cfg.reselect_from`` of it (:class:`BundleAdjustment`'s
+    ``start_step``), as one finished run. Its race score is the mean training BCE of its first
+    :data:`RACE_WINDOW` steps. ``progress(step, total, loss)`` counts its own steps."""
+    start = min(round(cfg.reselect_from * cfg.iters), cfg.iters - 1)
+    ba = BundleAdjustment(masks, cameras, cfg, names=names, bound=kept.bound, field=kept.field, start_step=start)
+    total = cfg.iters - start
+
+    def step(i: int, _n: int, loss: float) -> None:
+        if progress is not None:
+            progress(i - start, total, loss)
+
+    ba.run(min(start + RACE_WINDOW, cfg.iters), progress=step)
+    race = ba.recent_loss(RACE_WINDOW)
+    ba.run(progress=step)
+    result = ba.result()
+    image_losses = silhouette_bce(result.field, masks, result.cameras)
+    return BestReconstruction(
+        result=result,
+        chosen=name,
+        start_cameras=list(cameras),
+        losses={name: float(image_losses.mean())},
+        image_losses=image_losses,
+        runs={name: result},
+        race={name: race},
+        steps={name: ba.step - start},
+        seconds=ba.seconds,
+    )
+
+
 def keep_lower(a: BestReconstruction, b: BestReconstruction) -> BestReconstruction:
     """Two sets of runs as one: every candidate's loss, race score and run, the kept one the lower converged
     loss of the two kept ones (``a``'s on a tie, and when ``b`` has no finished run). Candidate names must

@@ -61,6 +61,9 @@ class ReconConfig:
             the end and the lowest converged loss is kept).
         race_margin: at the race point, the starts whose training loss is within this fraction of the
             lowest go on too (near ties are settled by the converged loss).
+        reselect_from: the pose search's reselected run (:mod:`miner_core.recon.pose_search`) starts from the
+            kept run's field at this fraction of the schedule and runs the rest of it (a warm start); 0: a new
+            field from the first step, raced against the kept run.
         coherence_misses: the pose search's silhouette coherence forgives this share of the other views
             carving a voxel (:class:`~miner_core.recon.coherence.SilhouetteCoherence`; 0, the default: every
             view carves).
@@ -87,6 +90,7 @@ class ReconConfig:
     anneal_fraction: float = 0.2
     race_fraction: float = 0.25
     race_margin: float = 0.05
+    reselect_from: float = 0.0
     coherence_misses: float = 0.0
     seed: int = 0
     device: str = "auto"
@@ -109,6 +113,8 @@ class ReconConfig:
             raise InputError(
                 "reconstruction settings", f"coherence_misses must be in [0, 1), got {self.coherence_misses}"
             )
+        if not 0 <= self.reselect_from < 1:
+            raise InputError("reconstruction settings", f"reselect_from must be in [0, 1), got {self.reselect_from}")
         if self.race_margin < 0:
             raise InputError("reconstruction settings", f"race_margin must be >= 0, got {self.race_margin}")
 
@@ -210,7 +216,12 @@ class BundleAdjustment:
         cfg: settings.
         names: image names for error messages.
         bound: half-side of the field's cube centred at the world origin (default: 1.4 x the object radius
-            estimated from the masks).
+            estimated from the masks; ``field``'s when it is given).
+        field: a fitted field to start from instead of a new one (copied; a warm start).
+        start_step: the step the run starts at: the field's schedule (coarse-to-fine, annealing) goes on from
+            there to ``cfg.iters``, as in the rest of a whole run, and so do the cameras' (warm-up, decay)
+            without ``field``; with ``field`` the cameras' schedule runs over the steps left, so that cameras
+            new to the field move as far as in a whole run.
     """
 
     def __init__(
@@ -220,6 +231,8 @@ class BundleAdjustment:
         cfg: ReconConfig,
         names: Sequence[str] | None = None,
         bound: float | None = None,
+        field: OccupancyField | None = None,
+        start_step: int = 0,
     ) -> None:
         names = list(names) if names is not None else [f"image {i}" for i in range(len(masks))]
         validate_masks(masks, cameras, names)
@@ -227,8 +240,14 @@ class BundleAdjustment:
         self.device = device = resolve_device(cfg.device)
         torch.manual_seed(cfg.seed)
         self.gen = torch.Generator(device=device).manual_seed(cfg.seed)
-        self.bound = B = float(bound) if bound is not None else 1.4 * object_radius(masks, cameras)
-        self.field = cfg.field.setup(B).to(device)
+        if not 0 <= start_step < cfg.iters:
+            raise InputError("reconstruction settings", f"start_step must be in [0, {cfg.iters}), got {start_step}")
+        if bound is None:
+            bound = field.bound if field is not None else 1.4 * object_radius(masks, cameras)
+        self.bound = B = float(bound)
+        self.warm = field is not None
+        self.field = (copy.deepcopy(field) if field is not None else cfg.field.setup(B)).to(device)
+        self.field.set_progress(start_step / max(cfg.iters - 1, 1))
         self.cams = CameraParams(cameras, cfg.optimize_rotation, cfg.optimize_translation, cfg.optimize_focal).to(
             device
         )
@@ -246,7 +265,7 @@ class BundleAdjustment:
         self.field_opt = torch.optim.Adam(self.field.parameters(), lr=cfg.field.lr)
         self.depth0 = self.cams.trans.detach()[:, 2].abs()  # distance scale of each camera to the origin
         self.losses_t = torch.zeros(cfg.iters, device=device)
-        self.step = 0
+        self.first = self.step = start_step
         self.seconds = 0.0
 
     def _sample_pools(self, masks: Sequence[NDArray[np.bool_]]) -> None:
@@ -318,8 +337,11 @@ class BundleAdjustment:
                 self.cam_opt.zero_grad()
             loss.backward()
             self.field_opt.step()
-            if self.cam_opt is not None and prog >= cfg.camera_warmup:
-                decay = cfg.camera_lr_decay ** int(3 * prog)
+            # the cameras' schedule (warm-up, decay at each third) runs over the steps this run takes from a
+            # new field; a warm start's cameras get it over their own steps, so new poses move as far
+            cam_prog = (step - self.first) / max(cfg.iters - 1 - self.first, 1) if self.warm else prog
+            if self.cam_opt is not None and cam_prog >= cfg.camera_warmup:
+                decay = cfg.camera_lr_decay ** int(3 * cam_prog)
                 for g in self.cam_opt.param_groups:
                     g["lr"] = g["base_lr"] * decay
                 self.cam_opt.step()
@@ -335,17 +357,18 @@ class BundleAdjustment:
 
     def recent_loss(self, window: int) -> float:
         """Mean BCE of the last ``window`` steps taken (a host sync: call it between runs)."""
-        if self.step == 0:
+        if self.step == self.first:
             raise ValueError("no steps taken")
-        return float(self.losses_t[max(self.step - window, 0) : self.step].mean())
+        return float(self.losses_t[max(self.step - window, self.first) : self.step].mean())
 
     def result(self) -> ReconResult:
-        """A copy of the field (on the CPU) and cameras as they are now, with the losses of the steps taken."""
+        """A copy of the field (on the CPU) and cameras as they are now, with the losses of the steps taken
+        (from ``start_step``)."""
         return ReconResult(
             field=copy.deepcopy(self.field).cpu(),
             cameras=self.cams.to_cameras(),
             bound=self.bound,
-            losses=self.losses_t[: self.step].cpu().tolist(),
+            losses=self.losses_t[self.first : self.step].cpu().tolist(),
             seconds=self.seconds,
             device=str(self.device),
         )

@@ -14,9 +14,11 @@ Beyond the paper. The keypoints leave two kinds of ambiguity that the silhouette
 
 Then it alternates: the coherence selection runs again from the bundle-adjusted cameras (the same
 hypotheses, but the other views are now refined, so a wrong view stands out more sharply), and when it
-changes a view the bundle adjustment runs from the new cameras, going on past the race point only when its
-training loss there is below the kept run's at the same point; it is kept when its converged loss is
-lower. This repeats at most ``rounds`` times and stops when the selection changes nothing or the loss
+changes a view the bundle adjustment runs from the new cameras: by default from the kept run's field, for
+the schedule after ``cfg.reselect_from`` of it (:func:`~miner_core.recon.candidates.warm_start`; issue 17:
+a new field took 800 more steps); with ``reselect_from = 0`` from a new field, going on past the race point
+only when its training loss there is below the kept run's at the same point. It is kept when its converged
+loss is lower. This repeats at most ``rounds`` times and stops when the selection changes nothing or the loss
 does not drop.
 """
 
@@ -31,7 +33,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from miner_core.geometry.init import PerspectiveInit
-from miner_core.recon.candidates import BestReconstruction, keep_lower, reconstruct_best
+from miner_core.recon.candidates import BestReconstruction, keep_lower, reconstruct_best, warm_start
 from miner_core.recon.coherence import PoseSelection, select_poses
 from miner_core.recon.optimize import ReconConfig
 
@@ -123,10 +125,12 @@ def search_poses(
             history.append(SearchRound(again, None, False))
             break
         name = "reselected" if r == 0 else f"reselected_{r + 1}"
-        # the new start races the kept run's score at the race point: it goes on only when below it
-        run = reconstruct_best(
-            masks, {name: again.cameras}, cfg, names=names, progress=report, bar=best.race[best.chosen]
-        )
+        if cfg.reselect_from > 0:  # the new cameras go on from the kept field, for the rest of the schedule
+            run = warm_start(masks, name, again.cameras, best.result, cfg, names=names, progress=report)
+        else:  # a new field, racing the kept run's score at the race point: it goes on only when below it
+            run = reconstruct_best(
+                masks, {name: again.cameras}, cfg, names=names, progress=report, bar=best.race[best.chosen]
+            )
         done += cfg.iters
         loss = run.losses.get(name)
         kept = loss is not None and loss < best.losses[best.chosen]

@@ -155,3 +155,40 @@ def test_bundle_adjustment_in_pieces_is_one_run() -> None:
         np.testing.assert_array_equal(a.R, b.R)
         np.testing.assert_array_equal(a.K, b.K)
     assert ba.recent_loss(10) == pytest.approx(float(np.mean(whole.losses[-10:])), rel=1e-6)
+
+
+def test_warm_start_regrows_what_a_wrong_view_carved() -> None:
+    """A field fitted with one view's camera wrong (turned 90 degrees about the vertical: that view's
+    silhouette carves at the box's long side) is continued with the true cameras from half of the
+    schedule: the half-length run recovers the silhouettes of every view, the wrong one's included, as well
+    as a whole run from a new field does; the given field is copied, not changed."""
+    from miner_core.recon.optimize import BundleAdjustment
+    from miner_core.recon.score import silhouette_bce
+
+    box = trimesh.creation.box(extents=(1.0, 0.3, 0.3))
+    cams = ring(8)
+    masks = [silhouette(box.vertices, box.faces, c) for c in cams]
+    turn = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])  # 90 deg about the world's y
+    wrong = [Camera(cams[0].R @ turn, cams[0].t, cams[0].K, 64, 64), *cams[1:]]
+    frozen = {"optimize_rotation": False, "optimize_translation": False, "optimize_focal": False}
+    cfg = ReconConfig(iters=300, rays=512, samples=32, seed=1, **frozen)  # type: ignore[arg-type]
+    kept = reconstruct(masks, wrong, cfg)
+
+    def ious(field: OccupancyField) -> np.ndarray:
+        return extract_mesh(field, masks, cams, resolution=48).ious
+
+    carved = ious(kept.field)
+    assert carved[0] < 0.9  # the wrong view carved the box (the seven others outvote it in part)
+    before = kept.field.state_dict()["logits"].clone()
+    ba = BundleAdjustment(masks, cams, cfg, field=kept.field, start_step=150)
+    assert ba.bound == kept.bound and ba.step == 150 and not ba.done
+    ba.run()
+    warm = ba.result()
+    torch.testing.assert_close(kept.field.state_dict()["logits"], before, rtol=0, atol=0)
+    assert len(warm.losses) == 150 and ba.done
+    fresh = reconstruct(masks, cams, cfg)
+    recovered = ious(warm.field)
+    assert recovered.min() > 0.9 and recovered[0] > carved[0] + 0.03
+    assert silhouette_bce(warm.field, masks, cams).mean() <= 1.1 * silhouette_bce(fresh.field, masks, cams).mean()
+    with pytest.raises(InputError, match="start_step"):
+        BundleAdjustment(masks, cams, cfg, start_step=300)
