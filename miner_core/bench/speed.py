@@ -8,7 +8,10 @@ the F1 they reach, as ratios against the previous code measured in the same run,
   of :data:`PREVIOUS_REVISION` into a temporary folder) and this one -- runs
   :func:`~miner_core.recon.pose_search.search_poses` with its own defaults in a fresh process with the same
   torch threads, one world after the other, alternating, so that both see the same machine; F1@0.05
-  after alignment as the geometry bench measures it.
+  after alignment as the geometry bench measures it. Each tree runs ``repeats`` times (2 by default,
+  ``SHAPEMINER_SPEED_REPEATS``), the order of the two trees swapped each time, and each cluster's seconds are
+  the median of its runs: one cluster's time varies by a third between runs on a shared 2-core machine
+  (``benchmarks/profiles/reselect-warm.md``).
 * **Embedding.** Seconds per image of :func:`~miner_core.features.embed.embed_arrays` with 0 and with 10
   augmentations for each backbone whose weights are here (masked 640x480 images, batches of 32): the images
   are resized and cropped to the backbone's size once, before the augmentations, and the augmentations of
@@ -91,7 +94,31 @@ def _run_tree(root: Path, inputs: Path, out: Path, threads: int) -> list[dict[st
     return rows
 
 
-def _clusters(n_instances: int, threads: int, device: str, tmp: Path) -> dict[str, Any]:
+def speed_rows(
+    world: int, role: str, prev: list[list[dict[str, Any]]], now: list[list[dict[str, Any]]]
+) -> list[dict[str, Any]]:
+    """One row per cluster from each tree's repeated runs (``prev[k]``, ``now[k]``: run k's rows, in the
+    same cluster order): the median seconds of each tree and their ratio, every run's seconds, and F1, steps
+    and the kept start of the first run (the runs are deterministic: ``repeat_differs`` says where a later
+    run disagreed)."""
+    rows = []
+    for c, (a, b) in enumerate(zip(prev[0], now[0], strict=True)):
+        sp = [run[c]["seconds"] for run in prev]
+        sn = [run[c]["seconds"] for run in now]
+        same = all((run[c]["f1"], run[c]["steps"]) == (a["f1"], a["steps"]) for run in prev) and all(
+            (run[c]["f1"], run[c]["steps"]) == (b["f1"], b["steps"]) for run in now
+        )
+        mp, mn = float(np.median(sp)), float(np.median(sn))
+        rows.append({"world": world, "role": role, "instance": a["instance"],
+                     "seconds_previous": round(mp, 2), "seconds": round(mn, 2), "ratio": round(mn / mp, 3),
+                     "seconds_previous_runs": sp, "seconds_runs": sn,
+                     "f1_previous": a["f1"], "f1": b["f1"], "f1_change": round(b["f1"] - a["f1"], 4),
+                     "steps_previous": a["steps"], "steps": b["steps"],
+                     "chosen_previous": a["chosen"], "chosen": b["chosen"], "repeat_differs": not same})  # fmt: skip
+    return rows
+
+
+def _clusters(n_instances: int, threads: int, device: str, tmp: Path, repeats: int) -> dict[str, Any]:
     rev = os.environ.get("SHAPEMINER_SPEED_PREVIOUS", PREVIOUS_REVISION)
     try:
         prev_root = previous_tree(rev, tmp / "previous")
@@ -106,16 +133,14 @@ def _clusters(n_instances: int, threads: int, device: str, tmp: Path) -> dict[st
         ]
         pk = tmp / f"inputs-{seed}.pkl"
         pk.write_bytes(pickle.dumps([d for d in inputs if "error" not in d]))
-        prev = _run_tree(prev_root, pk, tmp / f"prev-{seed}.json", threads)
-        now = _run_tree(_repo_root(), pk, tmp / f"now-{seed}.json", threads)
-        for a, b in zip(prev, now, strict=True):
-            rows.append({"world": seed, "role": role, "instance": a["instance"],
-                         "seconds_previous": a["seconds"], "seconds": b["seconds"],
-                         "ratio": round(b["seconds"] / a["seconds"], 3),
-                         "f1_previous": a["f1"], "f1": b["f1"], "f1_change": round(b["f1"] - a["f1"], 4),
-                         "steps_previous": a["steps"], "steps": b["steps"],
-                         "chosen_previous": a["chosen"], "chosen": b["chosen"]})  # fmt: skip
-    out: dict[str, Any] = {"previous_revision": rev, "rows": rows}
+        prev: list[list[dict[str, Any]]] = []
+        now: list[list[dict[str, Any]]] = []
+        for k in range(repeats):  # the trees alternate, and so does which goes first
+            for tree in ("prev", "now") if k % 2 == 0 else ("now", "prev"):
+                root, runs = (prev_root, prev) if tree == "prev" else (_repo_root(), now)
+                runs.append(_run_tree(root, pk, tmp / f"{tree}-{seed}-{k}.json", threads))
+        rows += speed_rows(seed, role, prev, now)
+    out: dict[str, Any] = {"previous_revision": rev, "repeats": repeats, "rows": rows}
     for role in ("chosen on", "held out"):
         sel = [r for r in rows if r["role"] == role]
         if not sel:
@@ -172,16 +197,17 @@ def _embedding(device: str, half: bool = False) -> dict[str, Any]:
     return out
 
 
-def bench_speed(n_instances: int = 3) -> dict[str, Any]:
-    """See the module docstring."""
+def bench_speed(n_instances: int = 3, repeats: int | None = None) -> dict[str, Any]:
+    """See the module docstring; ``repeats`` (default ``$SHAPEMINER_SPEED_REPEATS``, else 2) runs of each tree."""
     import torch
 
+    repeats = repeats or int(os.environ.get("SHAPEMINER_SPEED_REPEATS", "2"))
     threads = torch.get_num_threads()
     with tempfile.TemporaryDirectory(prefix="shapeminer-speed-") as t:
-        clusters = _clusters(n_instances, threads, "cpu", Path(t))
+        clusters = _clusters(n_instances, threads, "cpu", Path(t), repeats)
         gpu: dict[str, Any] = {"skipped": "no CUDA device on this machine"}
         if torch.cuda.is_available():
-            gpu = {"clusters": _clusters(n_instances, threads, "cuda", Path(t) / "gpu"),
+            gpu = {"clusters": _clusters(n_instances, threads, "cuda", Path(t) / "gpu", repeats),
                    "embedding": _embedding("cuda"), "embedding_float16": _embedding("cuda", half=True),
                    "device_name": torch.cuda.get_device_name(0)}  # fmt: skip
     embedding = _embedding("cpu")

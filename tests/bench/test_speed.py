@@ -1,0 +1,32 @@
+"""The speed suite's rows from repeated runs: medians, ratios and the determinism check, by hand."""
+
+from __future__ import annotations
+
+import pytest
+
+from miner_core.bench.speed import speed_rows
+
+
+def run(seconds: list[float], f1: list[float], steps: list[int]) -> list[dict]:
+    return [{"instance": i, "seconds": s, "f1": f, "steps": n, "chosen": "keypoints"}
+            for i, (s, f, n) in enumerate(zip(seconds, f1, steps, strict=True))]  # fmt: skip
+
+
+def test_medians_of_repeated_runs() -> None:
+    prev = [run([40.0, 30.0], [0.8, 0.9], [1800, 1000]), run([50.0, 20.0], [0.8, 0.9], [1800, 1000]),
+            run([44.0, 26.0], [0.8, 0.9], [1800, 1000])]  # fmt: skip
+    now = [run([20.0, 30.0], [0.81, 0.9], [1000, 1000]), run([22.0, 10.0], [0.81, 0.9], [1000, 1000]),
+           run([30.0, 12.0], [0.81, 0.9], [1000, 1000])]  # fmt: skip
+    rows = speed_rows(101, "chosen on", prev, now)
+    assert [r["seconds_previous"] for r in rows] == [44.0, 26.0]
+    assert [r["seconds"] for r in rows] == [22.0, 12.0]
+    assert rows[0]["ratio"] == pytest.approx(0.5, abs=1e-3) and rows[1]["ratio"] == pytest.approx(12 / 26, abs=1e-3)
+    assert rows[0]["seconds_runs"] == [20.0, 22.0, 30.0] and rows[1]["seconds_previous_runs"] == [30.0, 20.0, 26.0]
+    assert rows[0]["f1_change"] == pytest.approx(0.01) and rows[0]["steps"] == 1000
+    assert not any(r["repeat_differs"] for r in rows) and rows[0]["world"] == 101
+
+
+def test_a_run_that_disagrees_is_flagged() -> None:
+    prev = [run([40.0], [0.8], [1800]), run([41.0], [0.8], [1600])]
+    now = [run([20.0], [0.8], [1000]), run([21.0], [0.8], [1000])]
+    assert speed_rows(202, "held out", prev, now)[0]["repeat_differs"]
