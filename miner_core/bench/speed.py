@@ -53,11 +53,20 @@ from miner_core.metrics.shape import evaluate_shape
 from miner_core.recon.mesh import extract_mesh
 from miner_core.recon.optimize import ReconConfig
 from miner_core.recon.pose_search import search_poses
+try:
+    from miner_core.geometry.cameras import Camera
+except ImportError:  # revisions before issue 18's package layout
+    from miner_core.cameras import Camera
+from miner_core.geometry.init import PerspectiveInit
+def twin(t):
+    return PerspectiveInit([Camera(**c) for c in t["cameras"]], t["points"], t["residuals"], t["reflected"],
+                           t["refined"])
 torch.optim.Adam([torch.zeros(1, requires_grad=True)])  # its first use imports torch._dynamo (seconds): not timed
 rows = []
 for d in pickle.load(open(inputs, "rb")):
     t0 = time.perf_counter()
-    found = search_poses(d["masks"], d["twins"], d["W"], d["inliers"], ReconConfig(device=d["device"]))
+    twins = [twin(t) for t in d["twins"]]
+    found = search_poses(d["masks"], twins, d["W"], d["inliers"], ReconConfig(device=d["device"]))
     seconds = time.perf_counter() - t0
     res = found.best.result
     f1 = float(evaluate_shape(extract_mesh(res.field, d["masks"], res.cameras).mesh, d["gt"], align=True).f1)
@@ -92,6 +101,21 @@ def _run_tree(root: Path, inputs: Path, out: Path, threads: int) -> list[dict[st
                    check=True, cwd=root)  # fmt: skip
     rows: list[dict[str, Any]] = json.loads(out.read_text())
     return rows
+
+
+def child_input(d: dict[str, Any]) -> dict[str, Any]:
+    """What :data:`CHILD` needs of one cluster's :func:`~miner_core.bench.common.search_inputs`, as plain
+    arrays and dicts (the cameras' fields, each twin's fields), so that a revision whose classes live in other
+    modules unpickles it too."""
+    cams = [
+        [{"R": c.R, "t": c.t, "K": c.K, "width": c.width, "height": c.height} for c in tw.cameras] for tw in d["twins"]
+    ]
+    twins = [
+        {"cameras": c, "points": tw.points, "residuals": tw.residuals, "reflected": tw.reflected, "refined": tw.refined}
+        for c, tw in zip(cams, d["twins"], strict=True)
+    ]
+    return {"masks": d["masks"], "W": d["W"], "inliers": d["inliers"], "gt": d["gt"], "twins": twins,
+            "instance": d["instance"], "device": d["device"]}  # fmt: skip
 
 
 def speed_rows(
@@ -132,7 +156,7 @@ def _clusters(n_instances: int, threads: int, device: str, tmp: Path, repeats: i
             for inst in [i for i in scene.truth.instances if len(i.parts) >= 5][:n_instances]
         ]
         pk = tmp / f"inputs-{seed}.pkl"
-        pk.write_bytes(pickle.dumps([d for d in inputs if "error" not in d]))
+        pk.write_bytes(pickle.dumps([child_input(d) for d in inputs if "error" not in d]))
         prev: list[list[dict[str, Any]]] = []
         now: list[list[dict[str, Any]]] = []
         for k in range(repeats):  # the trees alternate, and so does which goes first

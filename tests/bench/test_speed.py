@@ -30,3 +30,29 @@ def test_a_run_that_disagrees_is_flagged() -> None:
     prev = [run([40.0], [0.8], [1800]), run([41.0], [0.8], [1600])]
     now = [run([20.0], [0.8], [1000]), run([21.0], [0.8], [1000])]
     assert speed_rows(202, "held out", prev, now)[0]["repeat_differs"]
+
+
+def test_child_inputs_are_plain_data() -> None:
+    """The inputs handed to each tree's process name no project class (a revision with another package
+    layout unpickles them), and the twins' cameras rebuild exactly."""
+    import pickle
+
+    import numpy as np
+
+    from miner_core.bench.speed import child_input
+    from miner_core.geometry.cameras import Camera, intrinsics, look_at
+    from miner_core.geometry.init import PerspectiveInit
+
+    R, t = look_at(np.array([0.0, 0.5, 2.5]), np.zeros(3))
+    cam = Camera(R, t, intrinsics(60.0, 32, 32), 32, 32)
+    tw = PerspectiveInit([cam, cam], np.zeros((4, 3)), np.ones(2), reflected=True)
+    d = {"masks": [np.ones((32, 32), bool)] * 2, "W": np.zeros((4, 4)), "inliers": np.ones((2, 4), bool),
+         "gt": None, "twins": [tw], "instance": 3, "device": "cpu", "fact": object()}  # fmt: skip
+    blob = pickle.dumps(child_input(d))
+    assert b"miner_core" not in blob
+    back = pickle.loads(blob)
+    assert back["instance"] == 3 and back["twins"][0]["reflected"] and not back["twins"][0]["refined"]
+    rebuilt = Camera(**back["twins"][0]["cameras"][1])
+    np.testing.assert_array_equal(rebuilt.R, cam.R)
+    np.testing.assert_array_equal(rebuilt.K, cam.K)
+    assert (rebuilt.width, rebuilt.height) == (32, 32)
