@@ -22,6 +22,7 @@ from numpy.typing import NDArray
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from miner_core.bench.real import triangulate
 from miner_core.features.copart import fitting_stride
 from miner_core.features.dense import object_features
 from miner_core.features.grid import cell_centres
@@ -215,13 +216,9 @@ def exact_tracks(points: F64, cams: list, noise: float) -> F64:
     out = np.full_like(points, np.nan)
     for k in range(points.shape[1]):
         seen = np.nonzero(np.isfinite(points[:, k]).all(1))[0]
-        A = []
+        X = triangulate(points[seen, k], [cams[f] for f in seen])
         for f in seen:
-            P = cams[f].K @ np.hstack([cams[f].R, cams[f].t[:, None]])
-            A += [points[f, k, 0] * P[2] - P[0], points[f, k, 1] * P[2] - P[1]]
-        X = np.linalg.svd(np.asarray(A))[2][-1]
-        for f in seen:
-            out[f, k] = cams[f].project((X[:3] / X[3])[None]).uv[0]
+            out[f, k] = cams[f].project(X[None]).uv[0]
     return out + np.random.default_rng(0).normal(0, noise, out.shape)
 
 

@@ -144,6 +144,17 @@ def _rotation_error(cams_json: Path, stems: list[str], truth: dict[str, Camera])
     }
 
 
+def triangulate(uv: NDArray[np.float64], cameras: list[Camera]) -> NDArray[np.float64]:
+    """(3,) world point seen at pixels ``uv`` (V, 2) by ``cameras`` (V of them): linear DLT, the smallest
+    right singular vector of the stacked ``u P_3 - P_1``, ``v P_3 - P_2`` rows."""
+    A = []
+    for (u, v), c in zip(uv, cameras, strict=True):
+        P = c.K @ np.hstack([c.R, c.t[:, None]])
+        A += [u * P[2] - P[0], v * P[2] - P[1]]
+    X = np.linalg.svd(np.asarray(A))[2][-1]
+    return np.asarray(X[:3] / X[3])
+
+
 def track_residuals(points: NDArray[np.float64], cameras: list[Camera]) -> list[dict[str, Any]]:
     """How consistent keypoint tracks are with a rigid object: each track ``points[:, k]`` (F, K, 2; NaN =
     unseen) seen in 3 or more views is triangulated from the true ``cameras`` (linear DLT), and its
@@ -153,13 +164,7 @@ def track_residuals(points: NDArray[np.float64], cameras: list[Camera]) -> list[
         seen = np.nonzero(np.isfinite(points[:, k]).all(1))[0]
         if len(seen) < 3:
             continue
-        A = []
-        for f in seen:
-            P = cameras[f].K @ np.hstack([cameras[f].R, cameras[f].t[:, None]])
-            u, v = points[f, k]
-            A += [u * P[2] - P[0], v * P[2] - P[1]]
-        X = np.linalg.svd(np.asarray(A))[2][-1]
-        X = X[:3] / X[3]
+        X = triangulate(points[seen, k], [cameras[f] for f in seen])
         r = [float(np.linalg.norm(cameras[f].project(X[None]).uv[0] - points[f, k])) for f in seen]
         rows.append({"track": k, "views": len(seen), "median_px": round(float(np.median(r)), 2),
                      "max_px": round(float(np.max(r)), 2)})  # fmt: skip

@@ -22,6 +22,7 @@ the F1 they reach, as ratios against the previous code measured in the same run,
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import pickle
@@ -107,13 +108,11 @@ def child_input(d: dict[str, Any]) -> dict[str, Any]:
     """What :data:`CHILD` needs of one cluster's :func:`~miner_core.bench.common.search_inputs`, as plain
     arrays and dicts (the cameras' fields, each twin's fields), so that a revision whose classes live in other
     modules unpickles it too."""
-    cams = [
-        [{"R": c.R, "t": c.t, "K": c.K, "width": c.width, "height": c.height} for c in tw.cameras] for tw in d["twins"]
-    ]
     twins = [
-        {"cameras": c, "points": tw.points, "residuals": tw.residuals, "reflected": tw.reflected, "refined": tw.refined}
-        for c, tw in zip(cams, d["twins"], strict=True)
-    ]
+        {"cameras": [dataclasses.asdict(c) for c in tw.cameras], "points": tw.points, "residuals": tw.residuals,
+         "reflected": tw.reflected, "refined": tw.refined}
+        for tw in d["twins"]
+    ]  # fmt: skip
     return {"masks": d["masks"], "W": d["W"], "inliers": d["inliers"], "gt": d["gt"], "twins": twins,
             "instance": d["instance"], "device": d["device"]}  # fmt: skip
 

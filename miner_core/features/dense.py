@@ -6,7 +6,7 @@ size; otherwise as the centre crop of the shorter side. Masked pixels are exactl
 Features live on the (strided) patch grid of :mod:`miner_core.features.grid`, in model-input pixels;
 :meth:`ObjectFeatures.to_original` maps a model-input point back to its photo's pixel frame (pixel centres
 at integers in both). Shared by the co-part keypoints (:mod:`miner_core.features.copart`) and the dense
-matches (:mod:`miner_core.features.matching`).
+matches of ``benchmarks/profiles/dense_matches.py``.
 """
 
 from __future__ import annotations
