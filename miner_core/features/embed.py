@@ -25,6 +25,12 @@ from miner_core.features.preprocess import resize_crop, to_tensor
 
 Progress = Callable[[int, int], None]
 
+EMBED_BATCH = 8
+"""Images per forward pass. Chosen on 2 CPU threads (AMD EPYC, 16 masked 640 x 480 images with 10 augmentations,
+the DINOv2-initialised ViT-S/14 at 224 px, three runs): 0.72-0.81 s per image in batches of 8, 0.75-0.80 in
+batches of 16, 0.84-0.91 in batches of 32 (the previous default); ``shapeminer bench --suite speed`` times all
+three. A GPU likely wants larger batches: not measured (no device lent), so pass ``batch_size`` there."""
+
 
 @dataclass(frozen=True)
 class Embeddings:
@@ -82,7 +88,7 @@ def embed_arrays(
     augmentations: int = 10,
     masks: Sequence[NDArray[np.bool_]] | None = None,
     seed: int = 0,
-    batch_size: int = 32,
+    batch_size: int = EMBED_BATCH,
     augment_config: AugmentConfig | None = None,
     progress: Progress | None = None,
 ) -> NDArray[np.float32]:
@@ -137,7 +143,7 @@ def embed_collection(
     backbone: Backbone,
     augmentations: int = 10,
     seed: int = 0,
-    batch_size: int = 32,
+    batch_size: int = EMBED_BATCH,
     progress: Progress | None = None,
 ) -> Embeddings:
     """Embed a loaded :class:`~miner_core.features.collection.Collection` (masked when it has masks)."""
@@ -151,7 +157,7 @@ def embed_folder(
     augmentations: int = 10,
     mask_dir: Path | None = None,
     seed: int = 0,
-    batch_size: int = 32,
+    batch_size: int = EMBED_BATCH,
     progress: Progress | None = None,
 ) -> Embeddings:
     """Embed every image of ``folder`` (masks from ``mask_dir`` by file stem); unusable images are skipped

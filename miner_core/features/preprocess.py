@@ -49,22 +49,37 @@ def apply_mask(img: NDArray[np.uint8], mask: NDArray[np.bool_]) -> NDArray[np.ui
     return out
 
 
+# (256, 3) float32: each uint8 level's normalised value per channel, ``(level / 255 - mean) / std`` computed in
+# float64 and rounded once, so that the lookup gives exactly what the float64 formula rounded to float32 gives
+_NORMALISED_LEVELS = ((np.arange(256, dtype=np.float64)[:, None] / 255.0 - IMAGENET_MEAN) / IMAGENET_STD).astype(
+    np.float32
+)
+
+
 def to_tensor(images: list[NDArray[np.uint8]], masks: list[NDArray[np.bool_] | None] | None = None) -> torch.Tensor:
     """List of (S, S, 3) uint8 RGB -> (B, 3, S, S) float32, ``(x / 255 - mean) / std`` (ImageNet). Where a
     mask is given, its background is set to exactly 0 (the mean colour); no uint8 pixel maps to exactly 0
-    in every channel, so the silhouette can be read back as ``x != 0``."""
-    arr = np.stack(images).astype(np.float64) / 255.0
-    norm = (arr - IMAGENET_MEAN) / IMAGENET_STD
+    in every channel, so the silhouette can be read back as ``x != 0``.
+
+    The normalisation is a per-channel lookup of the 256 levels (computed in float64 once), written straight
+    into the channel-first output: equal to the float64 formula rounded to float32, at a fraction of its cost
+    (the embedding's 10 augmentations per image go through here)."""
+    arr = np.stack(images)
+    if arr.dtype != np.uint8:
+        raise InputError("image", f"expected (S, S, 3) uint8 RGB, got {arr.dtype}")
+    if masks is not None and len(masks) != len(images):
+        raise InputError("masks", f"{len(masks)} masks for {len(images)} images")
+    out = np.empty((arr.shape[0], 3, arr.shape[1], arr.shape[2]), np.float32)
+    for c in range(3):
+        out[:, c] = _NORMALISED_LEVELS[arr[..., c], c]
     if masks is not None:
-        if len(masks) != len(images):
-            raise InputError("masks", f"{len(masks)} masks for {len(images)} images")
         for i, m in enumerate(masks):
             if m is None:
                 continue
             if m.shape != arr.shape[1:3]:
                 raise InputError("mask", f"mask of shape {m.shape} does not match image of shape {arr.shape[1:3]}")
-            norm[i][~m] = 0.0
-    return torch.from_numpy(norm.transpose(0, 3, 1, 2).astype(np.float32))
+            out[i][:, ~m] = 0.0
+    return torch.from_numpy(out)
 
 
 def crop_frame(height: int, width: int, size: int) -> tuple[float, float, float, float]:

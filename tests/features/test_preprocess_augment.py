@@ -73,6 +73,20 @@ class TestToTensor:
         with pytest.raises(InputError, match="does not match"):
             to_tensor([np.zeros((8, 8, 3), np.uint8)], [np.zeros((4, 4), bool)])
 
+    def test_lookup_equals_the_float64_formula(self) -> None:
+        # every uint8 level in every channel, and a masked image: bit for bit the float64 formula in float32
+        levels = np.arange(256, dtype=np.uint8)
+        img = np.stack([levels.reshape(16, 16), levels[::-1].reshape(16, 16), np.roll(levels, 7).reshape(16, 16)], -1)
+        m = np.random.default_rng(2).random((16, 16)) < 0.5
+        ref = ((np.stack([img, img]).astype(np.float64) / 255.0 - IMAGENET_MEAN) / IMAGENET_STD).astype(np.float32)
+        ref[1][~m] = 0.0
+        got = to_tensor([img, img], [None, m]).numpy()
+        np.testing.assert_array_equal(got, ref.transpose(0, 3, 1, 2))
+
+    def test_mask_count_mismatch(self) -> None:
+        with pytest.raises(InputError, match="2 masks for 1 images"):
+            to_tensor([np.zeros((8, 8, 3), np.uint8)], [None, None])
+
 
 class TestAugment:
     def test_seeded(self) -> None:
