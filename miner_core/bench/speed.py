@@ -3,9 +3,11 @@ the F1 they reach, as ratios against the previous code measured in the same run,
 
 * **Clusters.** The geometry bench's inputs (:func:`miner_core.bench.search_inputs`: 12 views at 128 px,
   cameras factorized from corrupted oracle keypoints, both depth-reversal twins) on the geometry world
-  (seed 101, where the race's settings were chosen) and on a held-out world (seed 202), the first
-  ``n_instances`` instances with five or more parts of each. Each tree -- the previous code (``git archive``
-  of :data:`PREVIOUS_REVISION` into a temporary folder) and this one -- runs
+  (seed 101, where the race's settings were chosen) and on two held-out worlds (seeds 202 and 203: six
+  held-out clusters, since one cluster's F1 moves by up to 0.15 with the order of float summation and a mean
+  over three moves by 0.03-0.04), the first ``n_instances`` instances with five or more parts of each.
+  Each tree -- the previous code (``git archive`` of :data:`PREVIOUS_REVISION` into a temporary folder)
+  and this one -- runs
   :func:`~miner_core.recon.pose_search.search_poses` with its own defaults in a fresh process with the same
   torch threads, one world after the other, alternating, so that both see the same machine; F1@0.05
   after alignment as the geometry bench measures it. Each tree runs ``repeats`` times (2 by default,
@@ -13,9 +15,10 @@ the F1 they reach, as ratios against the previous code measured in the same run,
   the median of its runs: one cluster's time varies by a third between runs on a shared 2-core machine
   (``benchmarks/profiles/reselect-warm.md``).
 * **Embedding.** Seconds per image of :func:`~miner_core.features.embed.embed_arrays` with 0 and with 10
-  augmentations for each backbone whose weights are here (masked 640x480 images, batches of 32): the images
-  are resized and cropped to the backbone's size once, before the augmentations, and the augmentations of
-  several images share a forward pass.
+  augmentations for each backbone whose weights are here (masked 640x480 images, batches of
+  :data:`~miner_core.features.embed.EMBED_BATCH`; with 10 augmentations also at the other
+  :data:`EMBED_BATCH_SIZES`): the images are resized and cropped to the backbone's size once, before the
+  augmentations, and the augmentations of several images share a forward pass.
 * **GPU.** With CUDA present, the same clusters and embeddings on the GPU (and the DINOv2 backbone in
   float16); otherwise recorded as not measured.
 """
@@ -42,6 +45,9 @@ from miner_core.bench.common import geometry_world, search_inputs
 PREVIOUS_REVISION = "522bcec"
 """The last commit before issue 17's changes to the pose search (the candidate race, batched coherence
 trials); ``SHAPEMINER_SPEED_PREVIOUS`` overrides it."""
+
+WORLDS = ((101, "chosen on"), (202, "held out"), (203, "held out"))
+"""(seed, role) of the geometry worlds whose clusters are timed."""
 
 CHILD = r"""
 import json, pickle, sys, time
@@ -148,7 +154,7 @@ def _clusters(n_instances: int, threads: int, device: str, tmp: Path, repeats: i
     except RuntimeError as e:
         return {"skipped": str(e)}
     rows: list[dict[str, Any]] = []
-    for seed, role in ((101, "chosen on"), (202, "held out")):
+    for seed, role in WORLDS:
         scene = geometry_world(tmp / f"world-{seed}", seed=seed)
         inputs = [
             {**search_inputs(scene, inst), "instance": inst.id, "device": device}
@@ -182,40 +188,54 @@ def _clusters(n_instances: int, threads: int, device: str, tmp: Path, repeats: i
     return out
 
 
+EMBED_BATCH_SIZES = (8, 16, 32)
+"""Batch sizes the embedding with 10 augmentations is timed at (the default batch among them)."""
+
+
 def _embedding(device: str, half: bool = False) -> dict[str, Any]:
-    """Seconds per image with 0 and 10 augmentations for each backbone whose weights are here."""
+    """Seconds per image with 0 and 10 augmentations (at :data:`~miner_core.features.embed.EMBED_BATCH`) for
+    each backbone whose weights are here, and with 10 augmentations at each of :data:`EMBED_BATCH_SIZES`."""
     import torch
 
     from miner_core.errors import WeightsMissingError
     from miner_core.features.backbones import BACKBONES
-    from miner_core.features.embed import embed_arrays
+    from miner_core.features.embed import EMBED_BATCH, embed_arrays
     from miner_core.settings import Settings
 
     rng = np.random.default_rng(0)
     imgs = [rng.integers(0, 255, size=(480, 640, 3), dtype=np.uint8) for _ in range(16)]
     masks = [np.pad(np.ones((300, 360), bool), ((90, 90), (140, 140))) for _ in imgs]
-    out: dict[str, Any] = {"device": device, "threads": torch.get_num_threads(), "images": len(imgs)}
+    out: dict[str, Any] = {"device": device, "threads": torch.get_num_threads(), "images": len(imgs),
+                           "batch_size": EMBED_BATCH}  # fmt: skip
+
+    def seconds_per_image(bb: Any, n_aug: int, batch: int) -> float:
+        with torch.autocast("cuda", dtype=torch.float16, enabled=half):
+            embed_arrays(imgs[:2], bb, n_aug, masks[:2], batch_size=batch)  # warm-up
+            if device == "cuda":
+                torch.cuda.synchronize()
+            t0 = time.perf_counter()
+            embed_arrays(imgs, bb, n_aug, masks, batch_size=batch)
+            if device == "cuda":
+                torch.cuda.synchronize()
+        return round((time.perf_counter() - t0) / len(imgs), 4)
+
     for name in ("silhouette", "dinov2_vits14_focus"):
         try:
             bb = BACKBONES.get(name)(None, Settings().weights_dir, device, False)
         except WeightsMissingError as e:
             out[name] = {"skipped": str(e)}
             continue
-        per: dict[str, float] = {}
-        for n_aug in (0, 10):
-            with torch.autocast("cuda", dtype=torch.float16, enabled=half):
-                embed_arrays(imgs[:2], bb, n_aug, masks[:2], batch_size=32)  # warm-up
-                if device == "cuda":
-                    torch.cuda.synchronize()
-                t0 = time.perf_counter()
-                embed_arrays(imgs, bb, n_aug, masks, batch_size=32)
-                if device == "cuda":
-                    torch.cuda.synchronize()
-            per[f"seconds_per_image_{n_aug}_augmentations"] = round((time.perf_counter() - t0) / len(imgs), 4)
+        per: dict[str, float] = {
+            "seconds_per_image_0_augmentations": seconds_per_image(bb, 0, EMBED_BATCH),
+            "seconds_per_image_10_augmentations": seconds_per_image(bb, 10, EMBED_BATCH),
+        }
         per["images_per_second_10_augmentations"] = round(1 / per["seconds_per_image_10_augmentations"], 2)
         per["cost_of_10_augmentations_x"] = round(
             per["seconds_per_image_10_augmentations"] / per["seconds_per_image_0_augmentations"], 2
         )
+        for batch in EMBED_BATCH_SIZES:
+            if batch != EMBED_BATCH:
+                per[f"seconds_per_image_10_augmentations_batch_{batch}"] = seconds_per_image(bb, 10, batch)
         out[name] = per
     return out
 
