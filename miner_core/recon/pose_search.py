@@ -14,10 +14,11 @@ Beyond the paper. The keypoints leave two kinds of ambiguity that the silhouette
 
 Then it alternates: the coherence selection runs again from the bundle-adjusted cameras (the same
 hypotheses, but the other views are now refined, so a wrong view stands out more sharply), and when it
-changes a view the bundle adjustment runs from the new cameras: by default from the kept run's field, for
-the schedule after ``cfg.reselect_from`` of it (:func:`~miner_core.recon.candidates.warm_start`; issue 17:
-a new field took 800 more steps); with ``reselect_from = 0`` from a new field, going on past the race point
-only when its training loss there is below the kept run's at the same point. It is kept when its converged
+changes a view the bundle adjustment runs from the new cameras: with ``cfg.reselect_from = 0`` (the
+default) from a new field, going on past the race point only when its training loss there is below the kept
+run's at the same point; with ``reselect_from > 0`` from the kept run's field, for the schedule after that
+fraction of it (:func:`~miner_core.recon.candidates.warm_start`; measured and left off by default:
+``benchmarks/profiles/reselect-warm.md``). It is kept when its converged
 loss is lower. This repeats at most ``rounds`` times and stops when the selection changes nothing or the loss
 does not drop.
 """
