@@ -99,8 +99,23 @@ def chain_tracks(n_cells: int, n_images: int, pairs: list[tuple[int, int, NDArra
     return tracks
 
 
-def dense_tracks(images: list, backbone: object, masks: list, cfg: MatchConfig) -> F64:
-    """(F, P, 2) tracks in each photo's pixels, NaN where unseen."""
+@dataclass(frozen=True)
+class PairMatches:
+    """The geometric matches of images ``i`` < ``j``: their cells ``ci``, ``cj`` and the affine epipolar
+    hyperplane ``f`` = [a, b, c, d, e] refitted on them (``a u_j + b v_j + c u_i + d v_i + e = 0``)."""
+
+    i: int
+    j: int
+    ci: NDArray[np.int64]
+    cj: NDArray[np.int64]
+    f: F64
+
+
+def dense_pairs(
+    images: list, backbone: object, masks: list, cfg: MatchConfig
+) -> tuple[list[PairMatches], list[F64], int]:
+    """Every pair's geometric matches (those with at least ``cfg.min_inliers``), each image's cell centres in
+    its photo's pixels, and the cells per image."""
     stride = fitting_stride(cfg.stride, backbone.patch_size, backbone.image_size)  # type: ignore[attr-defined]
     dense = object_features(images, backbone, masks, cfg.layer, cfg.facet, stride, True, cfg.crop_margin,  # type: ignore[arg-type]
                             saliency=False)  # fmt: skip
@@ -121,13 +136,38 @@ def dense_tracks(images: list, backbone: object, masks: list, cfg: MatchConfig) 
             thr = cfg.inlier_cells * 0.5 * (dense.cell_side(i) + dense.cell_side(j))
             inl = affine_epipolar_ransac(xy[i][ci], xy[j][cj], thr, cfg.ransac_iters, rng)
             if inl.sum() >= cfg.min_inliers:
-                pairs.append((i, j, ci[inl], cj[inl]))
-    tracks = sorted(chain_tracks(h * w, Fn, pairs, cfg.min_views), key=len, reverse=True)[: cfg.max_tracks]
-    pts = np.full((Fn, len(tracks), 2), np.nan)
+                f = affine_epipolar_fit(xy[i][ci[inl]], xy[j][cj[inl]])
+                pairs.append(PairMatches(i, j, ci[inl], cj[inl], f))
+    return pairs, xy, h * w
+
+
+def dense_tracks(images: list, backbone: object, masks: list, cfg: MatchConfig) -> F64:
+    """(F, P, 2) tracks in each photo's pixels, NaN where unseen."""
+    pairs, xy, n_cells = dense_pairs(images, backbone, masks, cfg)
+    links = [(p.i, p.j, p.ci, p.cj) for p in pairs]
+    tracks = sorted(chain_tracks(n_cells, len(images), links, cfg.min_views), key=len, reverse=True)[: cfg.max_tracks]
+    pts = np.full((len(images), len(tracks), 2), np.nan)
     for p, t in enumerate(tracks):
         for img, cell in t:
             pts[img, p] = xy[img][cell]
     return pts
+
+
+def epipolar_direction_errors(pairs: list[PairMatches], cams: list) -> F64:
+    """(N, 2) per pair and image: the angle between the two views' viewing axes (deg), and the error
+    (deg, lines unsigned) of the fitted epipolar lines' direction against the true one. Under (near)
+    orthographic cameras the epipolar lines of image i run along the projection of view j's viewing axis,
+    ``(R_i R_j^T e_3)_xy`` (Shapiro, Zisserman & Brady 1995); the fit's lines in image i have the normal
+    (c, d), in image j (a, b)."""
+    rows = []
+    for p in pairs:
+        Ri, Rj = cams[p.i].R, cams[p.j].R
+        baseline = float(np.degrees(np.arccos(np.clip(Ri[2] @ Rj[2], -1.0, 1.0))))
+        for normal, true in ((p.f[2:4], (Ri @ Rj[2])[:2]), (p.f[0:2], (Rj @ Ri[2])[:2])):
+            line = np.array([-normal[1], normal[0]]) / np.linalg.norm(normal)
+            cos = abs(line @ true) / max(float(np.linalg.norm(true)), 1e-12)
+            rows.append((baseline, float(np.degrees(np.arccos(np.clip(cos, 0.0, 1.0))))))
+    return np.asarray(rows)
 
 
 def _triangulate(Wf: F64, M: F64, t: F64, views: NDArray[np.int64], vis: NDArray[np.bool_]) -> F64:
@@ -246,6 +286,15 @@ def main() -> None:
               f"{np.median(med):.1f} / {np.percentile(med, 75):.1f} | {own[0]:.1f} deg ({own[1]:.1f} px) | "
               f"{seq[0]:.1f} deg ({seq[1]:.1f} px) |", flush=True)  # fmt: skip
     assert first is not None
+    pairs, _, _ = dense_pairs(imgs, rb.backbone, masks, MatchConfig())
+    err = epipolar_direction_errors(pairs, cams)
+    print("\n| views apart (deg) | pairs | epipolar direction error, median / p25 / p75 (deg) | share under 10 deg |")
+    print("| --- | --- | --- | --- |")
+    for lo, hi in ((0, 30), (30, 60), (60, 90), (90, 180)):
+        e = err[(err[:, 0] >= lo) & (err[:, 0] < hi), 1]
+        print(f"| {lo}-{hi} | {len(e) // 2} | {np.median(e):.1f} / {np.percentile(e, 25):.1f} / "
+              f"{np.percentile(e, 75):.1f} | {np.mean(e < 10):.2f} |", flush=True)
+    print("(random line directions: median 45, share under 10 deg 0.11)\n")
     for noise in (0.0, 2.0, 5.0):
         p = exact_tracks(first, cams, noise)
         own, seq = factorize(p, cams, False), factorize(p, cams, True)
