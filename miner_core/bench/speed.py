@@ -19,8 +19,11 @@ the F1 they reach, as ratios against the previous code measured in the same run,
   :data:`~miner_core.features.embed.EMBED_BATCH`; with 10 augmentations also at the other
   :data:`EMBED_BATCH_SIZES`): the images are resized and cropped to the backbone's size once, before the
   augmentations, and the augmentations of several images share a forward pass.
-* **GPU.** With CUDA present, the same clusters and embeddings on the GPU (and the DINOv2 backbone in
-  float16); otherwise recorded as not measured.
+* **GPU.** With CUDA present: one ``reconstruct`` per field backend (grid, mlp) from the true cameras with
+  its seconds, peak GPU memory and mean GPU utilisation (:func:`field_figures`), the embeddings on the GPU
+  (and the DINOv2 backbone in float16), and the same clusters on the GPU; otherwise recorded as not
+  measured. ``SHAPEMINER_SPEED_GPU_ONLY=1`` skips the CPU figures (a device check that has minutes, not
+  the CPU part's twenty).
 """
 
 from __future__ import annotations
@@ -33,7 +36,9 @@ import subprocess
 import sys
 import tarfile
 import tempfile
+import threading
 import time
+from collections.abc import Sequence
 from io import BytesIO
 from pathlib import Path
 from typing import Any
@@ -149,10 +154,16 @@ def speed_rows(
 
 def _clusters(n_instances: int, threads: int, device: str, tmp: Path, repeats: int) -> dict[str, Any]:
     rev = os.environ.get("SHAPEMINER_SPEED_PREVIOUS", PREVIOUS_REVISION)
-    try:
-        prev_root = previous_tree(rev, tmp / "previous")
-    except RuntimeError as e:
-        return {"skipped": str(e)}
+    given = os.environ.get("SHAPEMINER_SPEED_PREVIOUS_TREE")  # an extracted tree, where there is no .git
+    if given:
+        prev_root = Path(given)
+        if not (prev_root / "miner_core").is_dir():
+            return {"skipped": f"SHAPEMINER_SPEED_PREVIOUS_TREE={given} holds no miner_core folder"}
+    else:
+        try:
+            prev_root = previous_tree(rev, tmp / "previous")
+        except RuntimeError as e:
+            return {"skipped": str(e)}
     rows: list[dict[str, Any]] = []
     for seed, role in WORLDS:
         scene = geometry_world(tmp / f"world-{seed}", seed=seed)
@@ -240,28 +251,104 @@ def _embedding(device: str, half: bool = False) -> dict[str, Any]:
     return out
 
 
+NVIDIA_SMI_QUERY = ("nvidia-smi", "--query-gpu=utilization.gpu", "--format=csv,noheader,nounits", "--id=0")
+
+
+class UtilisationSampler:
+    """Mean GPU utilisation (percent) while a block runs: ``command`` (nvidia-smi's query of GPU 0 by default)
+    every ``interval`` seconds on a thread; :attr:`mean` is None when the command is missing or never printed a
+    number. Use as a context manager."""
+
+    def __init__(self, command: Sequence[str] = NVIDIA_SMI_QUERY, interval: float = 0.1) -> None:
+        self.command, self.interval = list(command), interval
+        self.samples: list[float] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                out = subprocess.run(self.command, capture_output=True, text=True, timeout=5, check=False).stdout
+            except (OSError, subprocess.TimeoutExpired):
+                return
+            try:
+                self.samples.append(float(out.split()[0]))
+            except (IndexError, ValueError):
+                pass
+            self._stop.wait(self.interval)
+
+    def __enter__(self) -> UtilisationSampler:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    @property
+    def mean(self) -> float | None:
+        return round(float(np.mean(self.samples)), 1) if self.samples else None
+
+
+def field_figures(device: str, tmp: Path, iters: int | None = None) -> dict[str, Any]:
+    """Seconds, peak GPU memory (MiB, CUDA only) and mean GPU utilisation of one ``reconstruct`` per field
+    backend (grid, mlp) on ``device``: the geometry world's first cluster with five or more parts, from its
+    true cameras (``iters`` steps, default the defaults')."""
+    import torch
+
+    from miner_core.io.images import read_mask
+    from miner_core.recon.optimize import ReconConfig, reconstruct
+
+    scene = geometry_world(tmp / "fields", seed=WORLDS[0][0])
+    inst = next(i for i in scene.truth.instances if len(i.parts) >= 5)
+    ims = scene.images_of(inst.id)
+    masks = [read_mask(scene.path(i.mask)) for i in ims]
+    cams = [scene.camera(i) for i in ims]
+    cuda = device == "cuda"
+    out: dict[str, Any] = {"device": device, "instance": inst.id, "views": len(ims)}
+    for backend in ("grid", "mlp"):
+        cfg = ReconConfig(backend=backend, device=device)
+        if iters:
+            cfg = dataclasses.replace(cfg, iters=iters)
+        if cuda:
+            torch.cuda.synchronize()
+            torch.cuda.reset_peak_memory_stats()
+        with UtilisationSampler() as util:
+            t0 = time.perf_counter()
+            res = reconstruct(masks, cams, cfg)
+            if cuda:
+                torch.cuda.synchronize()
+            seconds = time.perf_counter() - t0
+        out[backend] = {"seconds": round(seconds, 2), "steps": len(res.losses),
+                        "peak_memory_mib": round(torch.cuda.max_memory_allocated() / 2**20, 1) if cuda else None,
+                        "gpu_utilisation_percent": util.mean}  # fmt: skip
+    return out
+
+
 def bench_speed(n_instances: int = 3, repeats: int | None = None) -> dict[str, Any]:
     """See the module docstring; ``repeats`` (default ``$SHAPEMINER_SPEED_REPEATS``, else 2) runs of each tree."""
     import torch
 
     repeats = repeats or int(os.environ.get("SHAPEMINER_SPEED_REPEATS", "2"))
+    gpu_only = os.environ.get("SHAPEMINER_SPEED_GPU_ONLY", "") == "1"
     threads = torch.get_num_threads()
     with tempfile.TemporaryDirectory(prefix="shapeminer-speed-") as t:
-        clusters = _clusters(n_instances, threads, "cpu", Path(t), repeats)
+        skipped: dict[str, Any] = {"skipped": "SHAPEMINER_SPEED_GPU_ONLY=1"}
+        clusters = skipped if gpu_only else _clusters(n_instances, threads, "cpu", Path(t), repeats)
         gpu: dict[str, Any] = {"skipped": "no CUDA device on this machine"}
         if torch.cuda.is_available():
-            gpu = {"clusters": _clusters(n_instances, threads, "cuda", Path(t) / "gpu", repeats),
+            gpu = {"device_name": torch.cuda.get_device_name(0), "fields": field_figures("cuda", Path(t)),
                    "embedding": _embedding("cuda"), "embedding_float16": _embedding("cuda", half=True),
-                   "device_name": torch.cuda.get_device_name(0)}  # fmt: skip
-    embedding = _embedding("cpu")
+                   "clusters": _clusters(n_instances, threads, "cuda", Path(t) / "gpu", repeats)}  # fmt: skip
+    embedding = skipped if gpu_only else _embedding("cpu")
     summary: dict[str, Any] = {"torch_threads": threads}
     for key in ("chosen_on", "held_out"):
         if key in clusters:
             summary[f"clusters_{key}"] = clusters[key]
     if "skipped" in clusters:
         summary["clusters"] = f"not measured: {clusters['skipped']}"
-    for name in ("silhouette", "dinov2_vits14_focus"):
-        e = embedding.get(name, {})
+    for name in ("silhouette", "dinov2_vits14_focus") if "skipped" not in embedding else ():
+        e: dict[str, Any] = embedding.get(name, {})
         summary[f"embedding_{name}"] = e if "skipped" not in e else f"not measured: {e['skipped']}"
     summary["gpu"] = gpu.get("device_name", gpu.get("skipped"))
     return {

@@ -56,3 +56,38 @@ def test_child_inputs_are_plain_data() -> None:
     np.testing.assert_array_equal(rebuilt.R, cam.R)
     np.testing.assert_array_equal(rebuilt.K, cam.K)
     assert (rebuilt.width, rebuilt.height) == (32, 32)
+
+
+def test_utilisation_sampler_averages_the_printed_percentages(tmp_path) -> None:
+    """A stand-in for nvidia-smi that prints 20, 40, 60, 80, then 80 again: the mean of what it printed."""
+    import sys
+    import time
+
+    from miner_core.bench.speed import UtilisationSampler
+
+    counter = tmp_path / "n"
+    script = tmp_path / "smi.py"
+    script.write_text(
+        "import pathlib\n"
+        f"p = pathlib.Path({str(counter)!r})\n"
+        "n = int(p.read_text()) if p.exists() else 0\n"
+        "p.write_text(str(n + 1))\n"
+        "print(min(20 * (n + 1), 80))\n"
+    )
+    with UtilisationSampler([sys.executable, str(script)], interval=0.01) as util:
+        deadline = time.monotonic() + 60
+        while len(util.samples) < 6 and time.monotonic() < deadline:
+            time.sleep(0.01)
+    assert len(util.samples) >= 6
+    n = len(util.samples)
+    expected = [min(20.0 * (k + 1), 80.0) for k in range(n)]
+    assert util.samples == expected
+    assert util.mean == pytest.approx(round(sum(expected) / n, 1))
+
+
+def test_utilisation_sampler_without_the_command_gives_none() -> None:
+    from miner_core.bench.speed import UtilisationSampler
+
+    with UtilisationSampler(["/nonexistent/nvidia-smi"], interval=0.01) as util:
+        pass
+    assert util.mean is None and util.samples == []
