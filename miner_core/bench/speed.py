@@ -22,8 +22,8 @@ the F1 they reach, as ratios against the previous code measured in the same run,
 * **GPU.** With CUDA present: one ``reconstruct`` per field backend (grid, mlp) from the true cameras with
   its seconds, peak GPU memory and mean GPU utilisation (:func:`field_figures`), the embeddings on the GPU
   (and the DINOv2 backbone in float16), and the same clusters on the GPU; otherwise recorded as not
-  measured. ``SHAPEMINER_SPEED_GPU_ONLY=1`` skips the CPU figures (a device check that has minutes, not
-  the CPU part's twenty).
+  measured. ``SHAPEMINER_SPEED_GPU_ONLY=1`` skips the CPU figures and times one cluster per world on the
+  GPU (a device check has minutes, not the CPU part's twenty).
 """
 
 from __future__ import annotations
@@ -310,6 +310,7 @@ def field_figures(device: str, tmp: Path, iters: int | None = None) -> dict[str,
         cfg = ReconConfig(backend=backend, device=device)
         if iters:
             cfg = dataclasses.replace(cfg, iters=iters)
+        reconstruct(masks, cams, dataclasses.replace(cfg, iters=2))  # warm-up: allocator, kernels, first Adam
         if cuda:
             torch.cuda.synchronize()
             torch.cuda.reset_peak_memory_stats()
@@ -337,9 +338,10 @@ def bench_speed(n_instances: int = 3, repeats: int | None = None) -> dict[str, A
         clusters = skipped if gpu_only else _clusters(n_instances, threads, "cpu", Path(t), repeats)
         gpu: dict[str, Any] = {"skipped": "no CUDA device on this machine"}
         if torch.cuda.is_available():
+            gpu_clusters = 1 if gpu_only else n_instances
             gpu = {"device_name": torch.cuda.get_device_name(0), "fields": field_figures("cuda", Path(t)),
                    "embedding": _embedding("cuda"), "embedding_float16": _embedding("cuda", half=True),
-                   "clusters": _clusters(n_instances, threads, "cuda", Path(t) / "gpu", repeats)}  # fmt: skip
+                   "clusters": _clusters(gpu_clusters, threads, "cuda", Path(t) / "gpu", repeats)}  # fmt: skip
     embedding = skipped if gpu_only else _embedding("cpu")
     summary: dict[str, Any] = {"torch_threads": threads}
     for key in ("chosen_on", "held_out"):
