@@ -66,13 +66,13 @@ def dino(angles: list[float]) -> None:
 
 
 def synthetic(seed: int, angle: float, configs: list[dict]) -> None:
-    from miner_core.bench.common import geometry_world
+    from miner_core.bench.common import geometry_instances, geometry_world
     from miner_core.io.images import read_mask
     from miner_core.io.meshes import load_mesh
     from miner_core.metrics.shape import evaluate_shape
 
     scene = geometry_world(Path(tempfile.mkdtemp()) / "w", seed=seed)
-    insts = [i for i in scene.truth.instances if len(i.parts) >= 5][:4]
+    insts = geometry_instances(scene, 4)
     for kw in configs:
         errs, f1s = [], []
         for inst in insts:

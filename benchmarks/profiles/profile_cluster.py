@@ -11,7 +11,7 @@ from pathlib import Path
 
 import torch
 
-from miner_core.bench.common import geometry_world
+from miner_core.bench.common import geometry_instances, geometry_world
 from miner_core.features.backbones import resolve_backbone
 from miner_core.recon.cluster_reconstruction import reconstruct_cluster
 from miner_core.recon.optimize import ReconConfig
@@ -19,7 +19,7 @@ from miner_core.recon.optimize import ReconConfig
 torch.set_num_threads(2)
 tmp = Path(tempfile.mkdtemp())
 scene = geometry_world(tmp)
-inst = [i for i in scene.truth.instances if len(i.parts) >= 5][0]
+inst = geometry_instances(scene, 1)[0]
 ims = scene.images_of(inst.id)
 (tmp / "c/images").mkdir(parents=True); (tmp / "c/masks").mkdir(parents=True)
 for i in ims:

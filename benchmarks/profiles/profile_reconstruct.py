@@ -6,14 +6,14 @@ from pathlib import Path
 
 import torch
 
-from miner_core.bench.common import geometry_world
+from miner_core.bench.common import geometry_instances, geometry_world
 from miner_core.io.images import read_mask
 from miner_core.recon.optimize import ReconConfig, reconstruct
 
 torch.set_num_threads(2)
 tmp = Path(tempfile.mkdtemp())
 scene = geometry_world(tmp)
-inst = [i for i in scene.truth.instances if len(i.parts) >= 5][0]
+inst = geometry_instances(scene, 1)[0]
 ims = scene.images_of(inst.id)
 masks = [read_mask(scene.path(i.mask)) for i in ims]
 cams = [scene.camera(i) for i in ims]

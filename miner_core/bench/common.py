@@ -66,6 +66,12 @@ def geometry_world(tmp: Path, seed: int = 101) -> Scene:
     return load_scene(tmp / f"geo{seed}")
 
 
+def geometry_instances(scene: Scene, n: int | None = None) -> list[Any]:
+    """The instances the geometry benches reconstruct: those with five or more parts (enough oracle
+    keypoints to factorize), in the world's order, the first ``n`` (all when None)."""
+    return [i for i in scene.truth.instances if len(i.parts) >= 5][:n]
+
+
 def search_inputs(scene: Scene, inst: Any) -> dict[str, Any]:
     """The geometry bench's start for one instance (its world: 12 views, 128 px): keypoints from the oracle, corrupted
     (2 px noise, 20 % drops on top of occlusion, 5 % outliers; seeded by the instance id), the views with 3

@@ -22,7 +22,7 @@ if TYPE_CHECKING:
     from miner_core.recon.candidates import BestReconstruction
     from miner_core.recon.optimize import ReconConfig
 
-from miner_core.bench.common import geometry_world, peak_rss_mib, search_inputs
+from miner_core.bench.common import geometry_instances, geometry_world, peak_rss_mib, search_inputs
 
 
 def _with_focal(cam: Camera, K: NDArray[np.float64]) -> Camera:
@@ -274,7 +274,7 @@ def bench_geometry(n_instances: int = 6) -> dict[str, Any]:
     mlp_seconds: float | None = None
     with tempfile.TemporaryDirectory() as tmp:
         scene = geometry_world(Path(tmp))
-        chosen = [i for i in scene.truth.instances if len(i.parts) >= 5][:n_instances]
+        chosen = geometry_instances(scene, n_instances)
         for inst in chosen:
             row, seconds = _geometry_row(scene, inst, with_mlp=mlp_seconds is None)
             if seconds is not None:

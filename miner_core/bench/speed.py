@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from miner_core.bench.common import geometry_world, search_inputs
+from miner_core.bench.common import geometry_instances, geometry_world, search_inputs
 
 PREVIOUS_REVISION = "522bcec"
 """The last commit before issue 17's changes to the pose search (the candidate race, batched coherence
@@ -169,7 +169,7 @@ def _clusters(n_instances: int, threads: int, device: str, tmp: Path, repeats: i
         scene = geometry_world(tmp / f"world-{seed}", seed=seed)
         inputs = [
             {**search_inputs(scene, inst), "instance": inst.id, "device": device}
-            for inst in [i for i in scene.truth.instances if len(i.parts) >= 5][:n_instances]
+            for inst in geometry_instances(scene, n_instances)
         ]
         pk = tmp / f"inputs-{seed}.pkl"
         pk.write_bytes(pickle.dumps([child_input(d) for d in inputs if "error" not in d]))
@@ -181,7 +181,7 @@ def _clusters(n_instances: int, threads: int, device: str, tmp: Path, repeats: i
                 runs.append(_run_tree(root, pk, tmp / f"{tree}-{seed}-{k}.json", threads))
         rows += speed_rows(seed, role, prev, now)
     out: dict[str, Any] = {"previous_revision": rev, "repeats": repeats, "rows": rows}
-    for role in ("chosen on", "held out"):
+    for role in dict.fromkeys(role for _, role in WORLDS):
         sel = [r for r in rows if r["role"] == role]
         if not sel:
             continue
@@ -300,7 +300,7 @@ def field_figures(device: str, tmp: Path, iters: int | None = None) -> dict[str,
     from miner_core.recon.optimize import ReconConfig, reconstruct
 
     scene = geometry_world(tmp / "fields", seed=WORLDS[0][0])
-    inst = next(i for i in scene.truth.instances if len(i.parts) >= 5)
+    inst = geometry_instances(scene, 1)[0]
     ims = scene.images_of(inst.id)
     masks = [read_mask(scene.path(i.mask)) for i in ims]
     cams = [scene.camera(i) for i in ims]
