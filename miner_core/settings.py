@@ -121,6 +121,13 @@ class Settings(BaseSettings):
         description="Camera initialisation from keypoints: upright (level cameras around a common up direction; "
         "benchmarks/geometry.md) or none (the paper's Eq. 4 from the orthographic factorization).",
     )
+    tracks: str = Field(
+        "auto",
+        description="Where a cluster's cameras start when no cameras are given: auto (point tracks when they place "
+        "at least 6 and a third of the cluster's images, as photographs of one object do, with their cameras kept; "
+        "else co-part keypoints; the choice is in each report), copart (the paper's co-part keypoints) or points "
+        "(SIFT point tracks and incremental structure from motion; docs/method.md#real-photographs).",
+    )
     pose_search: bool = Field(
         True,
         description="With upright cameras from keypoints, also let the silhouettes (coherence) settle the depth "
@@ -196,6 +203,17 @@ class Settings(BaseSettings):
         if not _DEVICE_RE.match(v):
             raise ValueError(f"device must be auto, cpu, cuda or cuda:N, got {v!r}")
         return v
+
+    @field_validator("tracks")
+    @classmethod
+    def _check_tracks(cls, v: str) -> str:
+        from miner_core.errors import InputError
+        from miner_core.geometry.priors import check_keypoint_source
+
+        try:
+            return check_keypoint_source(v)
+        except InputError as e:
+            raise ValueError(str(e)) from None
 
     @field_validator("camera_prior")
     @classmethod

@@ -19,14 +19,18 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
 from miner_core.bench.real import triangulate
 from miner_core.features.copart import fitting_stride
 from miner_core.features.dense import object_features
 from miner_core.features.grid import cell_centres
-from miner_core.geometry.factorization import _fit, measurement_matrix, rigid_factorization, rotation_from_motion
+from miner_core.features.point_tracks import chain_tracks
+from miner_core.geometry.factorization import (
+    alternating_fit,
+    measurement_matrix,
+    rigid_factorization,
+    rotation_from_motion,
+)
 from miner_core.metrics.cameras import rotation_errors
 
 F64 = NDArray[np.float64]
@@ -80,23 +84,6 @@ def affine_epipolar_ransac(
         return np.zeros(n, bool)
     f = affine_epipolar_fit(x1[best], x2[best])
     return np.asarray(np.abs(X @ f[:4] + f[4]) <= threshold)
-
-
-def chain_tracks(n_cells: int, n_images: int, pairs: list[tuple[int, int, NDArray[np.int64], NDArray[np.int64]]],
-                 min_views: int) -> list[NDArray[np.int64]]:  # fmt: skip
-    """Connected components of the (image, cell) match graph, one cell per image, at least ``min_views``."""
-    r = np.concatenate([i * n_cells + ci for i, _, ci, _ in pairs])
-    c = np.concatenate([j * n_cells + cj for _, j, _, cj in pairs])
-    nodes = n_images * n_cells
-    _, label = connected_components(coo_matrix((np.ones(len(r)), (r, c)), shape=(nodes, nodes)), directed=False)
-    used = np.unique(np.concatenate([r, c]))
-    used = used[np.argsort(label[used], kind="stable")]
-    tracks = []
-    for comp in np.split(used, np.nonzero(np.diff(label[used]))[0] + 1):
-        img = comp // n_cells
-        if len(np.unique(img)) == len(img) and len(img) >= min_views:
-            tracks.append(np.stack([img, comp % n_cells], axis=1))
-    return tracks
 
 
 @dataclass(frozen=True)
@@ -215,7 +202,7 @@ def sequential_start(Wz: F64, visible: NDArray[np.bool_], sweeps: int = 100) -> 
         # the seed's points are seen in all three views: the SVD of the complete submatrix starts it
         S0 = np.linalg.svd(Wsub - Wsub.mean(1, keepdims=True), full_matrices=False)[2][:3].T if first else S[pts]
         first = False
-        Msub, tsub, Ssub, _ = _fit(Wsub, visible[np.ix_(placed, pts)].astype(np.float64), S0, sweeps, 1e-9)
+        Msub, tsub, Ssub, _ = alternating_fit(Wsub, visible[np.ix_(placed, pts)].astype(np.float64), S0, sweeps, 1e-9)
         M[placed], t[placed], S[pts] = Msub, tsub, Ssub
         seen_twice = visible[placed].sum(0) >= 2
         new = seen_twice & ~known
@@ -243,7 +230,7 @@ def factorize(points: F64, cams: list, sequential: bool) -> tuple[float, float]:
     Wz = np.where(np.repeat(v, 2, 0), W, 0.0)
     S0 = sequential_start(Wz, v)
     assert S0 is not None
-    M, _, _, res = _fit(Wz, v.astype(np.float64), S0, 2000, 1e-12)
+    M, _, _, res = alternating_fit(Wz, v.astype(np.float64), S0, 2000, 1e-12)
     ok = np.linalg.norm(M, axis=(1, 2)) > 1e-9  # a view the start never reached and the fit left at zero
     R = np.stack([rotation_from_motion(m) for m in M[ok]])
     rms = np.sqrt((res**2 * v).sum(1) / v.sum(1))[ok]

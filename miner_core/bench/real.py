@@ -12,7 +12,11 @@ cameras and masks (:func:`reference_hull`).
 (b) ``reconstruct`` with the given cameras (frozen): F1 against the hull;
 (c) ``reconstruct`` with no cameras: co-part keypoints from the backbone, the camera pipeline (rigid
     factorization, upright cameras, pose search, bundle adjustment): median rotation error against the
-    given cameras (after the best global rotation, no reflection) and F1 against the hull after alignment.
+    given cameras (after the best global rotation, no reflection) and F1 against the hull after alignment;
+    and the same with point tracks instead of co-part keypoints (``keypoint_source="points"``: SIFT tracks,
+    incremental structure from motion, cameras without the upright prior, since these photographs are rolled
+    90 degrees against it), over the views the tracks place: with the cameras kept as the tracks place them
+    (``point_tracks``), and refined by the silhouettes (``point_tracks_refined``).
 """
 
 from __future__ import annotations
@@ -212,15 +216,24 @@ def _no_cameras_figures(
 
     kp = keypoints_from_backbone([read_rgb(p) for p in images], rb.backbone, masks)
     tracks = track_residuals(kp.points, cams)
-    used = [Path(e.file).stem for e in rc.report.images]
     return {
         "backbone": rb.backbone.name,
         "fallback": None if rb.fallback is None else rb.fallback.reason,
+        "keypoint_tracks_under_true_cameras": tracks,
+        "keypoint_track_median_residual_px": float(np.median([t["median_px"] for t in tracks])) if tracks else None,
+        **_mined_figures(rc, hull, truth, t0),
+    }
+
+
+def _mined_figures(rc: ClusterOutputs, hull: trimesh.Trimesh, truth: dict[str, Camera], t0: float) -> dict[str, Any]:
+    """Of a reconstruction ``rc`` without cameras: F1 and Chamfer distance against ``hull`` after alignment,
+    the rotation error against the ``truth`` cameras (by file stem) of the views used, the views left out
+    with their reasons, the reprojection loss and the seconds since ``t0``."""
+    used = [Path(e.file).stem for e in rc.report.images]
+    return {
         **_f1(load_mesh(rc.mesh_ply), hull, align=True),
         "rotation_error": _rotation_error(rc.cameras_json, used, truth),
         "views_used": len(used),
-        "keypoint_tracks_under_true_cameras": tracks,
-        "keypoint_track_median_residual_px": float(np.median([t["median_px"] for t in tracks])) if tracks else None,
         "left_out": [e.model_dump() for e in rc.report.init.left_out],
         "reprojection_loss": rc.report.cluster.reprojection_loss,
         "seconds": round(time.perf_counter() - t0, 1),
@@ -246,6 +259,12 @@ def _real_summary(out: dict[str, Any], hull_self: float) -> dict[str, Any]:
         "rotation_error_no_cameras_median_deg": out["no_cameras"]["rotation_error"]["median_deg"],
         "copart_track_median_residual_px": out["no_cameras"]["keypoint_track_median_residual_px"],
         "backbone": out["no_cameras"]["backbone"],
+        "f1_point_tracks_vs_hull": out["point_tracks"]["f1"],
+        "ratio_point_tracks_to_hull": out["point_tracks"]["f1"] / max(hull_self, 1e-9),
+        "rotation_error_point_tracks_median_deg": out["point_tracks"]["rotation_error"]["median_deg"],
+        "point_tracks_views_used": out["point_tracks"]["views_used"],
+        "f1_point_tracks_refined_vs_hull": out["point_tracks_refined"]["f1"],
+        "rotation_error_point_tracks_refined_median_deg": out["point_tracks_refined"]["rotation_error"]["median_deg"],
         "peak_rss_mib": round(peak_rss_mib(), 1),
     }
 
@@ -287,9 +306,22 @@ def bench_real(backbone: str = "dinov2_vits14_focus", iters: int = 800) -> dict[
                                  backbone=rb.backbone, camera_prior=st.camera_prior, pose_search=st.pose_search,
                                  max_side=st.recon_max_side)  # fmt: skip
         out["no_cameras"] = _no_cameras_figures(rb, rc, hull, images, masks, cams, truth, t0)
+
+        # (c) with point tracks instead of co-part keypoints (photographs of one object): SIFT tracks and
+        # incremental structure from motion; the photos are rolled 90 deg against the upright prior, so none.
+        # Once with the cameras refined by the silhouettes, once with them kept as the tracks place them
+        for key, refine in (("point_tracks_refined", True), ("point_tracks", False)):
+            t0 = time.perf_counter()
+            pcfg = ReconConfig(iters=iters, optimize_rotation=refine, optimize_translation=refine,
+                               optimize_focal=refine)  # fmt: skip
+            rp = reconstruct_cluster(d / "images", Path(tmp) / key, pcfg, masks_dir=d / "masks",
+                                     camera_prior="none", pose_search=False, max_side=st.recon_max_side,
+                                     keypoint_source="points")  # fmt: skip
+            out[key] = _mined_figures(rp, hull, truth, t0)
         hull_self = _f1(hull, hull, align=True)["f1"]  # the metric's own ceiling (alignment noise)
     return {
         "summary": _real_summary(out, hull_self),
         "details": out,
-        "targets": {"rotation_error_no_cameras_median_deg": "<= 15", "ratio_no_cameras_to_hull": ">= 0.8"},
+        "targets": {"rotation_error_no_cameras_median_deg": "<= 15", "ratio_no_cameras_to_hull": ">= 0.8",
+                    "rotation_error_point_tracks_median_deg": "<= 15", "ratio_point_tracks_to_hull": ">= 0.8"},
     }

@@ -4,11 +4,25 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
 from miner_core.cli.app import app, console, err_console, load_settings, progress
+
+
+def _copart_backbone(backbone: str | None, weights: Path | None) -> tuple[Any, list[dict[str, Any]]]:
+    """The backbone of the co-part keypoints (the setting's unless named) and its fallback record, warned."""
+    from dataclasses import asdict
+
+    from miner_core.features.backbones import resolve_backbone
+
+    st = load_settings()
+    rb = resolve_backbone(backbone or st.backbone, weights, st.weights_dir, st.resolved_device(), strict=st.strict)
+    if rb.fallback is None:
+        return rb.backbone, []
+    err_console.print(f"warning: {rb.fallback.requested} unavailable; using {rb.fallback.used}", markup=False)
+    return rb.backbone, [asdict(rb.fallback)]
 
 
 @app.command()
@@ -37,6 +51,14 @@ def reconstruct(
             "hypotheses, alternated with bundle adjustment. Default: setting.",
         ),
     ] = None,
+    tracks: Annotated[
+        str | None,
+        typer.Option(
+            help="Without --cameras or --keypoints: auto (points when they place enough images, else copart) | "
+            "copart (co-part keypoints on the backbone; clusters of different instances) | points (SIFT point "
+            "tracks and incremental structure from motion; photographs of one object). Default: setting."
+        ),
+    ] = None,
     freeze_focal: Annotated[bool, typer.Option(help="Do not adjust focal lengths.")] = False,
     freeze_cameras: Annotated[bool, typer.Option(help="Do not adjust any camera parameter.")] = False,
     seed: Annotated[int, typer.Option(help="Seed.")] = 0,
@@ -44,24 +66,15 @@ def reconstruct(
 ) -> None:
     """Reconstruct one cluster: bundle-adjusting occupancy field from silhouettes, mesh and reprojection error.
 
-    Initial cameras come from --cameras, from --keypoints (factorization), or else from co-part keypoints
-    of every image in the folder."""
-    from dataclasses import asdict
+    Initial cameras come from --cameras, from --keypoints (factorization), or else from the tracks of every
+    image in the folder (--tracks: co-part keypoints, or point tracks)."""
 
     from miner_core.recon.cluster_reconstruction import reconstruct_cluster
     from miner_core.recon.optimize import ReconConfig
 
-    bb, fallbacks = None, []
-    if cameras is None and keypoints is None:
-        from miner_core.features.backbones import resolve_backbone
-
-        st = load_settings()
-        rb = resolve_backbone(backbone or st.backbone, weights, st.weights_dir, st.resolved_device(), strict=st.strict)
-        bb = rb.backbone
-        if rb.fallback is not None:
-            fallbacks.append(asdict(rb.fallback))
-            err_console.print(f"warning: {rb.fallback.requested} unavailable; using {rb.fallback.used}", markup=False)
-
+    tracks = tracks or load_settings().tracks
+    needs_backbone = cameras is None and keypoints is None and tracks != "points"
+    bb, fallbacks = _copart_backbone(backbone, weights) if needs_backbone else (None, [])
     cfg = ReconConfig(
         backend=backend,
         iters=iters,
@@ -85,6 +98,7 @@ def reconstruct(
             camera_prior=camera_prior or load_settings().camera_prior,
             pose_search=load_settings().pose_search if pose_search is None else pose_search,
             max_side=load_settings().recon_max_side,
+            keypoint_source=tracks,
         )
     c = res.report.cluster
     console.print(

@@ -72,6 +72,18 @@ class FactorizationResult:
         """The depth-reversed twin: motion M J, points J S with J = diag(1, 1, -1); same projections."""
         return replace(self, motion=self.motion @ _J, points=self.points @ _J)
 
+    def mapped(self, A: F64) -> FactorizationResult:
+        """The same structure with every image's pixels mapped by the affine ``A`` (3, 3) (e.g. a resize,
+        :func:`~miner_core.geometry.frame.pixel_scale_matrix`): motion ``L M_f``, translation ``L t_f + b``,
+        residuals scaled by ``sqrt(|det L|)``."""
+        L, b = np.asarray(A, dtype=np.float64)[:2, :2], np.asarray(A, dtype=np.float64)[:2, 2]
+        motion = np.einsum("ij,fjk->fik", L, self.motion)
+        translation = self.translation @ L.T + b
+        F, P = len(motion), len(self.points)
+        filled = (np.einsum("fij,pj->fpi", motion, self.points) + translation[:, None, :]).transpose(0, 2, 1)
+        return replace(self, motion=motion, translation=translation, filled=filled.reshape(2 * F, P),
+                       residuals=self.residuals * float(np.sqrt(abs(np.linalg.det(L)))))  # fmt: skip
+
     def project(self) -> F64:
         """(F, P, 2) model projections of every point in every image."""
         return np.einsum("fij,pj->fpi", self.motion, self.points) + self.translation[:, None, :]
@@ -116,7 +128,7 @@ def _validate(W: F64, visible: NDArray[np.bool_], names: list[str] | None) -> tu
     return F, P
 
 
-def _fit(
+def alternating_fit(
     W: F64, vis: F64, S0: F64, max_iter: int, tol: float, cauchy: float | None = None
 ) -> tuple[F64, F64, F64, F64]:
     """Alternating weighted least squares from structure S0; returns M (F,2,3), t (F,2), S (P,3), r (F,P).
@@ -210,7 +222,7 @@ def rigid_factorization(
     for r in range(restarts):
         S0 = Vt[:3].T.copy() if r == 0 else rng.normal(size=(P, 3))
         w = visible.astype(np.float64)
-        fit = _fit(Wz, w, S0, max_iter, tol)
+        fit = alternating_fit(Wz, w, S0, max_iter, tol)
         if r == 0:
             sigma0 = max(float(np.median(fit[3][visible])) / 1.1774, 1e-9)  # Rayleigh median -> sigma
         inl = visible.copy()
@@ -225,7 +237,7 @@ def rigid_factorization(
             best = (score, r, fit, inl)
     assert best is not None
     _, r, fit, inl = best
-    return _result(fit, visible, inl, F, P, restarts, r)
+    return factorization_result(fit, visible, inl, F, P, restarts, r)
 
 
 def _zero_filled_and_svd_basis(W: F64, visible: NDArray[np.bool_]) -> tuple[F64, F64]:
@@ -251,7 +263,7 @@ def _graduated_nonconvexity(Wz: F64, w: F64, visible: NDArray[np.bool_], fit: _F
     percentile of the residuals (at least 4 ``c_final``) down to ``c_final`` pixels."""
     M, t, S, res = fit
     for c in np.geomspace(max(float(np.percentile(res[visible], 90)), 4 * c_final), c_final, 6):
-        M, t, S, res = _fit(Wz, w, S, 300, 1e-9, cauchy=float(c))
+        M, t, S, res = alternating_fit(Wz, w, S, 300, 1e-9, cauchy=float(c))
     return M, t, S, res
 
 
@@ -279,13 +291,13 @@ def _reject_outliers(
             new[:, p] = inl[:, p]
         changed = not np.array_equal(new, inl)
         inl = new
-        M, t, S, res = _fit(Wz, inl.astype(np.float64), S, max_iter, tol)  # plain LS on the inliers
+        M, t, S, res = alternating_fit(Wz, inl.astype(np.float64), S, max_iter, tol)  # plain LS on the inliers
         if not changed:
             break
     return (M, t, S, res), inl
 
 
-def _result(
+def factorization_result(
     fit: _Fit, visible: NDArray[np.bool_], inl: NDArray[np.bool_], F: int, P: int, restarts: int, best_restart: int
 ) -> FactorizationResult:
     """The :class:`FactorizationResult` of the winning fit: per-image inlier RMS residuals and the refilled

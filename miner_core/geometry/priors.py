@@ -15,3 +15,18 @@ def check_camera_prior(name: str, source: str = "camera prior") -> str:
     if name not in CAMERA_PRIORS:
         raise InputError(source, f"unknown {name!r}; valid: {', '.join(CAMERA_PRIORS)}")
     return name
+
+
+KEYPOINT_SOURCES = ("auto", "copart", "points")
+"""Where a cluster without cameras or a keypoints file gets its tracks: copart (the paper's co-part
+keypoints on the backbone, for clusters of different instances), points (SIFT point tracks and incremental
+structure from motion, :mod:`miner_core.features.point_tracks` and :mod:`miner_core.geometry.incremental`, for
+photographs of one object), or auto: points when they place enough of the cluster's images
+(:func:`miner_core.recon.cluster_reconstruction.points_suffice`), else copart, the choice recorded."""
+
+
+def check_keypoint_source(name: str, source: str = "keypoint source") -> str:
+    """``name`` when it is one of :data:`KEYPOINT_SOURCES`; else InputError naming ``source`` and the valid ones."""
+    if name not in KEYPOINT_SOURCES:
+        raise InputError(source, f"unknown {name!r}; valid: {', '.join(KEYPOINT_SOURCES)}")
+    return name

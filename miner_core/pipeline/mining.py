@@ -414,7 +414,7 @@ def reconstruct_one(
         res = reconstruct_cluster(base / "images", base / "out", cfg, masks_dir=base / "masks",
                                   backbone=backbone.backbone, fallbacks=fallbacks,
                                   camera_prior=settings.camera_prior, pose_search=settings.pose_search,
-                                  max_side=settings.recon_max_side)  # fmt: skip
+                                  max_side=settings.recon_max_side, keypoint_source=settings.tracks)  # fmt: skip
     except ShapeMinerError as e:
         return {"error": str(e), "seconds": time.perf_counter() - t0, **ran}
     return {"out": str(base / "out"), "report": res.report.to_json(), "seconds": time.perf_counter() - t0, **ran}

@@ -26,7 +26,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -46,7 +46,7 @@ from miner_core.geometry.frame import (
     working_size,
 )
 from miner_core.geometry.init import PerspectiveInit
-from miner_core.geometry.priors import check_camera_prior
+from miner_core.geometry.priors import check_camera_prior, check_keypoint_source
 from miner_core.geometry.start import initialise_cameras
 from miner_core.geometry.upright import cheapest_twin, upright_twins
 from miner_core.io.images import IMAGE_EXTENSIONS, image_size, list_images, read_mask
@@ -78,16 +78,20 @@ class ClusterInputs:
     ``height`` (pixels), and what the cameras start from.
 
     Attributes:
-        source: ``cameras`` (a cameras file), ``keypoints`` (a keypoints file) or ``copart`` (the co-part
-            stage on the backbone).
+        source: ``cameras`` (a cameras file), ``keypoints`` (a keypoints file), ``copart`` (the co-part
+            stage on the backbone) or ``points`` (point tracks, already registered by incremental structure
+            from motion).
         src: the file (or, for co-part keypoints, the folder) that errors name.
         cameras: the given cameras (OpenCV, world-to-camera, each image's pixel frame), for ``cameras``.
         keypoints: (N, P, 2) keypoints in each image's pixel frame, NaN where missing, for the others.
-        left_out: images of the folder left out (co-part keypoints: fewer than 3).
-        copart: what the co-part stage reports (segments, kept segments, backbone), for ``copart``.
+        left_out: images of the folder left out (co-part keypoints: fewer than 3; point tracks: too few
+            reconstructed points to place the view).
+        copart: what the co-part or the point-track stage reports (for ``copart``: segments, kept segments,
+            backbone; for ``points``: tracks, verified pairs, the order the views were placed).
+        registered: for ``points``, the incremental factorization of the kept images (their own pixels).
     """
 
-    source: Literal["cameras", "keypoints", "copart"]
+    source: Literal["cameras", "keypoints", "copart", "points"]
     src: Path
     stems: list[str]
     masks: list[NDArray[np.bool_]]
@@ -97,6 +101,7 @@ class ClusterInputs:
     keypoints: NDArray[np.float64] | None = None
     left_out: list[LeftOut] = field(default_factory=list)
     copart: dict[str, Any] = field(default_factory=dict)
+    registered: FactorizationResult | None = None
 
 
 @dataclass
@@ -295,19 +300,90 @@ def _copart_inputs(folder: Path, masks_dir: Path, backbone: Any) -> ClusterInput
     )  # fmt: skip
 
 
+POINT_TRACK_MIN_SUPPORT = 16
+"""Reconstructed point tracks a view must see to be placed
+(:func:`~miner_core.geometry.incremental.incremental_factorization`)."""
+
+
+def _points_inputs(folder: Path, masks_dir: Path) -> ClusterInputs:
+    """Every image of ``folder``, point tracks between them (:func:`~miner_core.features.point_tracks.point_tracks`)
+    registered by :func:`~miner_core.geometry.incremental.incremental_factorization`; the images it cannot
+    place are left out with their support, and the tracks it reconstructs are the cluster's."""
+    from miner_core.features.point_tracks import point_tracks
+    from miner_core.geometry.incremental import incremental_factorization
+    from miner_core.io.images import read_rgb
+
+    listing = {"images": [{"file": p.name} for p in list_images(folder)]}
+    if len(listing["images"]) < 3:
+        raise InputError(folder, f"{len(listing['images'])} images; point tracks need 3 or more")
+    stems, masks, width, height = load_cluster(folder, masks_dir, listing, folder)
+    imgs = [read_rgb(_find(folder, st, IMAGE_EXTENSIONS, "image")) for st in stems]
+    tracks = point_tracks(imgs, masks)
+    need = POINT_TRACK_MIN_SUPPORT
+    try:
+        inc = incremental_factorization(tracks.points, min_support=need)
+    except InputError as e:
+        raise InputError(folder, f"point tracks: {e.problem}") from None
+    placed = set(inc.views.tolist())
+    left_out = [
+        LeftOut(file=stems[i], reason=f"sees {int(inc.support[i])} reconstructed point tracks (need {need})")
+        for i in range(len(stems)) if i not in placed
+    ]  # fmt: skip
+    info = {"tracks": int(tracks.points.shape[1]), "verified_pairs": len(tracks.pairs),
+            "placed_order": [stems[i] for i in inc.order]}  # fmt: skip
+    views = inc.views.tolist()
+    return ClusterInputs(
+        "points", folder, [stems[i] for i in views], [masks[i] for i in views], width, height,
+        keypoints=tracks.points[np.ix_(inc.views, inc.points)], left_out=left_out, copart=info,
+        registered=inc.factorization,
+    )  # fmt: skip
+
+
+def points_suffice(inputs: ClusterInputs, images: int) -> str | None:
+    """None when point tracks placed enough of a cluster's ``images`` for ``keypoint_source="auto"`` to use
+    them: at least 6 and a third of them (the dino: 11 of 24); else the reason they did not."""
+    need = max(6, -(-images // 3))
+    if len(inputs.stems) >= need:
+        return None
+    return f"point tracks placed {len(inputs.stems)} of {images} images (need {need})"
+
+
+def _auto_inputs(folder: Path, masks_dir: Path, backbone: Any) -> ClusterInputs:
+    """Point tracks when they suffice (:func:`points_suffice`), else the co-part keypoints; the choice and
+    its reason go into the inputs' report (``tracks_choice``)."""
+    try:
+        pts = _points_inputs(folder, masks_dir)
+        why = points_suffice(pts, len(pts.stems) + len(pts.left_out))
+    except InputError as e:
+        why = e.problem
+    if why is None:
+        pts.copart["tracks_choice"] = {"requested": "auto", "used": "points"}
+        return pts
+    cp = _copart_inputs(folder, masks_dir, backbone)
+    cp.copart["tracks_choice"] = {"requested": "auto", "used": "copart", "reason": why}
+    return cp
+
+
 def read_cluster(
     folder: Path,
     masks_dir: Path,
     cameras_file: Path | None = None,
     keypoints_file: Path | None = None,
     backbone: Any = None,
+    keypoint_source: str = "copart",
 ) -> ClusterInputs:
     """The cluster's images, masks and camera source (the module docstring): the images a cameras or
-    keypoints file lists, else every image of ``folder`` with co-part keypoints from ``backbone``."""
+    keypoints file lists, else every image of ``folder`` with co-part keypoints from ``backbone`` or,
+    with ``keypoint_source="points"``, point tracks (:data:`~miner_core.geometry.priors.KEYPOINT_SOURCES`)."""
     if cameras_file is not None and keypoints_file is not None:
         raise InputError("--cameras/--keypoints", "give at most one of them")
+    check_keypoint_source(keypoint_source, "--tracks")
     src = cameras_file or keypoints_file
     if src is None:
+        if keypoint_source == "points":
+            return _points_inputs(folder, masks_dir)
+        if keypoint_source == "auto":
+            return _auto_inputs(folder, masks_dir, backbone)
         return _copart_inputs(folder, masks_dir, backbone)
     listing = _read_json(src)
     stems, masks, width, height = load_cluster(folder, masks_dir, listing, src)
@@ -355,7 +431,10 @@ def start_from_keypoints(
     assert inputs.keypoints is not None
     arr = inputs.keypoints * frame.to_work[[0, 1], [0, 1]] + frame.to_work[:2, 2]  # into the working frame
     W, vis = measurement_matrix(arr)
-    fact = rigid_factorization(W, vis, names=inputs.stems, seed=cfg.seed)
+    if inputs.registered is not None:  # point tracks: registered already, in the images' own pixels
+        fact = inputs.registered.mapped(frame.to_work)
+    else:
+        fact = rigid_factorization(W, vis, names=inputs.stems, seed=cfg.seed)
     twins = None
     if pose_search and camera_prior == "upright":
         pairs = upright_twins(fact, W, frame.width, frame.height, z=z)
@@ -364,7 +443,7 @@ def start_from_keypoints(
     else:
         init = initialise_cameras(fact, W, frame.width, frame.height, z=z, prior=camera_prior)
     report = InitReport(
-        source="copart" if inputs.source == "copart" else "keypoints",
+        source=inputs.source if inputs.source in ("copart", "points") else "keypoints",
         **inputs.copart,
         left_out=inputs.left_out,
         fallbacks=fallbacks,
@@ -441,6 +520,7 @@ def reconstruct_cluster(
     camera_prior: str = "upright",
     pose_search: bool = True,
     max_side: int | None = 160,
+    keypoint_source: str = "copart",
 ) -> ClusterOutputs:
     """Reconstruct one cluster and write its outputs to ``out`` (see the module docstring). ``backbone``
     (a :class:`~miner_core.features.backbones.Backbone`) is needed when neither file is given.
@@ -450,13 +530,21 @@ def reconstruct_cluster(
     (:mod:`miner_core.recon.pose_search`). Resize policy: the reconstruction works on the masks resized so
     that the longer side is at most ``max_side`` pixels (None: as they are; cameras and keypoints are mapped
     with :func:`~miner_core.geometry.frame.pixel_scale_matrix`), and writes cameras in each image's own pixel
-    frame."""
+    frame. ``keypoint_source`` (:data:`~miner_core.geometry.priors.KEYPOINT_SOURCES`) says where a cluster with
+    neither file gets its tracks: the co-part keypoints (the paper's), or point tracks for photographs of one
+    object."""
     if cameras_file is not None and keypoints_file is not None:
         raise InputError("--cameras/--keypoints", "give at most one of them")
     check_camera_prior(camera_prior, "--camera-prior")
     t0 = time.perf_counter()
-    inputs = read_cluster(folder, masks_dir or folder.parent / "masks", cameras_file, keypoints_file, backbone)
+    inputs = read_cluster(folder, masks_dir or folder.parent / "masks", cameras_file, keypoints_file, backbone,
+                          keypoint_source)  # fmt: skip
     frame = working_frame(inputs, max_side)
+    if keypoint_source == "auto" and inputs.source == "points":
+        # the tracks' cameras as they are: measured on the dino, the silhouettes' refinement turns them 1.8 ->
+        # 6.8 deg off (F1 0.840 -> 0.791), and the upright prior does not hold for rolled photographs
+        camera_prior, pose_search = "none", False
+        cfg = replace(cfg, optimize_rotation=False, optimize_translation=False, optimize_focal=False)
     if inputs.cameras is not None:
         start = start_from_cameras(inputs.cameras, frame)
     else:

@@ -49,14 +49,19 @@ class LeftOut(_Model):
 
 class InitReport(_Model):
     """Where the cameras started: given cameras (``source="cameras"``: only ``recentred_origin``), or
-    keypoints from a file or the co-part stage (the factorization's and the initialisation's figures, and
-    the pose search's report when it ran)."""
+    keypoints from a file, the co-part stage or point tracks (the factorization's and the initialisation's
+    figures, and the pose search's report when it ran; point tracks: how many, the verified image pairs and
+    the order incremental structure from motion placed the images)."""
 
-    source: Literal["cameras", "keypoints", "copart"]
+    source: Literal["cameras", "keypoints", "copart", "points"]
     recentred_origin: list[float] | None = None
     segments: int | None = None
     kept_segments: list[int] | None = None
     backbone: str | None = None
+    tracks: int | None = None
+    verified_pairs: int | None = None
+    placed_order: list[str] | None = None
+    tracks_choice: dict[str, str] | None = None
     left_out: list[LeftOut] = []
     fallbacks: list[dict[str, Any]] = []
     rejected_entries: int | None = None

@@ -172,6 +172,8 @@ def test_copart_keypoints_path(tmp_path: Path) -> None:
     assert r.returncode == 0, r.stderr
     init = json.loads((out / "report.json").read_text())["init"]
     assert init["source"] == "copart" and init["backbone"] == "silhouette" and init["fallbacks"] == []
+    # SHAPEMINER_TRACKS=auto tried point tracks first: the renders' per-image textures give none that hold
+    assert init["tracks_choice"]["used"] == "copart" and init["tracks_choice"]["reason"].startswith("point tracks")
     assert len(init["perspective_residual_px"]) + len(init["left_out"]) == 8
     assert all("co-part keypoints" in x["reason"] for x in init["left_out"])
     assert (out / "mesh.ply").is_file()
