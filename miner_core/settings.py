@@ -13,7 +13,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any, get_args
 
-from pydantic import Field, SecretStr, field_validator, model_validator
+from pydantic import Field, SecretStr, ValidationInfo, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 DEFAULT_DATA_DIR = Path("shapeminer-data")
@@ -204,25 +204,16 @@ class Settings(BaseSettings):
             raise ValueError(f"device must be auto, cpu, cuda or cuda:N, got {v!r}")
         return v
 
-    @field_validator("tracks")
+    @field_validator("tracks", "camera_prior")
     @classmethod
-    def _check_tracks(cls, v: str) -> str:
+    def _check_geometry_name(cls, v: str, info: ValidationInfo) -> str:
+        """``tracks`` and ``camera_prior`` against their names in :mod:`miner_core.geometry.priors`."""
         from miner_core.errors import InputError
-        from miner_core.geometry.priors import check_keypoint_source
+        from miner_core.geometry.priors import check_camera_prior, check_keypoint_source
 
+        check = check_keypoint_source if info.field_name == "tracks" else check_camera_prior
         try:
-            return check_keypoint_source(v)
-        except InputError as e:
-            raise ValueError(str(e)) from None
-
-    @field_validator("camera_prior")
-    @classmethod
-    def _check_camera_prior(cls, v: str) -> str:
-        from miner_core.errors import InputError
-        from miner_core.geometry.priors import check_camera_prior
-
-        try:
-            return check_camera_prior(v)
+            return check(v)
         except InputError as e:
             raise ValueError(str(e)) from None
 
