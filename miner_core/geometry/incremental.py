@@ -174,7 +174,7 @@ def incremental_factorization(
         points_2d: (F, P, 2) tracks in each view's pixels, NaN where unseen.
         min_support: reconstructed points a view must see to be placed (and tracks the seed's three views
             must share). Chosen on middlebury-dino's SIFT tracks: 10-12 placed one wrong view (94 deg),
-            16 and 20 placed 11 and 10 views within 7.2 and 2.6 deg.
+            16 and 20 placed 11 and 10 views within 7.2 and 2.6 deg (this code with 16: 11 within 7.7).
         loss_scale_px: soft-L1 scale of the bundle adjustments (pixels).
         outlier_px: observations with a larger final residual are rejected before the last adjustment.
         grow_nfev, final_nfev: function evaluations per adjustment while growing, and at the end.
@@ -228,13 +228,13 @@ def _seed_fit(
     F, P = visible.shape
     cols = np.nonzero(visible[seed].all(0))[0]
     Wall = pts[seed].transpose(0, 2, 1).reshape(6, P)  # the seed's complete columns are cols
-    for _ in range(4):
+    for trim in range(4):  # the last fit is always on the columns kept
         Wsub = Wall[:, cols]
         S0 = np.linalg.svd(Wsub - Wsub.mean(1, keepdims=True), full_matrices=False)[2][:3].T
         M, t3, S, res3 = alternating_fit(Wsub, np.ones((3, len(cols))), S0, 500, 1e-12)
         r = res3.max(0)
         keep = r <= max(3.0, 3.0 * float(np.median(r)))
-        if keep.sum() < 4 or keep.all():
+        if trim == 3 or keep.sum() < 4 or keep.all():
             break
         cols = cols[keep]
     known = np.zeros(P, dtype=bool)
