@@ -4,7 +4,7 @@ Beyond the paper, for clusters that show one physical object (a folder of photog
 co-part keypoints match *regions* across instances; on one object's photographs they, and dense DINOv2
 patch matches, leave the cameras unrecoverable on middlebury-dino (46.5 px track residual under the true
 cameras; pairwise epipolar directions near random: ``benchmarks/profiles/dense-matches.md``). Local
-features find the same *point*: on the dino's 24 photos SIFT tracks sit 0.8 px (median) from the
+features find the same *point*: on the dino's 24 photos SIFT tracks sit 0.64 px (median) from the
 triangulation under the true cameras.
 
 Method: SIFT (OpenCV; Lowe 2004) detected inside each mask (dilated by 2 pixels) on the image scaled up

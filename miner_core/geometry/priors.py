@@ -10,11 +10,16 @@ CAMERA_PRIORS = ("none", "upright")
 (:mod:`miner_core.geometry.upright`)."""
 
 
+def _check_name(name: str, valid: tuple[str, ...], source: str) -> str:
+    """``name`` when it is one of ``valid``; else InputError naming ``source`` and the valid ones."""
+    if name not in valid:
+        raise InputError(source, f"unknown {name!r}; valid: {', '.join(valid)}")
+    return name
+
+
 def check_camera_prior(name: str, source: str = "camera prior") -> str:
     """``name`` when it is one of :data:`CAMERA_PRIORS`; else InputError naming ``source`` and the valid ones."""
-    if name not in CAMERA_PRIORS:
-        raise InputError(source, f"unknown {name!r}; valid: {', '.join(CAMERA_PRIORS)}")
-    return name
+    return _check_name(name, CAMERA_PRIORS, source)
 
 
 KEYPOINT_SOURCES = ("auto", "copart", "points")
@@ -27,6 +32,4 @@ photographs of one object), or auto: points when they place enough of the cluste
 
 def check_keypoint_source(name: str, source: str = "keypoint source") -> str:
     """``name`` when it is one of :data:`KEYPOINT_SOURCES`; else InputError naming ``source`` and the valid ones."""
-    if name not in KEYPOINT_SOURCES:
-        raise InputError(source, f"unknown {name!r}; valid: {', '.join(KEYPOINT_SOURCES)}")
-    return name
+    return _check_name(name, KEYPOINT_SOURCES, source)

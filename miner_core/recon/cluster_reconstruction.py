@@ -275,15 +275,24 @@ def parse_cameras(listing: dict[str, Any], src: Path, width: int, height: int) -
     ]
 
 
-def _copart_inputs(folder: Path, masks_dir: Path, backbone: Any) -> ClusterInputs:
-    """Every image of ``folder``, keypoints from the co-part stage; images with fewer than 3 keypoints among
-    the points seen twice or more are left out, and those points are the cluster's."""
-    if backbone is None:
-        raise InputError("--backbone", "co-part keypoints need a backbone")
+Loaded = tuple[list[str], list[NDArray[np.bool_]], int, int]
+"""A folder's image names (file stems), masks and common image size (:func:`_folder_images`)."""
+
+
+def _folder_images(folder: Path, masks_dir: Path) -> Loaded:
+    """Every image of ``folder`` with its mask (:func:`load_cluster`); InputError when there is none."""
     listing = {"images": [{"file": p.name} for p in list_images(folder)]}
     if not listing["images"]:
         raise InputError(folder, "no images in this folder")
-    stems, masks, width, height = load_cluster(folder, masks_dir, listing, folder)
+    return load_cluster(folder, masks_dir, listing, folder)
+
+
+def _copart_inputs(folder: Path, loaded: Loaded, backbone: Any) -> ClusterInputs:
+    """The ``loaded`` images of ``folder``, keypoints from the co-part stage; images with fewer than 3
+    keypoints among the points seen twice or more are left out, and those points are the cluster's."""
+    if backbone is None:
+        raise InputError("--backbone", "co-part keypoints need a backbone")
+    stems, masks, width, height = loaded
     pts, info = copart_keypoints(folder, stems, masks, backbone)
     seen = np.asarray(np.isfinite(pts).all(2), dtype=bool)
     good_pts = np.asarray(seen.sum(0) >= 2, dtype=bool)
@@ -305,18 +314,18 @@ POINT_TRACK_MIN_SUPPORT = 16
 (:func:`~miner_core.geometry.incremental.incremental_factorization`)."""
 
 
-def _points_inputs(folder: Path, masks_dir: Path) -> ClusterInputs:
-    """Every image of ``folder``, point tracks between them (:func:`~miner_core.features.point_tracks.point_tracks`)
-    registered by :func:`~miner_core.geometry.incremental.incremental_factorization`; the images it cannot
-    place are left out with their support, and the tracks it reconstructs are the cluster's."""
+def _points_inputs(folder: Path, loaded: Loaded) -> ClusterInputs:
+    """The ``loaded`` images of ``folder``, point tracks between them
+    (:func:`~miner_core.features.point_tracks.point_tracks`) registered by
+    :func:`~miner_core.geometry.incremental.incremental_factorization`; the images it cannot place are left
+    out with their support, and the tracks it reconstructs are the cluster's."""
     from miner_core.features.point_tracks import point_tracks
     from miner_core.geometry.incremental import incremental_factorization
     from miner_core.io.images import read_rgb
 
-    listing = {"images": [{"file": p.name} for p in list_images(folder)]}
-    if len(listing["images"]) < 3:
-        raise InputError(folder, f"{len(listing['images'])} images; point tracks need 3 or more")
-    stems, masks, width, height = load_cluster(folder, masks_dir, listing, folder)
+    stems, masks, width, height = loaded
+    if len(stems) < 3:
+        raise InputError(folder, f"{len(stems)} images; point tracks need 3 or more")
     imgs = [read_rgb(_find(folder, st, IMAGE_EXTENSIONS, "image")) for st in stems]
     tracks = point_tracks(imgs, masks)
     need = POINT_TRACK_MIN_SUPPORT
@@ -348,18 +357,18 @@ def points_suffice(inputs: ClusterInputs, images: int) -> str | None:
     return f"point tracks placed {len(inputs.stems)} of {images} images (need {need})"
 
 
-def _auto_inputs(folder: Path, masks_dir: Path, backbone: Any) -> ClusterInputs:
+def _auto_inputs(folder: Path, loaded: Loaded, backbone: Any) -> ClusterInputs:
     """Point tracks when they suffice (:func:`points_suffice`), else the co-part keypoints; the choice and
     its reason go into the inputs' report (``tracks_choice``)."""
     try:
-        pts = _points_inputs(folder, masks_dir)
+        pts = _points_inputs(folder, loaded)
         why = points_suffice(pts, len(pts.stems) + len(pts.left_out))
     except InputError as e:
         why = e.problem
     if why is None:
         pts.copart["tracks_choice"] = {"requested": "auto", "used": "points"}
         return pts
-    cp = _copart_inputs(folder, masks_dir, backbone)
+    cp = _copart_inputs(folder, loaded, backbone)
     cp.copart["tracks_choice"] = {"requested": "auto", "used": "copart", "reason": why}
     return cp
 
@@ -380,11 +389,12 @@ def read_cluster(
     check_keypoint_source(keypoint_source, "--tracks")
     src = cameras_file or keypoints_file
     if src is None:
+        loaded = _folder_images(folder, masks_dir)
         if keypoint_source == "points":
-            return _points_inputs(folder, masks_dir)
+            return _points_inputs(folder, loaded)
         if keypoint_source == "auto":
-            return _auto_inputs(folder, masks_dir, backbone)
-        return _copart_inputs(folder, masks_dir, backbone)
+            return _auto_inputs(folder, loaded, backbone)
+        return _copart_inputs(folder, loaded, backbone)
     listing = _read_json(src)
     stems, masks, width, height = load_cluster(folder, masks_dir, listing, src)
     if cameras_file is not None:
