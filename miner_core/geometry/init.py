@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import least_squares
+from scipy.sparse import csr_matrix
 from scipy.spatial.transform import Rotation
 
 from miner_core.geometry.cameras import Camera
@@ -68,6 +69,7 @@ def ortho_to_perspective(
     height: int,
     z: float = 5.0,
     center_from_translation: bool = True,
+    focal: float | None = None,
 ) -> PerspectiveInit:
     """Perspective cameras from an orthographic factorization (see module docstring).
 
@@ -78,8 +80,11 @@ def ortho_to_perspective(
         z: the camera distance hyperparameter of Eq. 4.
         center_from_translation: place the origin by the orthographic translation and match each image's
             scale (False: exactly the paper's T = [0, 0, z]).
+        focal: the focal length in pixels (default the paper's: the image size, ``max(width, height)``). A
+            longer focal gives cameras nearer the orthographic model the factorization fits
+            (:mod:`miner_core.geometry.focal` chooses it for point tracks).
     """
-    f = float(max(width, height))
+    f = float(max(width, height)) if focal is None else float(focal)
     cx, cy = (width - 1) / 2.0, (height - 1) / 2.0
     K = np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
     s = fact.scales
@@ -123,10 +128,24 @@ def refine_keypoints(
         reg = np.concatenate([prior * (rv - r0).ravel() * 100, prior * (tt - t0).ravel() / zscale * 100])
         return np.concatenate([(uv - obs).ravel(), reg])
 
-    sol = least_squares(fun, x0, loss="soft_l1", f_scale=loss_scale_px, max_nfev=200)
+    sparsity = _refine_sparsity(F, P, fi, pi)
+    sol = least_squares(fun, x0, loss="soft_l1", f_scale=loss_scale_px, max_nfev=200, jac_sparsity=sparsity)
     x = sol.x
     R = Rotation.from_rotvec(x[: 3 * F].reshape(F, 3)).as_matrix()
     tt = x[3 * F : 6 * F].reshape(F, 3)
     X = x[6 * F :].reshape(P, 3)
     new = [Camera(R=R[k], t=tt[k], K=cams[k].K, width=cams[k].width, height=cams[k].height) for k in range(F)]
     return PerspectiveInit(new, X, perspective_residuals(new, X, W, inliers), init.reflected, True)
+
+
+def _refine_sparsity(F: int, P: int, fi: NDArray[np.intp], pi: NDArray[np.intp]) -> csr_matrix:
+    """The Jacobian's sparsity in :func:`refine_keypoints`: observation ``n`` (rows 2n, 2n + 1) depends on its
+    view's rotation and translation and on its point; the prior's rows on one camera parameter each. The
+    finite differences then perturb many columns at once (the same Jacobian, in a few dozen evaluations
+    instead of one per parameter: 0.1-2 s instead of 5-40 s for 11 views and 400 points)."""
+    rows = np.arange(2 * len(fi))
+    obs = rows // 2
+    cols = [3 * fi[obs], 3 * F + 3 * fi[obs], 6 * F + 3 * pi[obs]]
+    r = np.concatenate([rows] * 9 + [2 * len(fi) + np.arange(6 * F)])
+    c = np.concatenate([base + j for base in cols for j in range(3)] + [np.arange(6 * F)])
+    return csr_matrix((np.ones(len(r)), (r, c)), shape=(2 * len(fi) + 6 * F, 6 * F + 3 * P))

@@ -38,6 +38,7 @@ from numpy.typing import NDArray
 from miner_core.errors import InputError
 from miner_core.geometry.cameras import Camera
 from miner_core.geometry.factorization import FactorizationResult, measurement_matrix, rigid_factorization
+from miner_core.geometry.focal import choose_focal
 from miner_core.geometry.frame import (
     pixel_scale_matrix,
     rescale_camera,
@@ -437,7 +438,8 @@ def start_from_keypoints(
     fallbacks: list[dict[str, Any]],
 ) -> CameraStart:
     """Cameras from the keypoints: rigid factorization, then the prior's initialisation (Eq. 4, or level
-    cameras); with the pose search, both level twins go on to it."""
+    cameras); with the pose search, both level twins go on to it. Point tracks without a camera prior get
+    the focal length and twin they fit best (:func:`~miner_core.geometry.focal.choose_focal`)."""
     assert inputs.keypoints is not None
     arr = inputs.keypoints * frame.to_work[[0, 1], [0, 1]] + frame.to_work[:2, 2]  # into the working frame
     W, vis = measurement_matrix(arr)
@@ -445,11 +447,16 @@ def start_from_keypoints(
         fact = inputs.registered.mapped(frame.to_work)
     else:
         fact = rigid_factorization(W, vis, names=inputs.stems, seed=cfg.seed)
-    twins = None
+    twins, focal = None, None
     if pose_search and camera_prior == "upright":
         pairs = upright_twins(fact, W, frame.width, frame.height, z=z)
         twins = [tw for _, tw in pairs]
         init = cheapest_twin(pairs)  # what initialise_cameras(prior="upright") gives
+    elif inputs.registered is not None and camera_prior == "none":  # point tracks: the focal they fit best
+        choice = choose_focal(fact, W, frame.width, frame.height, z=z)
+        init = choice.init
+        focal = {"factor": choice.factor, "focal_px": choice.focal_px,
+                 "median_residual_px": {str(k): v for k, v in choice.median_residual_px.items()}}  # fmt: skip
     else:
         init = initialise_cameras(fact, W, frame.width, frame.height, z=z, prior=camera_prior)
     report = InitReport(
@@ -462,6 +469,7 @@ def start_from_keypoints(
         camera_prior=camera_prior,
         reflected=init.reflected,
         perspective_residual_px=init.residuals.tolist(),
+        **({"focal": focal} if focal is not None else {}),
     )
     if pose_search and twins is None:
         report.pose_search = {"skipped": f"needs the upright camera prior (got {camera_prior!r})"}

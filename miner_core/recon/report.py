@@ -51,7 +51,9 @@ class InitReport(_Model):
     """Where the cameras started: given cameras (``source="cameras"``: only ``recentred_origin``), or
     keypoints from a file, the co-part stage or point tracks (the factorization's and the initialisation's
     figures, and the pose search's report when it ran; point tracks: how many, the verified image pairs and
-    the order incremental structure from motion placed the images)."""
+    the order incremental structure from motion placed the images and, without a camera prior, the focal
+    length the tracks fit best, :func:`~miner_core.geometry.focal.choose_focal`: ``{"factor", "focal_px",
+    "median_residual_px": {factor: {"direct", "reflected"}}}``)."""
 
     source: Literal["cameras", "keypoints", "copart", "points"]
     recentred_origin: list[float] | None = None
@@ -69,6 +71,7 @@ class InitReport(_Model):
     camera_prior: str | None = None
     reflected: bool | None = None
     perspective_residual_px: list[float] | None = None
+    focal: dict[str, Any] | None = None
     pose_search: dict[str, Any] | None = None
 
 
