@@ -559,8 +559,8 @@ def reconstruct_cluster(
                           keypoint_source)  # fmt: skip
     frame = working_frame(inputs, max_side)
     if keypoint_source == "auto" and inputs.source == "points":
-        # the tracks' cameras as they are: measured on the dino, the silhouettes' refinement turns them 1.8 ->
-        # 6.8 deg off (F1 0.840 -> 0.791), and the upright prior does not hold for rolled photographs
+        # the tracks' cameras as they are: measured on the dino, the silhouettes' refinement turns them 1.3 ->
+        # 3.2 deg off (F1 0.970 -> 0.909), and the upright prior does not hold for rolled photographs
         camera_prior, pose_search = "none", False
         cfg = replace(cfg, optimize_rotation=False, optimize_translation=False, optimize_focal=False)
     if inputs.cameras is not None:

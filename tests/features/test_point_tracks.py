@@ -62,7 +62,8 @@ def test_reconstruct_from_point_tracks_on_the_dino(tmp_path: Path) -> None:
     """The whole path without cameras, as ``SHAPEMINER_TRACKS=auto`` (the default) takes it: point tracks
     place enough of the photos, so their cameras are kept (no upright prior, no pose search, no camera
     steps, whatever the configuration asked); against the true cameras and the visual hull from all 24.
-    Measured: 11 views, 1.8 deg, F1 0.840 (``benchmarks/real.md``, 800 steps)."""
+    Measured: 11 views, 1.3 deg, F1 0.970, the focal 4 x the image size (``benchmarks/real.md``, 800 steps;
+    the true focal is 5.2 x)."""
     import json
 
     from miner_core.bench.real import reference_hull
@@ -88,8 +89,13 @@ def test_reconstruct_from_point_tracks_on_the_dino(tmp_path: Path) -> None:
     err = rotation_errors(np.stack([est[s] for s in used]), np.stack([truth[s].R for s in used]),
                           allow_reflection=False)  # fmt: skip
     assert err.median_deg < 3.0
+    # the focal the tracks fit best, near the true one (about 1650 px at 320 px), written in the image frame
+    assert rep.init.focal is not None and 2.0 <= rep.init.focal["factor"] <= 8.0
+    written = {c["K"][0][0] for c in json.loads(out.cameras_json.read_text())["images"]}
+    assert written == {rep.init.focal["factor"] * 320}
     hull = reference_hull([read_mask(d / "masks" / f"{s}.png") for s in stems], cams)
-    assert evaluate_shape(load_mesh(out.mesh_ply), hull, align=True).f1 > 0.8
+    f1 = evaluate_shape(load_mesh(out.mesh_ply), hull, align=True).f1
+    assert f1 > 0.93  # 0.973 at these 400 steps; 0.840 at the paper's focal, before choose_focal
 
 
 def test_auto_needs_six_and_a_third_of_the_images() -> None:
