@@ -16,7 +16,11 @@ cameras and masks (:func:`reference_hull`).
     and the same with point tracks instead of co-part keypoints (``keypoint_source="points"``: SIFT tracks,
     incremental structure from motion, cameras without the upright prior, since these photographs are rolled
     90 degrees against it), over the views the tracks place: with the cameras kept as the tracks place them
-    (``point_tracks``), and refined by the silhouettes (``point_tracks_refined``).
+    (``point_tracks``), and refined by the silhouettes (``point_tracks_refined``);
+(d) the photographs mined as a folder, as a user hands one over (:func:`mined_folder`): masks computed by the
+    default mask method, the default backbone's clustering, each cluster reconstructed without cameras as
+    the settings say (``SHAPEMINER_TRACKS=auto``); per cluster its images, the track source used, the
+    rotation error and the F1 against the hull.
 """
 
 from __future__ import annotations
@@ -35,6 +39,7 @@ from miner_core.bench.common import peak_rss_mib
 from miner_core.errors import InputError
 from miner_core.geometry.cameras import Camera
 from miner_core.io.meshes import load_mesh
+from miner_core.recon.report import ClusterReport
 
 if TYPE_CHECKING:
     from miner_core.features.backbones import ResolvedBackbone
@@ -111,8 +116,7 @@ def mask_ious(
         for img, gt_path in zip(images, truth, strict=True):
             gt = read_mask(gt_path)
             pred = np.asarray(masker(read_rgb(img), img.name), bool)
-            union = int((pred | gt).sum())
-            ious.append(float((pred & gt).sum() / union) if union else 1.0)
+            ious.append(_iou(pred, gt))
         rows.append(
             {
                 "method": name,
@@ -240,6 +244,48 @@ def _mined_figures(rc: ClusterOutputs, hull: trimesh.Trimesh, truth: dict[str, C
     }
 
 
+def mined_folder(d: Path, hull: trimesh.Trimesh, truth: dict[str, Camera], tmp: Path) -> dict[str, Any]:
+    """(d) of the module docstring: ``d``'s photographs mined as a folder (no masks, no cameras) into a
+    catalogue and store under ``tmp``, with the default models; per cluster its images, the views used, the
+    track source, the rotation error against ``truth`` and the F1 against ``hull``; the computed masks' IoU
+    against the set's own, and the seconds."""
+    from miner_core.io.images import read_mask
+    from miner_core.pipeline.mining import mine_sequential
+    from miner_core.pipeline.run_names import run_dir
+    from miner_core.settings import Settings, get_settings
+
+    here = get_settings()
+    st = Settings(data_dir=tmp / "mined", database_url=f"sqlite:///{tmp}/mined.db", store_url=f"file://{tmp}/store",
+                  weights_dir=here.weights_dir, seed=0)  # fmt: skip
+    t0 = time.perf_counter()
+    summary = mine_sequential(d / "images", None, "real-dino", st, min_size=5)
+    run = run_dir(st.data_dir, "real-dino")
+    clusters = []
+    for c in sorted((run / "clusters").iterdir()):
+        out = c / "out"
+        if not (out / "report.json").is_file():
+            clusters.append({"cluster": c.name, "images": len(list((c / "images").iterdir())), "failed": True})
+            continue
+        rc = ClusterReport.model_validate_json((out / "report.json").read_text())
+        used = [e.file for e in rc.images]
+        clusters.append({"cluster": c.name, "images": len(used) + len(rc.init.left_out), "views_used": len(used),
+                         "tracks": rc.init.source, "focal_factor": (rc.init.focal or {}).get("factor"),
+                         **_f1(load_mesh(out / "mesh.ply"), hull, align=True),
+                         "rotation_median_deg": _rotation_error(out / "cameras.json", used, truth)["median_deg"],
+                         "reprojection_loss": rc.cluster.reprojection_loss})  # fmt: skip
+    ious = [_iou(read_mask(run / "masks" / f"{s}.png"), read_mask(d / "masks" / f"{s}.png"))
+            for s in truth if (run / "masks" / f"{s}.png").is_file()]  # fmt: skip
+    return {"mask_method": st.mask_method, "mask_iou_mean": float(np.mean(ious)) if ious else None,
+            "images": len(truth), "clusters": clusters, "accepted": summary.get("accepted"),
+            "images_clustered": sum(c["images"] for c in clusters),
+            "seconds": round(time.perf_counter() - t0, 1)}  # fmt: skip
+
+
+def _iou(a: NDArray[np.bool_], b: NDArray[np.bool_]) -> float:
+    union = int((a | b).sum())
+    return float((a & b).sum() / union) if union else 1.0
+
+
 def _real_summary(out: dict[str, Any], hull_self: float) -> dict[str, Any]:
     """The suite's headline figures from its details ``out``: mean mask IoU by method (photographs and
     synthetic world) and seconds per image on the photographs, F1 against the hull with and without the
@@ -265,6 +311,10 @@ def _real_summary(out: dict[str, Any], hull_self: float) -> dict[str, Any]:
         "point_tracks_views_used": out["point_tracks"]["views_used"],
         "f1_point_tracks_refined_vs_hull": out["point_tracks_refined"]["f1"],
         "rotation_error_point_tracks_refined_median_deg": out["point_tracks_refined"]["rotation_error"]["median_deg"],
+        "mined_folder_clusters": len(out["mined_folder"]["clusters"]),
+        "mined_folder_images_clustered": out["mined_folder"]["images_clustered"],
+        "mined_folder_f1_vs_hull": [c.get("f1") for c in out["mined_folder"]["clusters"]],
+        "mined_folder_tracks": [c.get("tracks") for c in out["mined_folder"]["clusters"]],
         "peak_rss_mib": round(peak_rss_mib(), 1),
     }
 
@@ -318,6 +368,9 @@ def bench_real(backbone: str = "dinov2_vits14_focus", iters: int = 800) -> dict[
                                      camera_prior="none", pose_search=False, max_side=st.recon_max_side,
                                      keypoint_source="points")  # fmt: skip
             out[key] = _mined_figures(rp, hull, truth, t0)
+
+        # (d) the photographs mined as a folder: computed masks, clustering, no cameras
+        out["mined_folder"] = mined_folder(d, hull, truth, Path(tmp))
         hull_self = _f1(hull, hull, align=True)["f1"]  # the metric's own ceiling (alignment noise)
     return {
         "summary": _real_summary(out, hull_self),
