@@ -55,13 +55,22 @@ def _tracks(X: np.ndarray, cams: list[Camera], noise_px: float, seed: int = 1) -
     return out
 
 
+def _registered(
+    cams: list[Camera], noise_px: float, n: int = 200, min_support: int = 16
+) -> tuple[IncrementalResult, np.ndarray]:
+    """The object's tracks under ``cams`` registered by incremental structure from motion, and the (2F, P)
+    measurements of the views and points it kept."""
+    pts = _tracks(_object(n=n), cams, noise_px=noise_px)
+    inc = incremental_factorization(pts, min_support=min_support)
+    W, _ = measurement_matrix(pts[inc.views][:, inc.points])
+    return inc, W
+
+
 @functools.cache
 def _fit(true_factor: float) -> tuple[list[Camera], IncrementalResult, np.ndarray, FocalChoice]:
     """The ring of focal ``true_factor``, its noisy tracks registered, and :func:`choose_focal`'s choice."""
     cams = _ring(true_factor)
-    pts = _tracks(_object(), cams, noise_px=0.3)
-    inc = incremental_factorization(pts, min_support=16)
-    W, _ = measurement_matrix(pts[inc.views][:, inc.points])
+    inc, W = _registered(cams, noise_px=0.3)
     return cams, inc, W, choose_focal(inc.factorization, W, WIDTH, HEIGHT)
 
 
@@ -95,9 +104,7 @@ def test_paper_focal_is_worse_for_a_long_lens() -> None:
 
 
 def test_choose_focal_needs_a_factor() -> None:
-    pts = _tracks(_object(), _ring(1.0), noise_px=0.0)
-    inc = incremental_factorization(pts, min_support=16)
-    W, _ = measurement_matrix(pts[inc.views][:, inc.points])
+    inc, W = _registered(_ring(1.0), noise_px=0.0)
     with pytest.raises(ValueError, match="focal factor"):
         choose_focal(inc.factorization, W, WIDTH, HEIGHT, factors=())
 
@@ -105,10 +112,8 @@ def test_choose_focal_needs_a_factor() -> None:
 def test_ortho_to_perspective_focal() -> None:
     """The given focal goes into K, and the converted cameras still show each image's scale: the world
     origin projects where the orthographic translation says."""
-    pts = _tracks(_object(), _ring(4.0), noise_px=0.0)
-    inc = incremental_factorization(pts, min_support=16)
+    inc, W = _registered(_ring(4.0), noise_px=0.0)
     fact = inc.factorization
-    W, _ = measurement_matrix(pts[inc.views][:, inc.points])
     init = ortho_to_perspective(fact, W, WIDTH, HEIGHT, focal=640.0)
     for k, c in enumerate(init.cameras):
         assert c.K[0, 0] == c.K[1, 1] == 640.0
@@ -140,9 +145,7 @@ def _dense_refine(init, W, inliers, loss_scale_px=2.0, prior=0.1):  # type: igno
 
 def test_sparse_refine_matches_dense_reference() -> None:
     cams = _ring(2.0, views=8)
-    pts = _tracks(_object(n=120), cams, noise_px=0.3)
-    inc = incremental_factorization(pts, min_support=8)
-    W, _ = measurement_matrix(pts[inc.views][:, inc.points])
+    inc, W = _registered(cams, noise_px=0.3, n=120, min_support=8)
     init = ortho_to_perspective(inc.factorization, W, WIDTH, HEIGHT, focal=320.0)
     sparse = refine_keypoints(init, W, inc.factorization.inliers)
     dense = _dense_refine(init, W, inc.factorization.inliers)
