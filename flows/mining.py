@@ -136,6 +136,7 @@ def group_task(
     from miner_core.catalogue.lifecycle import RunTracker
     from miner_core.features.clusterers import ClusterConfig
     from miner_core.features.grouping import group_folder
+    from miner_core.features.rigid_groups import RigidGroupConfig
 
     st = Settings.from_params(settings)
     embedded = RunTracker(open_catalogue(st.database_url), run_name).callback("group")
@@ -149,6 +150,7 @@ def group_task(
         cluster=ClusterConfig(min_size=min_size),
         seed=st.seed,
         progress=lambda stage, done, total: embedded(done, total) if stage == "embed" else None,
+        register=RigidGroupConfig() if st.merge_registered else None,
     )
     return g.to_json()
 
@@ -259,7 +261,7 @@ def _body(images_dir: str, masks: str | None, name: str, source_kind: str, promp
           track: RunTracker) -> dict[str, Any]:  # fmt: skip
     import dask
 
-    from miner_core.pipeline.mining import cluster_timings, code_fingerprint, folder_fingerprint
+    from miner_core.pipeline.mining import cluster_timings, code_fingerprint, folder_fingerprint, group_counts
 
     run_dir = str(run_dir_of(settings["data_dir"], name))
     preflight_task(settings)
@@ -272,8 +274,7 @@ def _body(images_dir: str, masks: str | None, name: str, source_kind: str, promp
     track.begin("group", total=n_images)
     grouping = group_task(images_dir, m["masks"], settings, min_size, print_, name)
     grouping["fallbacks"] = [*m["fallbacks"], *grouping["fallbacks"]]
-    used = sum(1 for im in grouping["images"] if not im.get("skipped"))
-    track.end("group", done=used, total=len(grouping["images"]), clusters_found=len(grouping["clusters"]))
+    track.end("group", **group_counts(grouping))
     track.begin("reconstruct", total=len(grouping["clusters"]), unit="clusters")
     # On this machine's thread pool (LOCAL_WORKERS at once), each reconstruction gets cores // at-once torch
     # threads (miner_core.recon.resources); a Dask worker keeps its own. On a Dask cluster whose GPU workers

@@ -128,6 +128,12 @@ class Settings(BaseSettings):
         "else co-part keypoints; the choice is in each report), copart (the paper's co-part keypoints) or points "
         "(SIFT point tracks and incremental structure from motion; docs/method.md#real-photographs).",
     )
+    merge_registered: bool = Field(
+        True,
+        description="Merge the clusters whose images SIFT point tracks register into one rigid reconstruction (one "
+        "object's photographs split by viewpoint), and let such a group take in unclustered images "
+        "(miner_core/features/rigid_groups.py; docs/method.md#real-photographs).",
+    )
     pose_search: bool = Field(
         True,
         description="With upright cameras from keypoints, also let the silhouettes (coherence) settle the depth "

@@ -18,9 +18,10 @@ cameras and masks (:func:`reference_hull`).
     90 degrees against it), over the views the tracks place: with the cameras kept as the tracks place them
     (``point_tracks``), and refined by the silhouettes (``point_tracks_refined``);
 (d) the photographs mined as a folder, as a user hands one over (:func:`mined_folder`): masks computed by the
-    default mask method, the default backbone's clustering, each cluster reconstructed without cameras as
-    the settings say (``SHAPEMINER_TRACKS=auto``); per cluster its images, the track source used, the
-    rotation error and the F1 against the hull.
+    default mask method, the default backbone's clustering with the clusters that point tracks register
+    together merged (``SHAPEMINER_MERGE_REGISTERED``), each cluster reconstructed without cameras as the
+    settings say (``SHAPEMINER_TRACKS=auto``); per cluster its images, the track source used, the rotation
+    error and the F1 against the hull; the clusters merged.
 """
 
 from __future__ import annotations
@@ -249,6 +250,10 @@ def mined_folder(d: Path, hull: trimesh.Trimesh, truth: dict[str, Camera], tmp: 
     catalogue and store under ``tmp``, with the default models; per cluster its images, the views used, the
     track source, the rotation error against ``truth`` and the F1 against ``hull``; the computed masks' IoU
     against the set's own, and the seconds."""
+    from sqlalchemy import select
+
+    from miner_core.catalogue.db import open_catalogue
+    from miner_core.catalogue.models import Run
     from miner_core.io.images import read_mask
     from miner_core.pipeline.mining import mine_sequential
     from miner_core.pipeline.run_names import run_dir
@@ -275,8 +280,11 @@ def mined_folder(d: Path, hull: trimesh.Trimesh, truth: dict[str, Camera], tmp: 
                          "reprojection_loss": rc.cluster.reprojection_loss})  # fmt: skip
     ious = [_iou(read_mask(run / "masks" / f"{s}.png"), read_mask(d / "masks" / f"{s}.png"))
             for s in truth if (run / "masks" / f"{s}.png").is_file()]  # fmt: skip
+    with open_catalogue(st.database_url)() as s:
+        group = s.scalars(select(Run).where(Run.name == "real-dino")).one().stages.get("group", {})
     return {"mask_method": st.mask_method, "mask_iou_mean": float(np.mean(ious)) if ious else None,
             "images": len(truth), "clusters": clusters, "accepted": summary.get("accepted"),
+            "clusters_merged": group.get("clusters_merged"),
             "images_clustered": sum(c["images"] for c in clusters),
             "seconds": round(time.perf_counter() - t0, 1)}  # fmt: skip
 
@@ -312,6 +320,7 @@ def _real_summary(out: dict[str, Any], hull_self: float) -> dict[str, Any]:
         "f1_point_tracks_refined_vs_hull": out["point_tracks_refined"]["f1"],
         "rotation_error_point_tracks_refined_median_deg": out["point_tracks_refined"]["rotation_error"]["median_deg"],
         "mined_folder_clusters": len(out["mined_folder"]["clusters"]),
+        "mined_folder_clusters_merged": out["mined_folder"]["clusters_merged"],
         "mined_folder_images_clustered": out["mined_folder"]["images_clustered"],
         "mined_folder_f1_vs_hull": [c.get("f1") for c in out["mined_folder"]["clusters"]],
         "mined_folder_tracks": [c.get("tracks") for c in out["mined_folder"]["clusters"]],

@@ -160,6 +160,7 @@ def cluster(
     """Group images by shape: embeddings -> agglomerative clustering with a distance-threshold sweep."""
     from miner_core.features.clusterers import DEFAULT_THRESHOLDS, ClusterConfig
     from miner_core.features.grouping import group_folder
+    from miner_core.features.rigid_groups import RigidGroupConfig
 
     st = load_settings()
     cfg = ClusterConfig(
@@ -184,6 +185,7 @@ def cluster(
             cluster=cfg,
             seed=seed,
             progress=update,
+            register=RigidGroupConfig() if st.merge_registered else None,
         )
     data = g.to_json()
     json_out.parent.mkdir(parents=True, exist_ok=True)

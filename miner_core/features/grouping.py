@@ -2,23 +2,25 @@
 
 :func:`group_folder` is what ``shapeminer cluster`` runs; its :class:`Grouping` is written as
 ``{"images": [{"file", "cluster"}], "clusters": [{"id", "size", "files"}], "threshold", "sweep",
-"backbone", "fallbacks", "skipped"}`` (cluster ids by decreasing size; null for an image in no usable
-cluster or skipped).
+"backbone", "fallbacks", "skipped", "rigid_groups"}`` (cluster ids by decreasing size; null for an image in
+no usable cluster or skipped; ``rigid_groups``: null when not asked for, else what merging the clusters that
+point tracks register together found and changed, :mod:`miner_core.features.rigid_groups`).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 from miner_core.errors import InputError
 from miner_core.features.backbones import Backbone, Fallback, resolve_backbone
-from miner_core.features.clusterers import ClusterConfig, ClusteringResult, cluster_embeddings
+from miner_core.features.clusterers import ClusterConfig, ClusteringResult, cluster_embeddings, prepare
 from miner_core.features.collection import Collection, load_collection
 from miner_core.features.embed import Embeddings, embed_collection
 from miner_core.features.masks import DEFAULT_MASK_METHOD, resolve_masker
+from miner_core.features.rigid_groups import RigidGroupConfig, register_clusters
 
 Progress = Callable[[str, int, int], None]
 
@@ -32,6 +34,7 @@ class Grouping:
     backbone: str
     fallbacks: list[Fallback] = field(default_factory=list)
     skipped: list[tuple[str, str]] = field(default_factory=list)
+    rigid_groups: dict[str, Any] | None = None
 
     def cluster_of(self) -> dict[str, int | None]:
         """File name -> cluster id (None: no usable cluster)."""
@@ -55,6 +58,7 @@ class Grouping:
             "backbone": self.backbone,
             "fallbacks": [asdict(f) for f in self.fallbacks],
             "skipped": [{"file": n, "reason": r} for n, r in self.skipped],
+            "rigid_groups": self.rigid_groups,
         }
 
 
@@ -99,16 +103,20 @@ def group_folder(
     cluster: ClusterConfig | None = None,
     seed: int = 0,
     progress: Progress | None = None,
+    register: RigidGroupConfig | None = None,
 ) -> Grouping:
     """Cluster the images of ``folder`` (see the module docstring).
 
     With ``embeddings`` (an .npz of :class:`~miner_core.features.embed.Embeddings`), nothing is embedded.
     Otherwise the backbone is resolved (falling back to the stand-in, recorded, unless ``strict``); masks
     come from ``mask_dir``, else from ``mask_method`` when given, else -- for the stand-in, which needs
-    silhouettes -- from the mask method ``u2net`` (falling back to ``grabcut``, recorded).
+    silhouettes -- from the mask method ``u2net`` (falling back to ``grabcut``, recorded). With ``register``,
+    the clusters that point tracks register together are merged (:mod:`~miner_core.features.rigid_groups`;
+    what was found and changed, or why nothing was tried, is the grouping's ``rigid_groups``).
     """
     cfg = cluster or ClusterConfig()
     fallbacks: list[Fallback] = []
+    col = None
     if embeddings is not None:
         emb = Embeddings.load(embeddings)
         name = f"embeddings file {embeddings}"
@@ -127,4 +135,35 @@ def group_folder(
     if len(emb.names) == 0:
         raise InputError(folder, "nothing to cluster")
     res = cluster_embeddings(emb.embeddings, cfg)
-    return Grouping(emb.names, res, name, fallbacks, emb.skipped)
+    rigid = None
+    if register is not None:
+        res, rigid = _regrouped(col, emb, res, cfg, register, progress)
+    return Grouping(emb.names, res, name, fallbacks, emb.skipped, rigid)
+
+
+def _regrouped(
+    col: Collection | None,
+    emb: Embeddings,
+    res: ClusteringResult,
+    cfg: ClusterConfig,
+    register: RigidGroupConfig,
+    progress: Progress | None,
+) -> tuple[ClusteringResult, dict[str, Any]]:
+    """``res`` with the clusters merged by rigid groups of ``col``'s embedded images
+    (:func:`~miner_core.features.rigid_groups.register_clusters`), and its record: pairs matched, groups and
+    merges by file name, seconds; or ``res`` unchanged with the reason nothing was tried."""
+    if col is None or col.masks is None:
+        return res, {"tried": False, "reason": "no masked images (precomputed embeddings or an unmasked folder)"}
+    at = {n: k for k, n in enumerate(col.names)}
+    rows = [at[n] for n in emb.names]
+    unit = prepare(emb.embeddings, ClusterConfig(metric="cosine", standardize=cfg.standardize))
+    rc = RigidGroupConfig(**{**asdict(register), "min_size": cfg.min_size})
+    rg = register_clusters([col.images[k] for k in rows], [col.masks[k] for k in rows], res.labels, unit, rc, progress)
+    names = emb.names
+    record = {
+        "tried": True, "pairs": rg.pairs, "verified_pairs": rg.verified_pairs, "tracks": rg.tracks,
+        "groups": [[names[i] for i in g] for g in rg.groups], "clusters_before": res.n_clusters,
+        "merged": rg.merges, "attached": [{"file": names[i], "cluster": c} for i, c in rg.attached],
+        "created": rg.created, "seconds": round(rg.seconds, 2),
+    }  # fmt: skip
+    return replace(res, labels=rg.labels), record

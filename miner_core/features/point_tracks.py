@@ -19,7 +19,7 @@ coordinates).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -99,41 +99,56 @@ def _detect(
     return xy, des
 
 
+def _verified(
+    fi: tuple[F64, NDArray[np.float32] | None], fj: tuple[F64, NDArray[np.float32] | None], cfg: PointTrackConfig
+) -> tuple[I64, I64] | None:
+    """The keypoint indices (in i, in j) of one pair's ratio-test matches that a RANSAC fundamental matrix
+    keeps, or None when fewer than ``cfg.min_pair_inliers`` survive."""
+    (xi, di), (xj, dj) = fi, fj
+    if di is None or dj is None or len(xi) < cfg.min_pair_inliers or len(xj) < cfg.min_pair_inliers:
+        return None
+    knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(di, dj, k=2)
+    good = [m[0] for m in knn if len(m) == 2 and m[0].distance < cfg.ratio * m[1].distance]
+    if len(good) < max(cfg.min_pair_inliers, 8):
+        return None
+    a = np.array([g.queryIdx for g in good], dtype=np.int64)
+    b = np.array([g.trainIdx for g in good], dtype=np.int64)
+    cv2.setRNGSeed(0)  # each pair's RANSAC on its own draws (this thread's RNG): the same in any subset's order
+    _, inl = cv2.findFundamentalMat(xi[a], xj[b], cv2.FM_RANSAC, cfg.ransac_px, 0.999)
+    if inl is None:
+        return None
+    keep = inl.ravel() > 0
+    return (a[keep], b[keep]) if keep.sum() >= cfg.min_pair_inliers else None
+
+
 def point_tracks(
-    images: Sequence[NDArray[np.uint8]], masks: Sequence[NDArray[np.bool_]], cfg: PointTrackConfig | None = None
+    images: Sequence[NDArray[np.uint8]],
+    masks: Sequence[NDArray[np.bool_]],
+    cfg: PointTrackConfig | None = None,
+    pairs: Sequence[tuple[int, int]] | None = None,
+    progress: Callable[[int, int], None] | None = None,
 ) -> PointTracks:
     """Point tracks of ``images`` ((H, W, 3) RGB or (H, W) uint8) inside ``masks`` ((H, W) bool), see the
-    module docstring."""
+    module docstring; ``pairs`` ((i, j), i < j) limits the image pairs matched (default: every pair);
+    ``progress(pairs matched, pairs)`` is called every 64 pairs and at the end."""
     cfg = cfg or PointTrackConfig()
     if len(images) != len(masks):
         raise InputError("masks", f"{len(masks)} masks for {len(images)} images")
     feats = [_detect(im, m, cfg) for im, m in zip(images, masks, strict=True)]
-    matcher = cv2.BFMatcher(cv2.NORM_L2)
+    n = len(images)
+    todo = [(i, j) for i in range(n) for j in range(i + 1, n)] if pairs is None else sorted(set(pairs))
     links: list[tuple[int, int, I64, I64]] = []
-    pairs: list[tuple[int, int, int]] = []
-    for i in range(len(images)):
-        for j in range(i + 1, len(images)):
-            (xi, di), (xj, dj) = feats[i], feats[j]
-            if di is None or dj is None or len(xi) < cfg.min_pair_inliers or len(xj) < cfg.min_pair_inliers:
-                continue
-            knn = matcher.knnMatch(di, dj, k=2)
-            good = [m[0] for m in knn if len(m) == 2 and m[0].distance < cfg.ratio * m[1].distance]
-            if len(good) < max(cfg.min_pair_inliers, 8):
-                continue
-            a = np.array([g.queryIdx for g in good], dtype=np.int64)
-            b = np.array([g.trainIdx for g in good], dtype=np.int64)
-            _, inl = cv2.findFundamentalMat(xi[a], xj[b], cv2.FM_RANSAC, cfg.ransac_px, 0.999)
-            if inl is None:
-                continue
-            keep = inl.ravel() > 0
-            if keep.sum() >= cfg.min_pair_inliers:
-                links.append((i, j, a[keep], b[keep]))
-                pairs.append((i, j, int(keep.sum())))
+    for k, (i, j) in enumerate(todo):
+        v = _verified(feats[i], feats[j], cfg)
+        if v is not None:
+            links.append((i, j, *v))
+        if progress is not None and ((k + 1) % 64 == 0 or k + 1 == len(todo)):
+            progress(k + 1, len(todo))
     n_nodes = max([len(x) for x, _ in feats] + [1])
-    tracks = chain_tracks(n_nodes, len(images), links, cfg.min_views)
-    pts = np.full((len(images), len(tracks), 2), np.nan)
+    tracks = chain_tracks(n_nodes, n, links, cfg.min_views)
+    pts = np.full((n, len(tracks), 2), np.nan)
     for p, tr in enumerate(tracks):
         for img, k in tr:
             pts[img, p] = feats[img][0][k]
-    return PointTracks(pts, np.array([len(x) for x, _ in feats], dtype=np.int64), pairs)
-
+    pairs_kept = [(i, j, len(a)) for i, j, a, _ in links]
+    return PointTracks(pts, np.array([len(x) for x, _ in feats], dtype=np.int64), pairs_kept)

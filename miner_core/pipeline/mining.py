@@ -460,6 +460,7 @@ def _mine_stages(
     from miner_core.features.backbones import resolve_backbone
     from miner_core.features.clusterers import ClusterConfig
     from miner_core.features.grouping import group_folder
+    from miner_core.features.rigid_groups import RigidGroupConfig
 
     run_dir = run_names.run_dir(settings.data_dir, run_name)
     preflight(settings.database_url, settings.store_url)
@@ -483,10 +484,10 @@ def _mine_stages(
 
     g = group_folder(images_dir, mask_dir=masks_dir, backbone=settings.backbone, weights_dir=settings.weights_dir,
                      device=device, strict=settings.strict, cluster=ClusterConfig(min_size=min_size),
-                     seed=settings.seed, progress=grouping_progress).to_json()  # fmt: skip
+                     seed=settings.seed, progress=grouping_progress,
+                     register=RigidGroupConfig() if settings.merge_registered else None).to_json()  # fmt: skip
     g["fallbacks"] = [*fallbacks, *g["fallbacks"]]
-    used = sum(1 for im in g["images"] if not im.get("skipped"))
-    track.end("group", done=used, total=len(g["images"]), clusters_found=len(g["clusters"]))
+    track.end("group", **group_counts(g))
     rb = resolve_backbone(g["backbone"], None, settings.weights_dir, device, strict=settings.strict)
     results: dict[int, dict[str, Any]] = {}
     track.begin("reconstruct", total=len(g["clusters"]), unit="clusters")
@@ -502,6 +503,14 @@ def _mine_stages(
                        accept_max_disagreeing=settings.accept_max_disagreeing)  # fmt: skip
     track.end("file", done=len(g["clusters"]))
     return summary
+
+
+def group_counts(grouping: dict[str, Any]) -> dict[str, int]:
+    """The group stage's counts in ``runs.stages`` from a grouping's JSON: images used of all, the clusters
+    found and how many of them the rigid groups merged from two or more."""
+    merged = (grouping.get("rigid_groups") or {}).get("merged", [])
+    return {"done": sum(1 for im in grouping["images"] if not im.get("skipped")), "total": len(grouping["images"]),
+            "clusters_found": len(grouping["clusters"]), "clusters_merged": len(merged)}  # fmt: skip
 
 
 def cluster_timings(results: dict[int, dict[str, Any]]) -> dict[str, dict[str, Any]]:

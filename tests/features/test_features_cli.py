@@ -100,6 +100,10 @@ def test_cluster_with_masks_on_a_world(world: Path, tmp_path: Path) -> None:
     files = [im["file"] for im in data["images"]]
     sc = clustering_scores([truth[f] for f in files], [im["cluster"] for im in data["images"]])
     assert sc.nmi >= 0.7
+    rg, n = data["rigid_groups"], len(files)
+    assert rg["tried"] and rg["pairs"] == n * (n - 1) // 2  # 36 images: every pair matched
+    for g in rg["groups"]:  # a rigid group is one object (the renders' SIFT tracks seldom form one)
+        assert len({truth[f] for f in g}) == 1
 
 
 def test_cluster_falls_back_and_records(world: Path, tmp_path: Path) -> None:
@@ -134,3 +138,5 @@ def test_cluster_precomputed_embeddings(tmp_path: Path) -> None:
     data = json.loads((tmp_path / "c.json").read_text())
     pred = [im["cluster"] for im in data["images"]]
     assert clustering_scores(mix.labels.tolist(), pred).nmi == pytest.approx(1.0)
+    why = "no masked images (precomputed embeddings or an unmasked folder)"
+    assert data["rigid_groups"] == {"tried": False, "reason": why}
