@@ -8,13 +8,15 @@ features find the same *point*: on the dino's 24 photos SIFT tracks sit 0.64 px 
 triangulation under the true cameras.
 
 Method: SIFT (OpenCV; Lowe 2004) detected inside each mask (dilated by 2 pixels) on the image scaled up
-so that its longer side is at least ``detect_side`` pixels (the dino's 320 x 240 photos give 200-500
-keypoints each at 640); for every pair of images, nearest neighbours that pass Lowe's ratio test, then a
-fundamental matrix by RANSAC (``ransac_px``); a pair with fewer than ``min_pair_inliers`` inliers
-contributes nothing. Tracks are the connected components of the (image, keypoint) match graph; a component
-with two keypoints of one image (a wrong match somewhere) is dropped, as are tracks seen in fewer than
-``min_views`` images. Frames: each image's pixels, pixel centres at integers (OpenCV's keypoint
-coordinates).
+or down so that its longer side is ``detect_side`` pixels (the dino's 320 x 240 photos give 200-500
+keypoints each at 640; scaled to 3200 x 2400 they cost the same, 0.09 s per image, where detecting at
+that size took 7.2 s and a 1 px tolerance there kept 27 of a pair's 94 verified matches); for every pair
+of images (or the ``pairs`` asked for), nearest neighbours that pass Lowe's ratio test, then a fundamental
+matrix by RANSAC (``ransac_px`` in the detection frames: 2 px there is the 1 px of the dino's photos that
+the defaults were chosen with); a pair with fewer than ``min_pair_inliers`` inliers contributes nothing.
+Tracks are the connected components of the (image, keypoint) match graph; a component with two keypoints
+of one image (a wrong match somewhere) is dropped, as are tracks seen in fewer than ``min_views`` images.
+Frames: each image's pixels, pixel centres at integers (OpenCV's keypoint coordinates).
 """
 
 from __future__ import annotations
@@ -41,7 +43,7 @@ class PointTrackConfig:
     detect_side: int = 640
     contrast_threshold: float = 0.01
     ratio: float = 0.8
-    ransac_px: float = 1.0
+    ransac_px: float = 2.0
     min_pair_inliers: int = 12
     min_views: int = 3
 
@@ -83,28 +85,34 @@ def chain_tracks(
     return tracks
 
 
-def _detect(
-    image: NDArray[np.uint8], mask: NDArray[np.bool_], cfg: PointTrackConfig
-) -> tuple[F64, NDArray[np.float32] | None]:
-    """SIFT keypoints (n, 2) in the image's pixels and descriptors (n, 128), inside the dilated mask."""
+Features = tuple[F64, NDArray[np.float32] | None, F64]
+"""One image's keypoints (n, 2) in its pixels, descriptors (n, 128) and keypoints (n, 2) in the detection
+frame (the image scaled to ``detect_side`` on its longer side)."""
+
+
+def _detect(image: NDArray[np.uint8], mask: NDArray[np.bool_], cfg: PointTrackConfig) -> Features:
+    """SIFT keypoints and descriptors inside the dilated mask, on the image scaled (up or down) so that its
+    longer side is ``cfg.detect_side`` pixels (:data:`Features`)."""
     gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
-    up = max(1.0, cfg.detect_side / max(gray.shape))
+    scale = cfg.detect_side / max(gray.shape)
     m = cv2.dilate(mask.astype(np.uint8) * 255, np.ones((5, 5), np.uint8))
-    if up > 1.0:
-        gray = cv2.resize(gray, None, fx=up, fy=up, interpolation=cv2.INTER_CUBIC)
-        m = cv2.resize(m, (gray.shape[1], gray.shape[0]), interpolation=cv2.INTER_NEAREST)
+    if scale != 1.0:
+        size = (max(1, round(gray.shape[1] * scale)), max(1, round(gray.shape[0] * scale)))
+        gray = cv2.resize(gray, size, interpolation=cv2.INTER_CUBIC if scale > 1 else cv2.INTER_AREA)
+        m = cv2.resize(m, size, interpolation=cv2.INTER_NEAREST)
     kp, des = cv2.SIFT_create(contrastThreshold=cfg.contrast_threshold).detectAndCompute(gray, m)  # type: ignore[attr-defined]
+    at = np.array([k.pt for k in kp], dtype=np.float64).reshape(-1, 2)
     # OpenCV's keypoints are in pixel-centre coordinates of the scaled image: map back
-    xy = (np.array([k.pt for k in kp], dtype=np.float64).reshape(-1, 2) + 0.5) / up - 0.5
-    return xy, des
+    sx, sy = gray.shape[1] / image.shape[1], gray.shape[0] / image.shape[0]
+    xy = (at + 0.5) / np.array([sx, sy]) - 0.5
+    return xy, des, at
 
 
-def _verified(
-    fi: tuple[F64, NDArray[np.float32] | None], fj: tuple[F64, NDArray[np.float32] | None], cfg: PointTrackConfig
-) -> tuple[I64, I64] | None:
+def _verified(fi: Features, fj: Features, cfg: PointTrackConfig) -> tuple[I64, I64] | None:
     """The keypoint indices (in i, in j) of one pair's ratio-test matches that a RANSAC fundamental matrix
-    keeps, or None when fewer than ``cfg.min_pair_inliers`` survive."""
-    (xi, di), (xj, dj) = fi, fj
+    keeps (``cfg.ransac_px`` in the detection frames), or None when fewer than ``cfg.min_pair_inliers``
+    survive."""
+    (_, di, xi), (_, dj, xj) = fi, fj
     if di is None or dj is None or len(xi) < cfg.min_pair_inliers or len(xj) < cfg.min_pair_inliers:
         return None
     knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(di, dj, k=2)
@@ -144,11 +152,11 @@ def point_tracks(
             links.append((i, j, *v))
         if progress is not None and ((k + 1) % 64 == 0 or k + 1 == len(todo)):
             progress(k + 1, len(todo))
-    n_nodes = max([len(x) for x, _ in feats] + [1])
+    n_nodes = max([len(f[0]) for f in feats] + [1])
     tracks = chain_tracks(n_nodes, n, links, cfg.min_views)
     pts = np.full((n, len(tracks), 2), np.nan)
     for p, tr in enumerate(tracks):
         for img, k in tr:
             pts[img, p] = feats[img][0][k]
     pairs_kept = [(i, j, len(a)) for i, j, a, _ in links]
-    return PointTracks(pts, np.array([len(x) for x, _ in feats], dtype=np.int64), pairs_kept)
+    return PointTracks(pts, np.array([len(f[0]) for f in feats], dtype=np.int64), pairs_kept)

@@ -36,6 +36,24 @@ def test_dino_tracks_are_rigid_and_register_the_true_cameras(dino) -> None:  # t
     assert err.median_deg < 3.0 and err.errors_deg.max() < 10.0  # measured 1.8 and 7.7 deg
 
 
+def test_large_photos_give_the_tracks_of_small_ones(dino) -> None:  # type: ignore[no-untyped-def]
+    """The dino's photos scaled 8 x (2560 x 1920) are detected at the same 640 px: about as many tracks,
+    registered as well, in the large photos' pixels."""
+    import cv2
+
+    imgs, masks, cams = dino
+    big = [cv2.resize(im, None, fx=8, fy=8, interpolation=cv2.INTER_CUBIC) for im in imgs]
+    big_masks = [cv2.resize(m.astype(np.uint8), None, fx=8, fy=8, interpolation=cv2.INTER_NEAREST) > 0 for m in masks]
+    small, large = point_tracks(imgs, masks), point_tracks(big, big_masks)
+    assert abs(large.points.shape[1] - small.points.shape[1]) <= 0.1 * small.points.shape[1]
+    inc = incremental_factorization(large.points)
+    assert len(inc.views) >= 10
+    err = rotation_errors(inc.factorization.rotations(), np.stack([cams[f].R for f in inc.views]))
+    assert err.median_deg < 3.0
+    both = np.isfinite(large.points).all(2)
+    assert np.nanmax(large.points[both]) > 8 * 200  # in the large photos' pixels
+
+
 def test_mismatched_masks_are_named(dino) -> None:  # type: ignore[no-untyped-def]
     imgs, masks, _ = dino
     with pytest.raises(InputError, match="2 masks for 3 images"):

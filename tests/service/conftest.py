@@ -53,7 +53,9 @@ class Mined:
 def _env(tmp: Path, db: str, store: str, tag: str) -> dict[str, str]:
     return {
         "PREFECT_HOME": str(tmp / f"prefect-{tag}"),
-        "SHAPEMINER_DATA_DIR": str(tmp / "data"),
+        # one data folder per backend: the two runs are mined at once under the same run name, and a shared
+        # runs/<run>/clusters/<id>/ would be relinked by one while the other reads it
+        "SHAPEMINER_DATA_DIR": str(tmp / f"data-{tag}"),
         "SHAPEMINER_DATABASE_URL": db,
         "SHAPEMINER_STORE_URL": store,
         "SHAPEMINER_BACKBONE": "silhouette",
