@@ -7,9 +7,10 @@ cameras; pairwise epipolar directions near random: ``benchmarks/profiles/dense-m
 features find the same *point*: on the dino's 24 photos SIFT tracks sit 0.64 px (median) from the
 triangulation under the true cameras.
 
-Method: SIFT (OpenCV; Lowe 2004) detected inside each mask (dilated by 2 pixels) on the image scaled up
-or down so that its longer side is ``detect_side`` pixels (the dino's 320 x 240 photos give 200-500
-keypoints each at 640; scaled to 3200 x 2400 they cost the same, 0.09 s per image, where detecting at
+Method: SIFT (OpenCV; Lowe 2004) detected inside each mask (dilated by 2 pixels) on the image scaled
+down or up (by at most ``max_upscale``: more only costs time on small renders, 11 s instead of 25 s to match
+the demo's 101 at 96 px) so that its longer side is ``detect_side`` pixels (the dino's 320 x 240 photos give
+200-500 keypoints each at 640; scaled to 3200 x 2400 they cost the same, 0.09 s per image, where detecting at
 that size took 7.2 s and a 1 px tolerance there kept 27 of a pair's 94 verified matches); for every pair
 of images (or the ``pairs`` asked for), nearest neighbours that pass Lowe's ratio test, then a fundamental
 matrix by RANSAC (``ransac_px`` in the detection frames: 2 px there is the 1 px of the dino's photos that
@@ -41,6 +42,7 @@ class PointTrackConfig:
     """Settings of :func:`point_tracks` (defaults chosen on middlebury-dino, the only real set here)."""
 
     detect_side: int = 640
+    max_upscale: float = 2.0
     contrast_threshold: float = 0.01
     ratio: float = 0.8
     ransac_px: float = 2.0
@@ -94,7 +96,7 @@ def _detect(image: NDArray[np.uint8], mask: NDArray[np.bool_], cfg: PointTrackCo
     """SIFT keypoints and descriptors inside the dilated mask, on the image scaled (up or down) so that its
     longer side is ``cfg.detect_side`` pixels (:data:`Features`)."""
     gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
-    scale = cfg.detect_side / max(gray.shape)
+    scale = min(cfg.detect_side / max(gray.shape), cfg.max_upscale)
     m = cv2.dilate(mask.astype(np.uint8) * 255, np.ones((5, 5), np.uint8))
     if scale != 1.0:
         size = (max(1, round(gray.shape[1] * scale)), max(1, round(gray.shape[0] * scale)))

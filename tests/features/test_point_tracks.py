@@ -24,9 +24,14 @@ def dino() -> tuple[list[np.ndarray], list[np.ndarray], list]:  # type: ignore[t
             cams)  # fmt: skip
 
 
-def test_dino_tracks_are_rigid_and_register_the_true_cameras(dino) -> None:  # type: ignore[no-untyped-def]
-    imgs, masks, cams = dino
-    tr = point_tracks(imgs, masks)
+@pytest.fixture(scope="module")
+def dino_tracks(dino):  # type: ignore[no-untyped-def]
+    return point_tracks(*dino[:2])
+
+
+def test_dino_tracks_are_rigid_and_register_the_true_cameras(dino, dino_tracks) -> None:  # type: ignore[no-untyped-def]
+    _, _, cams = dino
+    tr = dino_tracks
     assert tr.points.shape[:2][0] == 24 and tr.points.shape[1] > 200
     med = np.median([r["median_px"] for r in track_residuals(tr.points, cams)])
     assert med < 1.0  # measured 0.64 px; co-part keypoints: 46.5, dense DINOv2 matches: 7-14
@@ -36,7 +41,7 @@ def test_dino_tracks_are_rigid_and_register_the_true_cameras(dino) -> None:  # t
     assert err.median_deg < 3.0 and err.errors_deg.max() < 10.0  # measured 1.8 and 7.7 deg
 
 
-def test_large_photos_give_the_tracks_of_small_ones(dino) -> None:  # type: ignore[no-untyped-def]
+def test_large_photos_give_the_tracks_of_small_ones(dino, dino_tracks) -> None:  # type: ignore[no-untyped-def]
     """The dino's photos scaled 8 x (2560 x 1920) are detected at the same 640 px: about as many tracks,
     registered as well, in the large photos' pixels."""
     import cv2
@@ -44,7 +49,7 @@ def test_large_photos_give_the_tracks_of_small_ones(dino) -> None:  # type: igno
     imgs, masks, cams = dino
     big = [cv2.resize(im, None, fx=8, fy=8, interpolation=cv2.INTER_CUBIC) for im in imgs]
     big_masks = [cv2.resize(m.astype(np.uint8), None, fx=8, fy=8, interpolation=cv2.INTER_NEAREST) > 0 for m in masks]
-    small, large = point_tracks(imgs, masks), point_tracks(big, big_masks)
+    small, large = dino_tracks, point_tracks(big, big_masks)
     assert abs(large.points.shape[1] - small.points.shape[1]) <= 0.1 * small.points.shape[1]
     inc = incremental_factorization(large.points)
     assert len(inc.views) >= 10

@@ -40,22 +40,25 @@ def _two_objects(false_tracks: int, seed: int = 0) -> np.ndarray:
     return np.concatenate([*blocks, junk], axis=1)
 
 
+@pytest.fixture(scope="module")
+def two_groups() -> list[list[int]]:
+    return rigid_groups(_two_objects(false_tracks=20), min_support=16)
+
+
 class TestRigidGroups:
-    def test_two_objects_are_two_groups_despite_false_matches(self) -> None:
-        groups = rigid_groups(_two_objects(false_tracks=20), min_support=16)
-        assert sorted(map(sorted, groups)) == [list(range(8)), list(range(8, 16))]
+    def test_two_objects_are_two_groups_despite_false_matches(self, two_groups: list[list[int]]) -> None:
+        assert sorted(map(sorted, two_groups)) == [list(range(8)), list(range(8, 16))]
 
     def test_no_shared_tracks_no_group(self) -> None:
         pts = _two_objects(0)
         pts[:, :, :] = np.nan
         assert rigid_groups(pts, 16) == []
 
-    def test_merges_follow_the_groups(self) -> None:
+    def test_merges_follow_the_groups(self, two_groups: list[list[int]]) -> None:
         # object A split by viewpoint into clusters 0 and 1; object B in cluster 2 and unclustered; one view of
         # B mis-clustered into cluster 0
         labels = np.array([0, 0, 0, 1, 1, 1, -1, 0, 2, 2, 2, 2, 2, -1, -1, 0])
-        groups = rigid_groups(_two_objects(false_tracks=20), min_support=16)
-        out = merge_by_groups(labels, groups, RigidGroupConfig())
+        out = merge_by_groups(labels, two_groups, RigidGroupConfig())
         assert out.merges == [[0, 1]]
         a, b = out.labels[0], out.labels[8]
         assert a != b and (out.labels[:8] == a).all()
