@@ -32,6 +32,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import cv2
 import numpy as np
 import trimesh
 from numpy.typing import NDArray
@@ -137,12 +138,20 @@ def _f1(mesh: trimesh.Trimesh, ref: trimesh.Trimesh, align: bool) -> dict[str, f
     return {"f1": float(m.f1), "cd": float(m.cd)}
 
 
-def _rotation_error(cams_json: Path, stems: list[str], truth: dict[str, Camera]) -> dict[str, Any]:
+def _cameras_by_stem(cams_json: Path) -> dict[str, dict[str, Any]]:
+    """A reconstruction's ``cameras.json`` entries (``file``, ``R``, ``t``, ``K``) by file stem; none when the
+    file is missing."""
     import json
 
+    if not cams_json.is_file():
+        return {}
+    return {Path(e["file"]).stem: e for e in json.loads(cams_json.read_text())["images"]}
+
+
+def _rotation_error(cams_json: Path, stems: list[str], truth: dict[str, Camera]) -> dict[str, Any]:
     from miner_core.metrics.cameras import rotation_errors
 
-    est = {Path(e["file"]).stem: np.asarray(e["R"]) for e in json.loads(cams_json.read_text())["images"]}
+    est = {s: np.asarray(e["R"]) for s, e in _cameras_by_stem(cams_json).items()}
     common = [s for s in stems if s in est]
     err = rotation_errors(np.stack([est[s] for s in common]), np.stack([truth[s].R for s in common]),
                           allow_reflection=False)  # fmt: skip
@@ -278,15 +287,45 @@ def mined_folder(d: Path, hull: trimesh.Trimesh, truth: dict[str, Camera], tmp: 
                          **_f1(load_mesh(out / "mesh.ply"), hull, align=True),
                          "rotation_median_deg": _rotation_error(out / "cameras.json", used, truth)["median_deg"],
                          "reprojection_loss": rc.cluster.reprojection_loss})  # fmt: skip
+    picture = mined_picture(run, d / "images", list(truth), Path("benchmarks") / "real-mined.png")
     ious = [_iou(read_mask(run / "masks" / f"{s}.png"), read_mask(d / "masks" / f"{s}.png"))
             for s in truth if (run / "masks" / f"{s}.png").is_file()]  # fmt: skip
     with open_catalogue(st.database_url)() as s:
         group = s.scalars(select(Run).where(Run.name == "real-dino")).one().stages.get("group", {})
     return {"mask_method": st.mask_method, "mask_iou_mean": float(np.mean(ious)) if ious else None,
             "images": len(truth), "clusters": clusters, "accepted": summary.get("accepted"),
-            "clusters_merged": group.get("clusters_merged"),
+            "clusters_merged": group.get("clusters_merged"), "picture": str(picture),
             "images_clustered": sum(c["images"] for c in clusters),
             "seconds": round(time.perf_counter() - t0, 1)}  # fmt: skip
+
+
+def mined_picture(run: Path, images: Path, stems: list[str], path: Path, height: int = 96) -> Path:
+    """``path``: one row per mined cluster of ``run`` (its photos from ``images``; those its cameras placed
+    with the mined mesh's silhouette under them, the rest labelled "left out"), then the photos of
+    ``stems`` in no cluster; tiles ``height`` pixels high, 12 to a row."""
+    from miner_core.io.images import read_rgb
+    from miner_core.render.figures import label, save_grid
+    from miner_core.render.overlay import overlay
+
+    def tile(stem: str, text: str, cam: dict[str, Any] | None, mesh: trimesh.Trimesh | None) -> NDArray[np.uint8]:
+        rgb = read_rgb(images / f"{stem}.png")
+        if cam is not None and mesh is not None:
+            rgb = overlay(rgb, mesh, cam["R"], cam["t"], cam["K"])
+        small = cv2.resize(rgb, (round(rgb.shape[1] * height / rgb.shape[0]), height), interpolation=cv2.INTER_AREA)
+        return label(np.asarray(small, dtype=np.uint8), text)
+
+    rows: list[list[NDArray[np.uint8]]] = []
+    seen: set[str] = set()
+    for c in sorted((run / "clusters").iterdir()):
+        out, files = c / "out", sorted(Path(f).stem for f in (c / "images").iterdir())
+        cams = _cameras_by_stem(out / "cameras.json")
+        mesh = load_mesh(out / "mesh.ply") if (out / "mesh.ply").is_file() else None
+        tiles = [tile(f, f"{c.name} {'placed' if f in cams else 'left out'}", cams.get(f), mesh) for f in files]
+        rows += [tiles[k : k + 12] for k in range(0, len(tiles), 12)]
+        seen.update(files)
+    rest = [tile(f, "no cluster", None, None) for f in stems if f not in seen]
+    rows += [rest[k : k + 12] for k in range(0, len(rest), 12)]
+    return save_grid(rows or [[np.zeros((height, height, 3), np.uint8)]], path)
 
 
 def _iou(a: NDArray[np.bool_], b: NDArray[np.bool_]) -> float:

@@ -157,7 +157,7 @@ def _regrouped(
     at = {n: k for k, n in enumerate(col.names)}
     rows = [at[n] for n in emb.names]
     unit = prepare(emb.embeddings, ClusterConfig(metric="cosine", standardize=cfg.standardize))
-    rc = RigidGroupConfig(**{**asdict(register), "min_size": cfg.min_size})
+    rc = replace(register, min_size=cfg.min_size)
     rg = register_clusters([col.images[k] for k in rows], [col.masks[k] for k in rows], res.labels, unit, rc, progress)
     names = emb.names
     record = {

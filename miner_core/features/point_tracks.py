@@ -89,12 +89,12 @@ def chain_tracks(
 
 Features = tuple[F64, NDArray[np.float32] | None, F64]
 """One image's keypoints (n, 2) in its pixels, descriptors (n, 128) and keypoints (n, 2) in the detection
-frame (the image scaled to ``detect_side`` on its longer side)."""
+frame (the image scaled as :func:`_detect` says)."""
 
 
 def _detect(image: NDArray[np.uint8], mask: NDArray[np.bool_], cfg: PointTrackConfig) -> Features:
-    """SIFT keypoints and descriptors inside the dilated mask, on the image scaled (up or down) so that its
-    longer side is ``cfg.detect_side`` pixels (:data:`Features`)."""
+    """SIFT keypoints and descriptors inside the dilated mask, on the image scaled so that its longer side is
+    ``cfg.detect_side`` pixels, up by at most ``cfg.max_upscale`` (:data:`Features`)."""
     gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
     scale = min(cfg.detect_side / max(gray.shape), cfg.max_upscale)
     m = cv2.dilate(mask.astype(np.uint8) * 255, np.ones((5, 5), np.uint8))

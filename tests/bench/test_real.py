@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -39,3 +40,34 @@ def test_missing_set_is_named(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -
     monkeypatch.setenv("SHAPEMINER_REAL_DATA", str(tmp_path))
     with pytest.raises(InputError, match="real-photo set not found"):
         dino_set()
+
+
+def test_mined_picture_draws_the_placed_photos_with_the_hull_under_their_true_cameras(tmp_path: Path) -> None:
+    """A run of one cluster of 3 photos (2 placed under their true cameras, the hull as its mesh) and one photo
+    in no cluster: 2 rows; the placed tiles carry the silhouette's tint, the others are the photos as they are."""
+    import json
+
+    from miner_core.bench.real import mined_picture
+    from miner_core.io.images import read_rgb
+
+    d = dino_set()
+    stems, cams = load_cameras(d / "cameras.json", d / "images")
+    hull = reference_hull([read_mask(d / "masks" / f"{s}.png") for s in stems], cams, resolution=48)
+    c = tmp_path / "run" / "clusters" / "000"
+    (c / "images").mkdir(parents=True)
+    (c / "out").mkdir()
+    for s in stems[:3]:
+        (c / "images" / f"{s}.png").symlink_to(d / "images" / f"{s}.png")
+    hull.export(c / "out" / "mesh.ply")
+    placed = [{"file": f"{s}.png", "R": cams[k].R.tolist(), "t": cams[k].t.tolist(), "K": cams[k].K.tolist()}
+              for k, s in enumerate(stems[:2])]  # fmt: skip
+    (c / "out" / "cameras.json").write_text(json.dumps({"images": placed}))
+    img = read_rgb(mined_picture(tmp_path / "run", d / "images", stems[:4], tmp_path / "p.png", height=60))
+    w = round(cams[0].width * 60 / cams[0].height)
+    assert img.shape[0] == 2 * (60 + 4)  # two rows of 60 px tiles, 2 px padding above and below each
+    tiles = [img[2:62, 2 + k * (w + 4) : 2 + k * (w + 4) + w].astype(float) for k in range(3)]
+    raw = [read_rgb(d / "images" / f"{s}.png") for s in stems[:3]]
+    plain = [cv2.resize(r, (w, 60), interpolation=cv2.INTER_AREA).astype(float) for r in raw]
+    below_label = slice(12, 60)  # the label's dark band covers the top rows of every tile
+    diffs = [np.abs(t[below_label] - p[below_label]).mean() for t, p in zip(tiles, plain, strict=True)]
+    assert diffs[0] > 5 and diffs[1] > 5 and diffs[2] < 1  # tinted where placed; the left-out photo as it is
