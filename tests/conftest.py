@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -12,6 +13,13 @@ import pytest
 from miner_core.synthetic.families import FAMILIES
 from miner_core.synthetic.scene import Scene, load_scene
 from miner_core.synthetic.world import SynthConfig, generate_world
+
+# The rigid-group merge (SHAPEMINER_MERGE_REGISTERED, on by default) matches every pair of a folder's images
+# with SIFT: 5-8 s for each 36-image world the suite mines, where the renders never form a group. It is off
+# for the suite's mining runs (and their subprocesses) and tested where it matters: tests/features/
+# test_rigid_groups.py (the rule, exact tracks, the real photographs) and test_features_cli.py (the grouping
+# with it on, through the CLI and its settings).
+os.environ.setdefault("SHAPEMINER_MERGE_REGISTERED", "false")
 
 
 @pytest.fixture(scope="session")

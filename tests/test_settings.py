@@ -21,6 +21,7 @@ def test_defaults_are_embedded(monkeypatch: pytest.MonkeyPatch) -> None:
     assert s.weights_dir == Path("shapeminer-data/weights")
     assert s.device == "auto" and s.backbone == "dinov2_vits14_focus" and s.s3_endpoint_url is None
     assert s.mask_method == "u2net" and s.recon_max_side == 160 and s.model_cache is None
+    assert s.merge_registered is True  # tests/conftest.py turns it off for the suite's mining runs
 
 
 def test_env_prefix(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -88,7 +88,7 @@ def test_cluster_with_masks_on_a_world(world: Path, tmp_path: Path) -> None:
     out = tmp_path / "c.json"
     r = run(
         "cluster", "--folder", str(world / "images"), "--masks", str(world / "masks"), "--json", str(out),
-        "--backbone", "silhouette",
+        "--backbone", "silhouette", env={"SHAPEMINER_MERGE_REGISTERED": "true"},  # the default (tests/conftest.py)
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
     data = json.loads(out.read_text())
