@@ -133,6 +133,7 @@ def test_cluster_precomputed_embeddings(tmp_path: Path) -> None:
         str(tmp_path / "e.npz"),
         "--json",
         str(tmp_path / "c.json"),
+        env={"SHAPEMINER_MERGE_REGISTERED": "true"},  # the default (tests/conftest.py turns it off)
     )
     assert r.returncode == 0, r.stderr
     data = json.loads((tmp_path / "c.json").read_text())
