@@ -144,32 +144,29 @@ def _connected(inliers: NDArray[np.bool_], min_support: int) -> NDArray[np.bool_
 def merge_by_groups(labels: I64, groups: Sequence[Sequence[int]], cfg: RigidGroupConfig) -> Regrouping:
     """Cluster labels ((N,), -1: none) merged by rigid ``groups`` (the module docstring); groups are taken in
     order, each counting images by the clusters as merged so far."""
-    root = {int(c): int(c) for c in np.unique(labels) if c >= 0}
+    from scipy.cluster.hierarchy import DisjointSet
 
-    def find(c: int) -> int:
-        while root[c] != c:
-            c = root[c]
-        return c
-
+    sets = DisjointSet(int(c) for c in np.unique(labels) if c >= 0)
     cur = np.asarray(labels, dtype=np.int64).copy()
     fresh = int(cur.max(initial=-1)) + 1
     attached, created = [], []
     for g in groups:
-        held = Counter(find(int(cur[i])) for i in g if cur[i] >= 0)
+        held = Counter(sets[int(cur[i])] for i in g if cur[i] >= 0)
         big = sorted(c for c, k in held.items() if k >= cfg.min_views)
         if big:
             for c in big[1:]:
-                root[c] = big[0]
+                sets.merge(big[0], c)
             free = [i for i in g if cur[i] < 0]
             cur[free] = big[0]
             attached += free
         elif not held and len(g) >= cfg.min_size:
-            root[fresh] = fresh
+            sets.add(fresh)
             cur[list(g)] = fresh
             created.append(fresh)
             fresh += 1
-        cur = np.array([find(int(c)) if c >= 0 else -1 for c in cur], dtype=np.int64)
-    return _renumbered(np.asarray(labels), cur, [list(map(int, g)) for g in groups], attached, created)
+        cur = np.array([sets[int(c)] if c >= 0 else -1 for c in cur], dtype=np.int64)
+    made = sorted({sets[c] for c in created})  # a created cluster that a later group merged: its set's root
+    return _renumbered(np.asarray(labels), cur, [list(map(int, g)) for g in groups], attached, made)
 
 
 def _renumbered(

@@ -86,6 +86,13 @@ class TestMergeRule:
         small = merge_by_groups(labels, [[5, 6, 7]], RigidGroupConfig(min_size=5))
         assert small.labels.tolist() == labels.tolist() and small.created == []
 
+    def test_a_created_cluster_can_be_merged_later(self) -> None:
+        labels = np.array([0, 0, 0, -1, -1, -1, -1, -1])
+        out = merge_by_groups(labels, [[3, 4, 5, 6, 7], [0, 1, 3, 4]], RigidGroupConfig(min_size=5))
+        # group 1 makes images 3-7 a cluster; group 2 holds two of it and two of cluster 0, and joins them
+        assert out.labels.tolist() == [0] * 8 and out.created == [0]
+        assert out.merges == []  # merges name clusters from before the groups: only cluster 0 was one
+
     def test_bad_config_is_named(self) -> None:
         with pytest.raises(InputError, match="rigid groups"):
             RigidGroupConfig(min_views=0)
