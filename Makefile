@@ -49,7 +49,7 @@ demo: $(STAMP) models
 
 # two workers, one file each at a time, one torch thread each (the suite takes about half as long on 2 cores)
 test: $(STAMP) vendor models
-	OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $(BIN)/pytest -q -n 2 --dist loadfile
+	OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $(BIN)/pytest -q -n 2 --dist loadfile --no-loadscope-reorder
 
 lint: $(STAMP)
 	$(BIN)/ruff check miner_core flows tests

@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import fcntl
 import os
-from collections.abc import Iterator
+import shutil
+import subprocess
+import sys
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -20,6 +24,34 @@ from miner_core.synthetic.world import SynthConfig, generate_world
 # test_rigid_groups.py (the rule, exact tracks, the real photographs) and test_features_cli.py (the grouping
 # with it on, through the CLI and its settings).
 os.environ.setdefault("SHAPEMINER_MERGE_REGISTERED", "false")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """The files that hold a ``slow`` test (each a few minutes of real mining runs) first, in their order, so
+    that xdist's workers (``--dist loadfile --no-loadscope-reorder``, as ``make test`` runs) start them at
+    once and the many short files fill the gaps; by default xdist hands out the files with the fewest tests
+    last, and the one-test resume file alone made the last four minutes of the run."""
+    slow = {item.path for item in items if item.get_closest_marker("slow")}
+    items.sort(key=lambda item: item.path not in slow)  # stable: each file's own order is kept
+
+
+SHARED_SCOPES = ("tests/service/",)
+"""Folders whose files xdist hands to one worker, as one unit: the service tests share one mined catalogue per
+worker (tests/service/conftest.py, about two minutes of mining on these two cores), mined once, not once
+on each worker."""
+
+
+def pytest_xdist_make_scheduler(config: pytest.Config, log: Any) -> Any:
+    """Under ``--dist loadfile``, each of :data:`SHARED_SCOPES` is one unit of work; otherwise xdist's own."""
+    if config.getoption("dist") != "loadfile":
+        return None
+    from xdist.scheduler import LoadFileScheduling
+
+    class Scheduling(LoadFileScheduling):  # type: ignore[misc]
+        def _split_scope(self, nodeid: str) -> str:
+            return next((s for s in SHARED_SCOPES if nodeid.startswith(s)), None) or super()._split_scope(nodeid)
+
+    return Scheduling(config, log)
 
 
 @pytest.fixture(scope="session")
@@ -82,3 +114,34 @@ def s3_endpoint() -> Iterator[S3Endpoint]:
         yield S3Endpoint(f"http://{host}:{port}", server)
     finally:
         server.stop()
+
+
+@pytest.fixture(scope="session")
+def prefect_home(tmp_path_factory: pytest.TempPathFactory, worker_id: str) -> Callable[[Path], Path]:
+    """Make a ``PREFECT_HOME`` whose Prefect database is already migrated, as on any machine after its first
+    run. A new database costs Prefect's ephemeral server (and ``prefect server start``) about 13 s of
+    migrations at its first start, 20 s in all; with the migrated copy it starts in about 7 s. The copy is
+    migrated once per test session, under a lock that the xdist workers share."""
+    root = tmp_path_factory.getbasetemp()
+    root = root.parent if worker_id != "master" else root  # the folder every worker's base folder is in
+    template = root / "prefect-template" / "prefect.db"
+    with (root / "prefect-template.lock").open("w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not template.exists():
+            work = root / "prefect-template.partial"
+            shutil.rmtree(work, ignore_errors=True)
+            work.mkdir()
+            env = {**os.environ, "PREFECT_HOME": str(work)}
+            env.pop("PREFECT_API_URL", None)
+            prefect = str(Path(sys.executable).with_name("prefect"))
+            r = subprocess.run([prefect, "server", "database", "upgrade", "-y"], env=env, capture_output=True,
+                               text=True, timeout=300)  # fmt: skip
+            assert r.returncode == 0 and (work / "prefect.db").is_file(), r.stdout[-2000:] + r.stderr[-2000:]
+            work.rename(template.parent)
+
+    def make(home: Path) -> Path:
+        home.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(template, home / "prefect.db")
+        return home
+
+    return make

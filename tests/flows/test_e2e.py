@@ -12,7 +12,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import httpx
@@ -38,10 +38,9 @@ def _free_port() -> int:
 
 
 @pytest.fixture()
-def prefect_server(tmp_path: Path) -> Iterator[str]:
+def prefect_server(tmp_path: Path, prefect_home: Callable[[Path], Path]) -> Iterator[str]:
     """``prefect server start`` on loopback (its own SQLite database under a temporary PREFECT_HOME)."""
-    home = tmp_path / "prefect-server"
-    home.mkdir()
+    home = prefect_home(tmp_path / "prefect-server")
     port = _free_port()
     env = {**os.environ, "PREFECT_HOME": str(home), "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
            "PREFECT_SERVER_UI_ENABLED": "false"}  # fmt: skip

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import functools
 import json
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from threading import Thread
@@ -45,7 +45,9 @@ def photo_host(tmp_path: Path) -> Iterator[tuple[str, Path]]:
 
 
 @pytest.mark.slow
-def test_a_prompt_mined_from_a_caption_parquet_files_shapes(photo_host: tuple[str, Path], tmp_path: Path) -> None:
+def test_a_prompt_mined_from_a_caption_parquet_files_shapes(
+    photo_host: tuple[str, Path], tmp_path: Path, prefect_home: Callable[[Path], Path]
+) -> None:
     base, world = photo_host
     files = sorted(p.name for p in (world / "images").iterdir())
     rows = [{"url": f"{base}/{f}", "caption": f"a wooden chair, photo {k}", "LICENSE": "CC BY 4.0"}
@@ -58,7 +60,7 @@ def test_a_prompt_mined_from_a_caption_parquet_files_shapes(photo_host: tuple[st
     pq.write_table(pa.Table.from_pylist(rows), parquet)
     db = f"sqlite:///{tmp_path}/catalogue.db"
     env = {
-        "PREFECT_HOME": str(tmp_path / "prefect"),
+        "PREFECT_HOME": str(prefect_home(tmp_path / "prefect")),
         "SHAPEMINER_DATA_DIR": str(tmp_path / "data"),
         "SHAPEMINER_DATABASE_URL": db,
         "SHAPEMINER_STORE_URL": f"file://{tmp_path}/store",
@@ -67,7 +69,6 @@ def test_a_prompt_mined_from_a_caption_parquet_files_shapes(photo_host: tuple[st
         "SHAPEMINER_PROMPT_SOURCE": "captions",
         "SHAPEMINER_DOWNLOAD_ALLOW_HOSTS": base.removeprefix("http://"),
     }
-    (tmp_path / "prefect").mkdir()
     args = ["mine", "--prompt", "chair", "--num-images", "100", "--name", "chairs", "--min-size", "4", "--iters", "60"]
     r = run(*args, env=env)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]

@@ -11,6 +11,8 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
+from datetime import datetime, timedelta
 from pathlib import Path
 from typing import Any
 
@@ -28,11 +30,10 @@ ROOT = Path(__file__).resolve().parents[2]
 TIMEOUT_S = 4.0
 
 
-def _env(base: Path) -> dict[str, str]:
-    (base / "prefect").mkdir(parents=True, exist_ok=True)
+def _env(base: Path, prefect_home: Callable[[Path], Path]) -> dict[str, str]:
     return {
         **os.environ,
-        "PREFECT_HOME": str(base / "prefect"),
+        "PREFECT_HOME": str(prefect_home(base / "prefect")),
         "SHAPEMINER_DATA_DIR": str(base / "data"),
         "SHAPEMINER_DATABASE_URL": f"sqlite:///{base}/catalogue.db",
         "SHAPEMINER_STORE_URL": f"file://{base}/store",
@@ -91,15 +92,25 @@ def _mine(env: dict[str, str], world: Path, log: Path) -> subprocess.Popen[bytes
         )  # fmt: skip
 
 
+def _logged_at(log: str, needle: str, after: datetime, last: bool = False) -> datetime:
+    """When Prefect logged the first (or ``last``) line holding ``needle`` (it writes HH:MM:SS.mmm, local time,
+    truncated to the millisecond), as the first such time after ``after`` (within a day of it)."""
+    lines = [line for line in log.splitlines() if needle in line]
+    line = lines[-1 if last else 0]
+    at = datetime.combine(after.date(), datetime.strptime(line[:12], "%H:%M:%S.%f").time(), tzinfo=after.tzinfo)
+    # the clock may read a few ms before `after`; a log line hours "before" it was written after midnight
+    return at + timedelta(days=1) if at < after - timedelta(hours=12) else at
+
+
 def _finished(log: str, task: str, state: str) -> int:
     return sum(1 for line in log.splitlines() if f"Task run '{task}-" in line and f"Finished in state {state}" in line)
 
 
 @pytest.mark.slow
-def test_kill_9_then_rerun_resumes_from_the_cache(tmp_path: Path) -> None:
+def test_kill_9_then_rerun_resumes_from_the_cache(tmp_path: Path, prefect_home: Callable[[Path], Path]) -> None:
     world = tmp_path / "world"
     generate_world(SynthConfig(shapes=4, views=6, size=64, seed=3), world)
-    env = _env(tmp_path / "crash")
+    env = _env(tmp_path / "crash", prefect_home)
     # one reconstruction at a time, as on a one-GPU worker: the tag limit the deployments document
     r = subprocess.run([str(Path(sys.executable).with_name("prefect")), "concurrency-limit", "create", "gpu", "1"],
                        env=env, capture_output=True, text=True, timeout=120)  # fmt: skip
@@ -149,16 +160,22 @@ def test_kill_9_then_rerun_resumes_from_the_cache(tmp_path: Path) -> None:
     assert [st["stage"] for st in run["stages"]] == ["masks", "group", "reconstruct", "file"]
     assert all(st["ended_at"] and st["seconds"] is not None for st in run["stages"]), run["stages"]
 
-    clean_env = _env(tmp_path / "clean")
-    t0 = time.monotonic()
+    clean_env = _env(tmp_path / "clean", prefect_home)
+    t0 = datetime.now().astimezone()
     p = _mine(clean_env, world, tmp_path / "clean.log")
     assert p.wait(timeout=600) == 0, (tmp_path / "clean.log").read_text()[-3000:]
-    wall = time.monotonic() - t0
+    t1 = datetime.now().astimezone()
     with TestClient(create_app(_service_settings(clean_env, tmp_path))) as client:
         run = client.get("/api/runs/resume").json()
-    # queued at the command's start (before the ephemeral Prefect API comes up), ended when filed: the
-    # duration is the command's wall time but for interpreter start-up and the exit
-    assert 0 <= wall - run["duration_s"] <= 8.0, (wall, run["duration_s"])
+    # queued at the command's start, before the ephemeral Prefect API comes up, and ended by the filing, once
+    # every reconstruction had finished: the duration holds the API's start and every task
+    log = (tmp_path / "clean.log").read_text()
+    started, ended = (datetime.fromisoformat(run[k]) for k in ("started_at", "ended_at"))
+    assert t0 <= started <= _logged_at(log, "Starting temporary server", t0), (t0, started)
+    ms = timedelta(milliseconds=1)  # the log's resolution
+    assert _logged_at(log, "Task run 'reconstruct_task-", t0, last=True) <= ended, ended
+    assert ended <= _logged_at(log, "Task run 'file_task-", t0, last=True) + ms <= t1 + ms, (ended, t1)
+    assert run["duration_s"] == pytest.approx((ended - started).total_seconds(), abs=1e-3)
     resumed, clean = snapshot(env["SHAPEMINER_DATABASE_URL"]), snapshot(clean_env["SHAPEMINER_DATABASE_URL"])
     assert len(resumed["shapes"]) == cached + recomputed >= 2
     assert resumed == clean  # same rows, no duplicates, same meshes (content keys) and poses

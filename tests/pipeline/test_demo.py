@@ -4,6 +4,7 @@ reported figures are recomputed here from the manifest and the meshes on disk.""
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -17,8 +18,8 @@ from tests.cli.runner import run
 
 
 @pytest.mark.slow
-def test_demo_small(tmp_path: Path) -> None:
-    (tmp_path / "prefect").mkdir()
+def test_demo_small(tmp_path: Path, prefect_home: Callable[[Path], Path]) -> None:
+    prefect_home(tmp_path / "prefect")
     env = {"PREFECT_HOME": str(tmp_path / "prefect"), "SHAPEMINER_DATA_DIR": str(tmp_path / "data"),
            "SHAPEMINER_BACKBONE": "dino_vits8", "SHAPEMINER_WEIGHTS_DIR": str(tmp_path / "no-weights"),
            "SHAPEMINER_DATABASE_URL": f"sqlite:///{tmp_path}/catalogue.db",

@@ -12,7 +12,7 @@ import json
 import os
 import subprocess
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -50,9 +50,9 @@ class Mined:
         return Settings(**{**base, **kw})
 
 
-def _env(tmp: Path, db: str, store: str, tag: str) -> dict[str, str]:
+def _env(tmp: Path, db: str, store: str, tag: str, prefect_home: Callable[[Path], Path]) -> dict[str, str]:
     return {
-        "PREFECT_HOME": str(tmp / f"prefect-{tag}"),
+        "PREFECT_HOME": str(prefect_home(tmp / f"prefect-{tag}")),
         # one data folder per backend: the two runs are mined at once under the same run name, and a shared
         # runs/<run>/clusters/<id>/ would be relinked by one while the other reads it
         "SHAPEMINER_DATA_DIR": str(tmp / f"data-{tag}"),
@@ -107,7 +107,7 @@ def _mine_all(request: pytest.FixtureRequest, backends: list[str]) -> None:
     procs = {}
     for b in missing:
         db = f"sqlite:///{tmp}/catalogue.db" if b == "sqlite" else request.getfixturevalue("service_pg_url")
-        env = _env(tmp, db, store, b)
+        env = _env(tmp, db, store, b, request.getfixturevalue("prefect_home"))
         procs[b] = (_mine(world, env), db, env)
     for b, (proc, db, env) in procs.items():
         _MINED[b] = Mined(b, db, store, world, tmp, env, _summary(proc, b))
