@@ -45,19 +45,23 @@ class AcquisitionFailed(ShapeMinerError):
     """No source of a prompt run yielded an image (the run is recorded failed with this reason)."""
 
 
-def _retry_unless_nothing_answered(task: Any, task_run: Any, state: Any) -> bool:
-    """Prefect retry condition of acquisition: retry I/O failures, but not a mix whose sources answered
-    nothing usable (asking again at once would only repeat it; the failed run says why)."""
-    try:
-        state.result()
-    except AcquisitionFailed:
-        return False
-    except Exception:
+def _retry_unless(*permanent: type[Exception]) -> Callable[[Any, Any, Any], bool]:
+    """A Prefect retry condition: retry a failure unless it is one of ``permanent``, which asking again at once
+    would only repeat (the run then reports it at once, not after the retries' delays)."""
+
+    def condition(task: Any, task_run: Any, state: Any) -> bool:
+        try:
+            state.result()
+        except permanent:
+            return False
+        except Exception:
+            return True
         return True
-    return True
+
+    return condition
 
 
-@task(retries=2, retry_delay_seconds=5, retry_condition_fn=_retry_unless_nothing_answered)
+@task(retries=2, retry_delay_seconds=5, retry_condition_fn=_retry_unless(AcquisitionFailed))
 def acquire_task(
     prompt: str, source: str | None, num_images: int, run_dir: str, run_name: str, settings: dict[str, Any]
 ) -> str:
@@ -96,7 +100,13 @@ def acquire_task(
     return str(out / "images")
 
 
-@task(retries=2, retry_delay_seconds=5)
+# what the preflight does not retry: a local path that is a file, a folder or not ours, and the project's own
+# errors (a catalogue behind its migrations, a bad URL), which name their input; an unreachable database or
+# S3 endpoint is retried
+PERMANENT = (NotADirectoryError, IsADirectoryError, PermissionError, FileExistsError, ShapeMinerError)
+
+
+@task(retries=2, retry_delay_seconds=5, retry_condition_fn=_retry_unless(*PERMANENT))
 def preflight_task(settings: dict[str, Any]) -> None:
     """Fail before any compute when the catalogue is unreachable or behind its migrations, or the store is
     not writable (hours of reconstruction must not end in a filing error)."""

@@ -167,6 +167,7 @@ def test_unwritable_store_fails_before_any_compute(tmp_path: Path, prefect_home:
     assert r.returncode == 1
     assert any(line.startswith("error: ") and str(blocker) in line for line in r.stderr.splitlines()), r.stderr
     assert "masks_task" not in r.stdout + r.stderr  # nothing computed
+    assert "Retry 1" not in r.stdout + r.stderr  # at once: a file where a folder should be is not retried
 
 
 def test_fingerprints_change_with_the_folder_and_not_otherwise(tmp_path: Path) -> None:
