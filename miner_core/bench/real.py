@@ -12,7 +12,8 @@ cameras and masks (:func:`reference_hull`).
 (b) ``reconstruct`` with the given cameras (frozen): F1 against the hull;
 (c) ``reconstruct`` with no cameras: co-part keypoints from the backbone, the camera pipeline (rigid
     factorization, upright cameras, pose search, bundle adjustment): median rotation error against the
-    given cameras (after the best global rotation, no reflection) and F1 against the hull after alignment;
+    given cameras (after the robust global rotation of :func:`_rotation_error`, no reflection) and F1
+    against the hull after alignment;
     and the same with point tracks instead of co-part keypoints (``keypoint_source="points"``: SIFT tracks,
     incremental structure from motion, cameras without the upright prior, since these photographs are rolled
     90 degrees against it), over the views the tracks place: with the cameras kept as the tracks place them
@@ -149,14 +150,18 @@ def _cameras_by_stem(cams_json: Path) -> dict[str, dict[str, Any]]:
 
 
 def _rotation_error(cams_json: Path, stems: list[str], truth: dict[str, Camera]) -> dict[str, Any]:
+    """Each view's rotation error (degrees) against ``truth`` after the robust (least-median) alignment, so that
+    one misplaced view shows as itself instead of turning the others (:mod:`miner_core.metrics.cameras`),
+    and the median of the least-squares alignment beside it."""
     from miner_core.metrics.cameras import rotation_errors
 
     est = {s: np.asarray(e["R"]) for s, e in _cameras_by_stem(cams_json).items()}
     common = [s for s in stems if s in est]
-    err = rotation_errors(np.stack([est[s] for s in common]), np.stack([truth[s].R for s in common]),
-                          allow_reflection=False)  # fmt: skip
+    R_est, R_gt = np.stack([est[s] for s in common]), np.stack([truth[s].R for s in common])
+    err = rotation_errors(R_est, R_gt, allow_reflection=False, robust=True)
     return {
         "median_deg": float(err.median_deg),
+        "median_deg_least_squares": float(rotation_errors(R_est, R_gt, allow_reflection=False).median_deg),
         "per_view_deg": [round(float(x), 2) for x in err.errors_deg],
         "views": len(common),
     }
@@ -282,10 +287,12 @@ def mined_folder(d: Path, hull: trimesh.Trimesh, truth: dict[str, Camera], tmp: 
             continue
         rc = ClusterReport.model_validate_json((out / "report.json").read_text())
         used = [e.file for e in rc.images]
+        rot = _rotation_error(out / "cameras.json", used, truth)
         clusters.append({"cluster": c.name, "images": len(used) + len(rc.init.left_out), "views_used": len(used),
                          "tracks": rc.init.source, "focal_factor": (rc.init.focal or {}).get("factor"),
                          **_f1(load_mesh(out / "mesh.ply"), hull, align=True),
-                         "rotation_median_deg": _rotation_error(out / "cameras.json", used, truth)["median_deg"],
+                         "rotation_median_deg": rot["median_deg"], "rotation_per_view_deg": rot["per_view_deg"],
+                         "rotation_median_deg_least_squares": rot["median_deg_least_squares"],
                          "reprojection_loss": rc.cluster.reprojection_loss})  # fmt: skip
     picture = mined_picture(run, d / "images", list(truth), Path("benchmarks") / "real-mined.png")
     ious = [_iou(read_mask(run / "masks" / f"{s}.png"), read_mask(d / "masks" / f"{s}.png"))

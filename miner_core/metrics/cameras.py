@@ -5,6 +5,13 @@ are compared after the best global rotation ``A``: with world-to-camera rotation
 for all i, and ``A`` is the orthogonal Procrustes solution of ``sum_i R_gt_i^T R_est_i``. Orthographic
 factorization leaves a depth-reversal (reflection) ambiguity: with ``allow_reflection`` the reflected
 set ``F R_est F`` (F = diag(1, 1, -1)) is aligned too and the better of the two is kept.
+
+The least-squares ``A`` lets one badly placed view turn every other view's error: on the dino's mined
+cluster, one view 92 deg off put each of the ten others 5-6 deg off, where their own error is about 1 deg.
+With ``robust``, ``A`` is the least-median one instead (Rousseeuw's least median of squares over the
+candidates ``R_gt_i^T R_est_i``, each view's own alignment, and the least-squares one), then refined by
+Procrustes over the views at or below that median where that lowers it: the median error of the views
+the set places well, and each misplaced view's own error.
 """
 
 from __future__ import annotations
@@ -44,26 +51,48 @@ def project_to_so3(M: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.asarray(U @ D @ Vt)
 
 
-def _align(R_est: NDArray[np.float64], R_gt: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    # R_est_i ≈ R_gt_i A  =>  A ≈ R_gt_i^T R_est_i  -> Procrustes over i; then compare R_est_i A^T to R_gt_i.
-    A = project_to_so3(np.einsum("nji,njk->ik", R_gt, R_est))
-    errs = np.array([rotation_angle_deg(Re @ A.T, Rg) for Re, Rg in zip(R_est, R_gt, strict=True)])
-    return A, errs
+def _errors(R_est: NDArray[np.float64], R_gt: NDArray[np.float64], A: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(N,) degrees between each ``R_est_i A^T`` and ``R_gt_i``."""
+    return np.array([rotation_angle_deg(Re @ A.T, Rg) for Re, Rg in zip(R_est, R_gt, strict=True)])
+
+
+def _procrustes(R_est: NDArray[np.float64], R_gt: NDArray[np.float64]) -> NDArray[np.float64]:
+    # R_est_i ≈ R_gt_i A  =>  A ≈ R_gt_i^T R_est_i  -> Procrustes over i
+    return project_to_so3(np.einsum("nji,njk->ik", R_gt, R_est))
+
+
+def _align(
+    R_est: NDArray[np.float64], R_gt: NDArray[np.float64], robust: bool = False
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    A = _procrustes(R_est, R_gt)
+    errs = _errors(R_est, R_gt, A)
+    if not robust:
+        return A, errs
+    for cand in (project_to_so3(Rg.T @ Re) for Re, Rg in zip(R_est, R_gt, strict=True)):
+        e = _errors(R_est, R_gt, cand)
+        if np.median(e) < np.median(errs):
+            A, errs = cand, e
+    keep = errs <= np.median(errs)
+    refined = _procrustes(R_est[keep], R_gt[keep])
+    e = _errors(R_est, R_gt, refined)
+    return (refined, e) if np.median(e) < np.median(errs) else (A, errs)
 
 
 def rotation_errors(
-    R_est: NDArray[np.float64], R_gt: NDArray[np.float64], allow_reflection: bool = True
+    R_est: NDArray[np.float64], R_gt: NDArray[np.float64], allow_reflection: bool = True, robust: bool = False
 ) -> RotationAlignment:
-    """Align estimated world-to-camera rotations (N, 3, 3) to the truth (N, 3, 3) and return errors."""
+    """Align estimated world-to-camera rotations (N, 3, 3) to the truth (N, 3, 3) and return errors; with
+    ``robust``, by the least-median alignment (module docstring), which one misplaced view does not turn."""
     R_est = np.asarray(R_est, dtype=np.float64)
     R_gt = np.asarray(R_gt, dtype=np.float64)
     if R_est.shape != R_gt.shape or R_est.ndim != 3 or R_est.shape[1:] != (3, 3) or len(R_est) == 0:
         raise ValueError(f"rotation sets must both be (N, 3, 3), got {R_est.shape} and {R_gt.shape}")
-    A, errs = _align(R_est, R_gt)
+    A, errs = _align(R_est, R_gt, robust)
     result = RotationAlignment(errs, A, False)
     if allow_reflection:
-        A2, errs2 = _align(_F @ R_est @ _F, R_gt)
-        if errs2.mean() < errs.mean():
+        A2, errs2 = _align(_F @ R_est @ _F, R_gt, robust)
+        score = np.median if robust else np.mean
+        if score(errs2) < score(errs):
             result = RotationAlignment(errs2, A2, True)
     return result
 
