@@ -7,7 +7,7 @@ factorization leaves a depth-reversal (reflection) ambiguity: with ``allow_refle
 set ``F R_est F`` (F = diag(1, 1, -1)) is aligned too and the better of the two is kept.
 
 The least-squares ``A`` lets one badly placed view turn every other view's error: on the dino's mined
-cluster, one view 92 deg off put each of the ten others 5-6 deg off, where their own error is about 1 deg.
+cluster, one view 97 deg off put each of the ten others 5-6 deg off, where their own error is 0.1-1.7 deg.
 With ``robust``, ``A`` is the least-median one instead (Rousseeuw's least median of squares over the
 candidates ``R_gt_i^T R_est_i``, each view's own alignment, and the least-squares one), then refined by
 Procrustes over the views at or below that median where that lowers it: the median error of the views
