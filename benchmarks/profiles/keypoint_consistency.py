@@ -10,7 +10,7 @@ median of the tracks' median residuals is reported with the start's median rotat
 no reflection). A rigid 3D point gives about a pixel under the true cameras; a track that the true cameras
 cannot explain within a few pixels is not one point of the object. Nothing is chosen here.
 Writes ``benchmarks/profiles/keypoint-consistency.md`` and ``.json``.
-Run: ``.venv/bin/python benchmarks/profiles/keypoint_consistency.py`` (about 30 minutes on 2 cores).
+Run: ``.venv/bin/python benchmarks/profiles/keypoint_consistency.py`` (about 17 minutes on 2 cores).
 """
 
 import json

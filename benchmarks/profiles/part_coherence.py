@@ -15,7 +15,7 @@ same part). Beside it, the silhouette coherence that the pose search maximises
 cameras, and for each depth-reversal twin the keypoint cameras and the coherence selection. Worlds 601 and
 602 (the ladder's configuration, 128 px; not the ladder's seeds).
 Writes ``benchmarks/profiles/part-coherence.md`` and ``.json``.
-Run: ``.venv/bin/python benchmarks/profiles/part_coherence.py`` (about 12 minutes on 2 cores).
+Run: ``.venv/bin/python benchmarks/profiles/part_coherence.py`` (about 14 minutes on 2 cores).
 """
 
 import json
