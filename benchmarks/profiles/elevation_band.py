@@ -10,7 +10,7 @@ pipeline's camera stages and bundle adjustment) is scored with and without the b
 ladder's configuration at 96 px; not the ladder's seeds), one thread for torch and numpy alike (results
 depend on the thread count: ``benchmarks/profiles/f1-noise.md``).
 Writes ``benchmarks/profiles/elevation-band.md`` and ``.json``.
-Run: ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/profiles/elevation_band.py`` (about 15 minutes: the two
+Run: ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/profiles/elevation_band.py`` (about 12 minutes: the two
 runs side by side).
 """
 
