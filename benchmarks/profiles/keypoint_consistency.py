@@ -67,21 +67,30 @@ def oracle_row(scene: Any, inst: Any) -> dict[str, Any]:
     return consistency(points_of(inp["W"], inp["inliers"]), truth, start)
 
 
-def copart_row(scene: Any, inst: Any, backbone: Any, folder: Path) -> dict[str, Any]:
-    """Rung 4's start: the backbone's co-part keypoints of the true cluster (the images linked under ``folder``)."""
+def copart_start(scene: Any, inst: Any, backbone: Any, folder: Path) -> tuple[Any, Any, Any, list[Any]]:
+    """The true cluster's images linked under ``folder``, read as ``reconstruct`` reads them (co-part keypoints
+    of ``backbone``, working frame, both level twins): ``(inputs, frame, start, images)``, ``images`` the
+    world's image records in the order of ``inputs.stems``. Raises what ``reconstruct`` raises for a cluster
+    with too few keypoints."""
     ims = scene.images_of(inst.id)
     images = _cluster_folder(scene, [Path(i.file).name for i in ims], folder)
-    try:
-        inputs = read_cluster(images, folder / "masks", None, None, backbone, "copart")
-        frame = working_frame(inputs, 160)
-        st = start_from_keypoints(inputs, frame, ReconConfig(), 5.0, "upright", True, [])
-    except Exception as e:  # a cluster without enough keypoints: recorded, as the ladder does
-        return {"error": str(e)}
-    assert st.W is not None and st.fact is not None and st.keypoint_twin is not None
+    inputs = read_cluster(images, folder / "masks", None, None, backbone, "copart")
+    frame = working_frame(inputs, 160)
+    st = start_from_keypoints(inputs, frame, ReconConfig(), 5.0, "upright", True, [])
+    assert st.twins is not None and st.W is not None and st.fact is not None and st.keypoint_twin is not None
     if frame.width != scene.size:
         raise RuntimeError("the working frame must be the world's pixels for the true cameras to apply")
-    by_stem = {Path(i.file).stem: scene.camera(i) for i in ims}
-    truth = [by_stem[s] for s in inputs.stems]
+    by_stem = {Path(i.file).stem: i for i in ims}
+    return inputs, frame, st, [by_stem[s] for s in inputs.stems]
+
+
+def copart_row(scene: Any, inst: Any, backbone: Any, folder: Path) -> dict[str, Any]:
+    """Rung 4's start: the backbone's co-part keypoints of the true cluster (the images linked under ``folder``)."""
+    try:
+        _, _, st, ims = copart_start(scene, inst, backbone, folder)
+    except Exception as e:  # a cluster without enough keypoints: recorded, as the ladder does
+        return {"error": str(e)}
+    truth = [scene.camera(i) for i in ims]
     return consistency(points_of(st.W, st.fact.inliers), truth, st.keypoint_twin.cameras)
 
 

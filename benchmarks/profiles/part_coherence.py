@@ -15,6 +15,7 @@ same part). Beside it, the silhouette coherence that the pose search maximises
 cameras, and for each depth-reversal twin the keypoint cameras and the coherence selection. Worlds 601 and
 602 (the ladder's configuration, 128 px; not the ladder's seeds).
 Writes ``benchmarks/profiles/part-coherence.md`` and ``.json``.
+It opens each cluster with :func:`keypoint_consistency.copart_start` (the sibling profile).
 Run: ``.venv/bin/python benchmarks/profiles/part_coherence.py`` (about 14 minutes on 2 cores).
 """
 
@@ -27,10 +28,11 @@ from typing import Any
 import cv2
 import numpy as np
 import torch
+from keypoint_consistency import copart_start  # the sibling profile: run from this folder's scripts
 from scipy.spatial import cKDTree
 
 from miner_core.bench.common import machine_info
-from miner_core.bench.ladder import _cluster_folder, ladder_world
+from miner_core.bench.ladder import ladder_world
 from miner_core.features.backbones import resolve_backbone
 from miner_core.features.copart import CopartConfig, copart_segments, fitting_stride
 from miner_core.features.dense import object_features
@@ -38,9 +40,8 @@ from miner_core.features.grid import cell_centres
 from miner_core.geometry.cameras import Camera
 from miner_core.io.images import read_rgb
 from miner_core.metrics.cameras import rotation_errors
-from miner_core.recon.cluster_reconstruction import read_cluster, start_from_keypoints, working_frame
 from miner_core.recon.coherence import SilhouetteCoherence, carving_tolerance_px, select_poses
-from miner_core.recon.optimize import ReconConfig, object_radius
+from miner_core.recon.optimize import object_radius
 from miner_core.settings import get_settings
 
 SEEDS = (601, 602)
@@ -107,19 +108,13 @@ def part_coherence(masks: list[np.ndarray], labels: list[np.ndarray], cams: list
 
 
 def cluster_row(scene: Any, inst: Any, bb: Any, folder: Path) -> dict[str, Any]:
-    ims = scene.images_of(inst.id)
-    images = _cluster_folder(scene, [Path(i.file).name for i in ims], folder)
-    by = {Path(i.file).stem: i for i in ims}
     try:
-        inputs = read_cluster(images, folder / "masks", None, None, bb, "copart")
-        frame = working_frame(inputs, 160)
-        st = start_from_keypoints(inputs, frame, ReconConfig(), 5.0, "upright", True, [])
+        _, frame, st, ims = copart_start(scene, inst, bb, folder)
     except Exception as e:  # too few keypoints: recorded
         return {"error": str(e)}
-    assert st.twins is not None and st.W is not None and st.fact is not None
-    imgs = [read_rgb(scene.root / "images" / Path(by[s].file).name) for s in inputs.stems]
+    imgs = [read_rgb(scene.root / "images" / Path(i.file).name) for i in ims]
     labels = label_images(bb, imgs, frame.masks)
-    truth = [scene.camera(by[s]) for s in inputs.stems]
+    truth = [scene.camera(i) for i in ims]
     tol = carving_tolerance_px(frame.masks, 0.03)  # select_poses' default tolerance
     silhouette_truth = SilhouetteCoherence(frame.masks, truth, tolerance_px=tol).score()
     row: dict[str, Any] = {"truth": round(part_coherence(frame.masks, labels, truth), 3),
