@@ -106,6 +106,7 @@ class SilhouetteCoherence:
         self._masks_u8 = [m.astype(np.uint8) for m in self.masks]
         self._areas_arr = np.array(self._areas, dtype=np.float64)
         self._stacks: dict[int, NDArray[np.uint8]] = {}
+        self._full_radius = self.height + self.width - 2  # a splat this wide covers the whole image
         self.cameras = list(cameras)
         self._views = [self.project(k, c) for k, c in enumerate(self.cameras)]
 
@@ -130,21 +131,27 @@ class SilhouetteCoherence:
         half = foot / 2
         if all_front and abs(half - round(half)) < 1e-6:
             half = self.voxel * cam.K[0, 0] / float(np.median(z)) / 2
-        return _View(keep=keep, pix=pix, radius_px=max(int(np.ceil(half)), 1))
+        # a camera whose median voxel depth is near 0 (a wrong hypothesis inside the cube) gives a splat radius of
+        # thousands of pixels; a diamond of radius H + W - 2 already covers the whole image from any pixel in it,
+        # so the radius is capped there (:meth:`_cover` fills such a view's image without a dilation)
+        radius = max(min(int(np.ceil(half)), self._full_radius), 1)
+        return _View(keep=keep, pix=pix, radius_px=radius)
 
     def _cover(self, views: Sequence[_View], occupied: NDArray[np.intp]) -> F64:
         """(F,) fraction of each view's silhouette covered by the splat of the voxels ``occupied``.
 
         The views are splatted into one stack of images, each padded above and below by the largest splat
         radius so that a dilation stays within its own image, and dilated and counted at once (the same
-        figures as one image at a time, in a few calls instead of a few per view)."""
+        figures as one image at a time, in a few calls instead of a few per view). A view whose splat radius
+        covers its whole image (:attr:`_full_radius`) is not dilated: its image is filled when any voxel falls
+        in it (the same figure; a dilation by a kernel thousands of pixels wide took minutes)."""
         H, W = self.height, self.width
-        pad = max(v.radius_px for v in views)
+        radii = [0 if v.radius_px >= self._full_radius else v.radius_px for v in views]
+        pad = max(radii)
         Hp = H + 2 * pad
         stack = np.zeros((len(views) * Hp, W), dtype=np.uint8)
         hit = [v.pix[occupied] for v in views]
         stack.reshape(-1)[np.concatenate([p[p >= 0] + (j * Hp + pad) * W for j, p in enumerate(hit)])] = 1
-        radii = [v.radius_px for v in views]
         if len(set(radii)) == 1:
             grown = cv2.dilate(stack, self._kernels[radii[0]])
         else:
@@ -153,6 +160,9 @@ class SilhouetteCoherence:
                 d = cv2.dilate(stack, self._kernels[r])
                 for j in (j for j, rj in enumerate(radii) if rj == r):
                     grown[j * Hp : (j + 1) * Hp] = d[j * Hp : (j + 1) * Hp]
+        for j, v in enumerate(views):
+            if v.radius_px >= self._full_radius:
+                grown[j * Hp + pad : j * Hp + pad + H] = 1 if bool((hit[j] >= 0).any()) else 0
         covered = np.count_nonzero(cv2.bitwise_and(grown, self._mask_stack(pad)).reshape(len(views), -1), axis=1)
         return covered / np.maximum(self._areas_arr, 1)
 

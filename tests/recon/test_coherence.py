@@ -272,3 +272,33 @@ def test_tolerant_coherence_matches_the_naive_reference_and_forgives_an_occluded
     # measured: whole 1.0 everywhere, strict 0.43-0.68 for the other views, tolerant 1.0
     assert whole.min() == 1.0 and strict.mean() < 0.75  # the occluded mask carves what the others see
     assert tolerant.min() > 0.99
+
+
+def test_a_splat_wider_than_the_image_fills_it_as_the_reference_dilation_does() -> None:
+    """A hypothesis whose splat radius would be over a thousand pixels (a focal 1000x the view's, the principal
+    point moved so that one voxel of the hull falls inside the view's silhouette) scores as the reference's
+    dilation by that radius does, with the radius capped at H + W - 2, which already covers the image from any
+    pixel in it (a dilation thousands of pixels wide took minutes in a profile)."""
+    mesh = l_shape()
+    cams = level_cameras(UP, 5, seed=4, size=64, dist=2.2)
+    masks = [silhouette(mesh.vertices, mesh.faces, c) for c in cams]
+    coh = SilhouetteCoherence(masks, cams, resolution=14, tolerance_px=1)
+    ref = [_naive_view(coh, j, cam) for j, cam in enumerate(cams)]
+    k, c = 2, cams[2]
+    hull = np.flatnonzero(np.all([keep for keep, _, _ in ref], axis=0))
+    x = coh.points[hull] @ c.R.T + c.t
+    n = int(np.argmin(np.hypot(x[:, 0], x[:, 1]) / x[:, 2]))  # the hull's voxel nearest the optical axis
+    ys, xs = np.nonzero(masks[k])
+    K = c.K.copy()
+    K[:2, :2] *= 1000
+    K[0, 2] = xs.mean() - x[n, 0] / x[n, 2] * K[0, 0]  # that voxel at the silhouette's centroid
+    K[1, 2] = ys.mean() - x[n, 1] / x[n, 2] * K[1, 1]
+    wide = Camera(R=c.R, t=c.t, K=K, width=c.width, height=c.height)
+    naive_wide = _naive_view(coh, k, wide)
+    assert naive_wide[2] > 1000 and naive_wide[0][hull[n]]  # uncapped; the voxel stays in the hull
+    view = coh.project(k, wide)
+    assert view.radius_px == 64 + 64 - 2
+    want = _naive_score(coh, [*ref[:k], naive_wide, *ref[k + 1 :]])
+    assert coh.trials(k, [view])[0] == pytest.approx(want, abs=1e-12)
+    coh.set_camera(k, wide, view)
+    assert coh.view_scores()[k] == pytest.approx(1.0)  # one voxel's splat covers the whole silhouette
