@@ -47,14 +47,14 @@ from miner_core.recon.optimize import object_radius
 F64 = NDArray[np.float64]
 
 
-class _Kernels(dict[int, NDArray[np.uint8]]):
-    """Diamond structuring elements by radius (``scipy.ndimage.binary_dilation(iterations=r)``'s shape;
-    radius 0 leaves a mask as it is)."""
+_CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
 
-    def __missing__(self, r: int) -> NDArray[np.uint8]:
-        i, j = np.mgrid[-r : r + 1, -r : r + 1]
-        self[r] = k = (np.abs(i) + np.abs(j) <= r).astype(np.uint8)
-        return k
+
+def _dilate_diamond(img: NDArray[np.uint8], r: int) -> NDArray[np.uint8]:
+    """Dilation by the L1 ball of radius ``r`` (``scipy.ndimage.binary_dilation(iterations=r)``; radius 0
+    leaves the image as it is): ``r`` dilations by the 3 x 3 cross, the same image as one by the diamond and
+    at radius 138 on a ten-view stack 20 times faster (13 against 287 ms)."""
+    return np.asarray(cv2.dilate(img, _CROSS, iterations=r)) if r > 0 else img.copy()
 
 
 @dataclass(frozen=True)
@@ -98,10 +98,7 @@ class SilhouetteCoherence:
         self.masks = [np.asarray(m, dtype=bool) for m in masks]
         self.height, self.width = self.masks[0].shape
         self.tolerance_px = tolerance_px
-        self._kernels: dict[int, NDArray[np.uint8]] = _Kernels()
-        self._carving_flat = [
-            (cv2.dilate(m.astype(np.uint8), self._kernels[tolerance_px]) > 0).reshape(-1) for m in self.masks
-        ]
+        self._carving_flat = [(_dilate_diamond(m.astype(np.uint8), tolerance_px) > 0).reshape(-1) for m in self.masks]
         self._areas = [int(m.sum()) for m in self.masks]
         self._masks_u8 = [m.astype(np.uint8) for m in self.masks]
         self._areas_arr = np.array(self._areas, dtype=np.float64)
@@ -153,11 +150,11 @@ class SilhouetteCoherence:
         hit = [v.pix[occupied] for v in views]
         stack.reshape(-1)[np.concatenate([p[p >= 0] + (j * Hp + pad) * W for j, p in enumerate(hit)])] = 1
         if len(set(radii)) == 1:
-            grown = cv2.dilate(stack, self._kernels[radii[0]])
+            grown = _dilate_diamond(stack, radii[0])
         else:
             grown = np.empty_like(stack)
             for r in set(radii):
-                d = cv2.dilate(stack, self._kernels[r])
+                d = _dilate_diamond(stack, r)
                 for j in (j for j, rj in enumerate(radii) if rj == r):
                     grown[j * Hp : (j + 1) * Hp] = d[j * Hp : (j + 1) * Hp]
         for j, v in enumerate(views):

@@ -14,7 +14,7 @@ from miner_core.geometry.init import PerspectiveInit
 from miner_core.geometry.upright import resection_costs, sphere_directions, upright_rotation
 from miner_core.metrics.cameras import rotation_errors
 from miner_core.recon.candidates import keep_lower, reconstruct_best
-from miner_core.recon.coherence import SilhouetteCoherence, select_poses, separated_minima
+from miner_core.recon.coherence import SilhouetteCoherence, _dilate_diamond, select_poses, separated_minima
 from miner_core.recon.optimize import ReconConfig, reconstruct
 from miner_core.recon.score import silhouette_bce
 from miner_core.render import silhouette
@@ -176,7 +176,7 @@ def _naive_view(coh: SilhouetteCoherence, k: int, cam: Camera) -> tuple[np.ndarr
     front): keep, pix and splat radius of view ``k`` under ``cam``."""
     keep = np.ones(len(coh.points), dtype=bool)
     pix = np.full(len(coh.points), -1, dtype=np.int64)
-    carve = _dilate_diamond(coh.masks[k], coh.tolerance_px)
+    carve = _dilate_diamond_reference(coh.masks[k], coh.tolerance_px)
     depths = []
     for n, p in enumerate(coh.points):
         xc = cam.R @ p + cam.t
@@ -194,7 +194,7 @@ def _naive_view(coh: SilhouetteCoherence, k: int, cam: Camera) -> tuple[np.ndarr
     return keep, pix, max(int(np.ceil(foot / 2)), 1)
 
 
-def _dilate_diamond(mask: np.ndarray, r: int) -> np.ndarray:
+def _dilate_diamond_reference(mask: np.ndarray, r: int) -> np.ndarray:
     """Binary dilation by the L1 ball of radius ``r`` (scipy's 4-connected dilation iterated ``r`` times)."""
     from scipy.ndimage import binary_dilation
 
@@ -210,7 +210,7 @@ def _naive_score(coh: SilhouetteCoherence, views: list[tuple[np.ndarray, np.ndar
         img = np.zeros(coh.height * coh.width, dtype=bool)
         p = pix[occ]
         img[p[p >= 0]] = True
-        img = _dilate_diamond(img.reshape(coh.height, coh.width), r)
+        img = _dilate_diamond_reference(img.reshape(coh.height, coh.width), r)
         cover.append(np.count_nonzero(img & m) / m.sum())
     return float(np.mean(cover))
 
@@ -302,3 +302,14 @@ def test_a_splat_wider_than_the_image_fills_it_as_the_reference_dilation_does() 
     assert coh.trials(k, [view])[0] == pytest.approx(want, abs=1e-12)
     coh.set_camera(k, wide, view)
     assert coh.view_scores()[k] == pytest.approx(1.0)  # one voxel's splat covers the whole silhouette
+
+
+def test_diamond_dilation_matches_scipy_at_every_radius() -> None:
+    """The iterated 3 x 3 cross (the coverage's dilation) against scipy's 4-connected dilation iterated ``r``
+    times, on a sparse image with points at its borders, from radius 0 to past the image's size."""
+    rng = np.random.default_rng(3)
+    img = rng.random((40, 30)) < 0.01
+    img[0, 0] = img[-1, 5] = img[7, -1] = True
+    for r in (0, 1, 2, 5, 17, 80):
+        got = _dilate_diamond(img.astype(np.uint8), r) > 0
+        np.testing.assert_array_equal(got, _dilate_diamond_reference(img, r), err_msg=f"radius {r}")
