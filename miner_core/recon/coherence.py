@@ -139,9 +139,10 @@ class SilhouetteCoherence:
 
         The views are splatted into one stack of images, each padded above and below by the largest splat
         radius so that a dilation stays within its own image, and dilated and counted at once (the same
-        figures as one image at a time, in a few calls instead of a few per view). A view whose splat radius
-        covers its whole image (:attr:`_full_radius`) is not dilated: its image is filled when any voxel falls
-        in it (the same figure; a dilation by a kernel thousands of pixels wide took minutes)."""
+        figures as one image at a time, in one call per splat radius, on that radius's views only). A view
+        whose splat radius covers its whole image (:attr:`_full_radius`) is not dilated: its image is filled
+        when any voxel falls in it (the same figure; a dilation by a kernel thousands of pixels wide took
+        minutes)."""
         H, W = self.height, self.width
         radii = [0 if v.radius_px >= self._full_radius else v.radius_px for v in views]
         pad = max(radii)
@@ -153,10 +154,10 @@ class SilhouetteCoherence:
             grown = _dilate_diamond(stack, radii[0])
         else:
             grown = np.empty_like(stack)
-            for r in set(radii):
-                d = _dilate_diamond(stack, r)
-                for j in (j for j, rj in enumerate(radii) if rj == r):
-                    grown[j * Hp : (j + 1) * Hp] = d[j * Hp : (j + 1) * Hp]
+            blocks, out = stack.reshape(len(views), Hp, W), grown.reshape(len(views), Hp, W)
+            for r in set(radii):  # each radius dilates only its own views' images (each padded by pad >= r)
+                idx = [j for j, rj in enumerate(radii) if rj == r]
+                out[idx] = _dilate_diamond(blocks[idx].reshape(-1, W), r).reshape(len(idx), Hp, W)
         for j, v in enumerate(views):
             if v.radius_px >= self._full_radius:
                 grown[j * Hp + pad : j * Hp + pad + H] = 1 if bool((hit[j] >= 0).any()) else 0
