@@ -128,9 +128,9 @@ class SilhouetteCoherence:
         half = foot / 2
         if all_front and abs(half - round(half)) < 1e-6:
             half = self.voxel * cam.K[0, 0] / float(np.median(z)) / 2
-        # a camera whose median voxel depth is near 0 (a wrong hypothesis inside the cube) gives a splat radius of
-        # thousands of pixels; a diamond of radius H + W - 2 already covers the whole image from any pixel in it,
-        # so the radius is capped there (:meth:`_cover` fills such a view's image without a dilation)
+        # a camera whose median voxel depth is small against its focal (a wild hypothesis) can give a splat
+        # radius of thousands of pixels; a diamond of radius H + W - 2 already covers the whole image from any
+        # pixel in it, so the radius is capped there (:meth:`_cover` fills such a view's image without a dilation)
         radius = max(min(int(np.ceil(half)), self._full_radius), 1)
         return _View(keep=keep, pix=pix, radius_px=radius)
 
