@@ -7,7 +7,7 @@ hypotheses: each view may take any of a keypoint-free grid of level poses (200 v
 Fibonacci sphere, those within 14 degrees of the poles left out; the view's translation kept, so the
 object's centre stays where the keypoint start put it), and the coherence is climbed by the same steepest
 ascent (each move: of every view's grid poses, the one that raises the coherence most, at a 32^3 grid;
-at most 3 moves per view; stops below a gain of 1e-3). It runs
+at most three times as many moves as views; stops below a gain of 1e-3). It runs
 
 * from the true cameras (is the truth a local maximum of the coherence?),
 * from the pose search's selection of each depth-reversal twin (does the grid lead it to the truth?),
