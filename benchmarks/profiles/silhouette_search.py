@@ -67,17 +67,7 @@ def grid_ascent(masks: list[np.ndarray], start: list[Camera], tol: int) -> list[
     for k, c in enumerate(start):
         cams = [Camera(R=R, t=c.t, K=c.K, width=c.width, height=c.height) for R in Rs]
         hyps.append([(h, coh.project(k, h)) for h in cams])
-    score = coh.score()
-    for _ in range(3 * len(start)):
-        best = None
-        for k in range(len(start)):
-            for (cam, view), s in zip(hyps[k], coh.trials(k, [v for _, v in hyps[k]]), strict=True):
-                if s > score + 1e-3 and (best is None or s > best[0]):
-                    best = (s, k, cam, view)
-        if best is None:
-            break
-        score = best[0]
-        coh.set_camera(best[1], best[2], best[3])
+    coh.climb(hyps, coh.score(), 3 * len(start), 1e-3)  # the pose search's ascent
     return list(coh.cameras)
 
 

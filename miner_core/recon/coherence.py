@@ -222,6 +222,25 @@ class SilhouetteCoherence:
         self.cameras[k] = cam
         self._views[k] = view if view is not None else self.project(k, cam)
 
+    def climb(
+        self, hypotheses: Sequence[Sequence[tuple[Camera, _View]]], score: float, max_moves: int, min_gain: float
+    ) -> float:
+        """Steepest ascent over each view's ``hypotheses`` (cameras with their :meth:`project` data): at each
+        move, of every view's hypotheses the one that raises the score most replaces its view's camera, until
+        none raises it by ``min_gain`` or ``max_moves`` were made. ``score`` is the current :meth:`score`;
+        returns the score reached."""
+        for _ in range(max_moves):
+            best: tuple[float, int, Camera, _View] | None = None
+            for k, hyps in enumerate(hypotheses):
+                for (cam, view), s in zip(hyps, self.trials(k, [v for _, v in hyps]), strict=True):
+                    if s > score + min_gain and (best is None or s > best[0]):
+                        best = (s, k, cam, view)
+            if best is None:
+                break
+            score = best[0]
+            self.set_camera(best[1], best[2], best[3])
+        return score
+
 
 def carving_tolerance_px(masks: Sequence[NDArray[np.bool_]], tolerance: float) -> int:
     """``tolerance`` x the median bounding-box diagonal of the silhouettes, rounded, at least 1 pixel."""
@@ -322,17 +341,7 @@ def select_poses(
             for i in separated_minima(dirs, cost, hypotheses, separation_deg)
         ]
         hyps.append([(h, coh.project(k, h)) for h in cams])  # projected once, tried at every move
-    score = before
-    for _ in range(max_moves if max_moves is not None else 2 * len(init.cameras)):
-        best: tuple[float, int, Camera, _View] | None = None
-        for k in range(len(init.cameras)):
-            for (cam, view), s in zip(hyps[k], coh.trials(k, [v for _, v in hyps[k]]), strict=True):
-                if s > score + min_gain and (best is None or s > best[0]):
-                    best = (s, k, cam, view)
-        if best is None:
-            break
-        score = best[0]
-        coh.set_camera(best[1], best[2], best[3])
+    coh.climb(hyps, before, max_moves if max_moves is not None else 2 * len(init.cameras), min_gain)
     changed = [k for k, (a, b) in enumerate(zip(coh.cameras, base, strict=True)) if rotation_angle_deg(a.R, b.R) > 1.0]
     return PoseSelection(
         cameras=list(coh.cameras),
