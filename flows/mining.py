@@ -208,7 +208,8 @@ def file_task(
     st = Settings.from_params(settings)
     return file_run(st.database_url, st.store_url, run_name, source_kind, Path(images_dir), grouping, results,
                     st.accept_max_loss, prompt=prompt, settings=settings,
-                    accept_max_disagreeing=st.accept_max_disagreeing)  # fmt: skip
+                    accept_max_disagreeing=st.accept_max_disagreeing,
+                    accept_max_asymmetry=st.accept_max_asymmetry)  # fmt: skip
 
 
 def _settings_json() -> dict[str, Any]:

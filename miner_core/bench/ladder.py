@@ -17,7 +17,10 @@ textures, occluders, watermarks and junk images), each rung changes one thing fr
 Every rung's mesh is scored the same way, F1@0.05 and CD after CPD alignment to the true mesh
 (:func:`~miner_core.metrics.shape.evaluate_shape`), beside the median rotation error of its cameras
 (after a global rotation; none for the hull and the true cameras) and its mean per-image reprojection loss
-(the rendered silhouette's BCE against the masks; none for the hull). The suite writes the table,
+(the rendered silhouette's BCE against the masks; none for the hull). Per mined backbone, the acceptance rule
+at the settings' defaults over every mined cluster (:func:`filter_figures`: the loss alone, and joined by the
+mirror-symmetry check of :mod:`miner_core.recon.symmetry`): its precision and recall as a detector of good
+shapes and the mean F1 of the accepted ones against the oracle hull's. The suite writes the table,
 ``benchmarks/ladder.png`` (F1 per rung, one line per shape) and ``benchmarks/ladder-turntables.png``
 (the first shapes at every rung beside the truth).
 """
@@ -169,6 +172,7 @@ def _copart_rung(scene: Scene, inst: Any, backbone: Any, folder: Path, gt: trime
     est = [_camera(e, scene.size) for e in _cameras_json(out.cameras_json)]
     rot = _rotation_error(est, [truth[s] for s in used])
     extra = {"loss": out.report.cluster.reprojection_loss, "rotation_error_deg": rot, "views_used": len(used),
+             "mirror_asymmetry": out.report.cluster.mirror_asymmetry,
              **_agreement([read_mask(scene.root / "masks" / f"{s}.png") for s in used], est)}  # fmt: skip
     return _scored(mesh, gt, **extra)
 
@@ -210,7 +214,8 @@ def _mined_rungs(scene: Scene, backbone: str, tmp: Path) -> tuple[dict[int, Rung
         agree = _agreement([read_mask(scene.root / "masks" / f"{Path(im['file']).stem}.png") for im in posed],
                            [_camera(im["pose"], scene.size) for im in posed])  # fmt: skip
         clusters.append({"cluster": c.cluster, "images": c.size, "purity": round(c.purity, 3), "instance": c.instance,
-                         "instances_shown": len(shown), "f1": c.f1, "loss": c.reprojection_error, **agree})  # fmt: skip
+                         "instances_shown": len(shown), "f1": c.f1, "loss": c.reprojection_error,
+                         "mirror_asymmetry": c.mirror_asymmetry, **agree})  # fmt: skip
         if c.instance is None or c.f1 is None or (c.instance in per and per[c.instance]["f1"] >= c.f1):
             continue
         mine = [im for im in ims if im["pose"] is not None and truth[im["file"]].instance == c.instance]
@@ -218,6 +223,7 @@ def _mined_rungs(scene: Scene, backbone: str, tmp: Path) -> tuple[dict[int, Rung
         rot = _rotation_error(est, [scene.camera(truth[im["file"]]) for im in mine]) if len(mine) >= 2 else None
         mesh = _aligned(c.mesh_path, scene, c.instance, score.transforms.get(c.cluster))
         per[c.instance] = {"f1": c.f1, "cd": c.cd, "loss": c.reprojection_error, "rotation_error_deg": rot,
+                           "mirror_asymmetry": c.mirror_asymmetry,
                            "purity": round(c.purity, 3), "instances_shown": len(shown), "mesh": mesh,
                            **agree}  # fmt: skip
     return per, clusters
@@ -323,11 +329,46 @@ def _summary(rows: list[dict[str, Any]], clusters: list[dict[str, Any]]) -> dict
             "loss_median": _stat(np.median, loss),
             "views_disagreeing_mean": _stat(np.mean, dis),
         }
+    oracle = {(r.get("seed"), r.get("instance")): r["oracle"]["f1"] for r in rows}
     for b in LADDER_BACKBONES:
         mined = [c for c in clusters if c["backbone"] == b]
         out[f"mined:{b}"]["clusters"] = len(mined)
         out[f"mined:{b}"]["instances_shown_per_cluster_mean"] = _stat(np.mean, [c["instances_shown"] for c in mined])
+        out[f"filter loss:{b}"] = filter_figures(mined, oracle, float("inf"))
+        out[f"filter loss+symmetry:{b}"] = filter_figures(mined, oracle, None)
     return out
+
+
+GOOD_F1 = 0.5
+"""A good shape, for the filter's precision and recall (the threshold bench's)."""
+
+
+def filter_figures(
+    clusters: list[dict[str, Any]], oracle: dict[tuple[Any, Any], float], max_asymmetry: float | None
+) -> dict[str, Any]:
+    """The acceptance rule (:func:`~miner_core.pipeline.mining.rejection_reason` at the settings' defaults,
+    the symmetry check at ``max_asymmetry``: None the default, infinity off) over the mined ``clusters`` with
+    a shape and a majority instance: how many it accepts, its precision and recall as a detector of good
+    shapes (F1 >= :data:`GOOD_F1`), the mean F1 of the accepted shapes and its ratio to the mean oracle-hull
+    F1 of their instances (``oracle``: ``(seed, instance)`` -> F1)."""
+    from miner_core.evaluation.run_scoring import detector_scores
+    from miner_core.pipeline.mining import rejection_reason
+    from miner_core.settings import Settings
+
+    d = {k: float(Settings.model_fields[k].default) for k in
+         ("accept_max_loss", "accept_max_disagreeing", "accept_max_asymmetry")}  # fmt: skip
+    limit = d["accept_max_asymmetry"] if max_asymmetry is None else max_asymmetry
+    scored = [c for c in clusters if c.get("f1") is not None and c.get("loss") is not None
+              and c.get("instance") is not None]  # fmt: skip
+    acc = np.array([rejection_reason(c["loss"], c.get("views_disagreeing"), d["accept_max_loss"],
+                                     d["accept_max_disagreeing"], c.get("mirror_asymmetry"), limit) is None
+                    for c in scored], dtype=bool)  # fmt: skip
+    f1 = np.array([c["f1"] for c in scored], dtype=float)
+    p, r, _ = detector_scores(acc, f1 >= GOOD_F1, 0.5)
+    hull = [oracle[(c["seed"], c["instance"])] for c, a in zip(scored, acc, strict=True) if a]
+    return {"max_asymmetry": limit, "shapes": len(scored), "accepted": int(acc.sum()), "precision": p, "recall": r,
+            "mean_f1_accepted": _stat(np.mean, list(f1[acc])),
+            "accepted_ratio_to_oracle": float(np.mean(f1[acc]) / np.mean(hull)) if hull else None}  # fmt: skip
 
 
 def _world_rows(scene: Scene, seed: int, resolved: dict[str, Any], tmp: Path) -> tuple[list[Rung], list[Rung]]:

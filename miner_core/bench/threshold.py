@@ -52,7 +52,8 @@ def threshold_rows(seeds: tuple[int, ...], tmp: Path, shapes: int = 8, views: in
             if c.f1 is not None and c.reprojection_error is not None:
                 rows.append({"seed": seed, "cluster": c.cluster, "size": c.size, "purity": round(c.purity, 3),
                              "family": c.family, "reprojection_loss": c.reprojection_error, "f1": c.f1,
-                             "views_disagreeing": c.views_disagreeing, "backbone": used})  # fmt: skip
+                             "views_disagreeing": c.views_disagreeing, "mirror_asymmetry": c.mirror_asymmetry,
+                             "backbone": used})  # fmt: skip
     return rows
 
 
@@ -62,17 +63,37 @@ def _with_agreement(
     """Precision, recall, F-beta and mean F1 of the accepted shapes when the loss ``threshold`` is joined by
     the views' agreement check at ``limit`` (default: the settings' ``accept_max_disagreeing``;
     :func:`~miner_core.pipeline.mining.rejection_reason`)."""
-    from miner_core.pipeline.mining import rejection_reason
-
     if limit is None:
         limit = float(Settings.model_fields["accept_max_disagreeing"].default)
-    acc = np.array([rejection_reason(r["reprojection_loss"], r["views_disagreeing"], threshold, limit) is None
-                    for r in rows])  # fmt: skip
+    return {"accept_max_disagreeing": limit,
+            **_detected(rows, threshold, good_f1, beta, limit, float("inf"), "with_agreement")}  # fmt: skip
+
+
+def _with_symmetry(
+    rows: list[dict[str, Any]], threshold: float, good_f1: float, beta: float, limit: float | None = None
+) -> dict[str, Any]:
+    """As :func:`_with_agreement`, for the loss ``threshold`` joined by the mirror-symmetry check at ``limit``
+    (default: the settings' ``accept_max_asymmetry``) and the agreement check at the settings' default (the
+    settings' whole rule when ``threshold`` is theirs)."""
+    if limit is None:
+        limit = float(Settings.model_fields["accept_max_asymmetry"].default)
+    agree = float(Settings.model_fields["accept_max_disagreeing"].default)
+    return {"accept_max_asymmetry": limit, **_detected(rows, threshold, good_f1, beta, agree, limit, "with_symmetry")}
+
+
+def _detected(
+    rows: list[dict[str, Any]], threshold: float, good_f1: float, beta: float, agree: float, asym: float, tag: str
+) -> dict[str, Any]:
+    """Precision, recall, F-beta and mean F1 of the shapes that :func:`~miner_core.pipeline.mining.rejection_reason`
+    accepts at these limits, as detections of good shapes (F1 >= ``good_f1``), keyed ``<figure>_<tag>``."""
+    from miner_core.pipeline.mining import rejection_reason
+
+    acc = np.array([rejection_reason(r["reprojection_loss"], r["views_disagreeing"], threshold, agree,
+                                     r.get("mirror_asymmetry"), asym) is None for r in rows])  # fmt: skip
     f1 = np.array([r["f1"] for r in rows])
     p, r, f = detector_scores(acc, f1 >= good_f1, beta)
-    return {"accept_max_disagreeing": limit, "precision_with_agreement": p, "recall_with_agreement": r,
-            "f05_with_agreement": f,
-            "mean_f1_accepted_with_agreement": float(f1[acc].mean()) if acc.any() else None}  # fmt: skip
+    return {f"precision_{tag}": p, f"recall_{tag}": r, f"f05_{tag}": f,
+            f"mean_f1_accepted_{tag}": float(f1[acc].mean()) if acc.any() else None}  # fmt: skip
 
 
 def threshold_suite(out_dir: Path = Path("benchmarks")) -> dict[str, Any]:
@@ -84,6 +105,7 @@ def threshold_suite(out_dir: Path = Path("benchmarks")) -> dict[str, Any]:
     x, good = np.asarray(losses), np.asarray(f1s) >= choice.good_f1
     p4, r4, f4 = accept_scores(x, good, PAPER_THRESHOLD, choice.beta)
     agreement = _with_agreement(rows, choice.threshold, choice.good_f1, choice.beta)
+    symmetry = _with_symmetry(rows, choice.threshold, choice.good_f1, choice.beta)
     picture = plot_error_vs_f1(losses, f1s, out_dir / "threshold.png",
                                {"chosen": choice.threshold, "paper": PAPER_THRESHOLD})  # fmt: skip
     return {
@@ -102,6 +124,7 @@ def threshold_suite(out_dir: Path = Path("benchmarks")) -> dict[str, Any]:
             "mean_f1_accepted_at_chosen": float(np.mean(np.asarray(f1s)[x <= choice.threshold])),
             "mean_f1_all": float(np.mean(f1s)),
             **agreement,
+            **symmetry,
             "peak_rss_mib": round(peak_rss_mib(), 1),
         },
         "choice": choice.to_json(),

@@ -66,6 +66,7 @@ class ShapeRecord:
     field_backend: str
     views_disagreeing: float | None = None
     rejected_reason: str | None = None
+    mirror_asymmetry: float | None = None
     thumbnails: list[bytes] = field(default_factory=list)
     timings: dict[str, Any] = field(default_factory=dict)
     metrics: dict[str, Any] | None = None
@@ -177,6 +178,7 @@ def file_cluster(factory: sessionmaker[Session], store: Store, run_id: int, rec:
             sh.reprojection_loss, sh.one_minus_iou = rec.shape.reprojection_loss, rec.shape.one_minus_iou
             sh.accepted, sh.field_backend = rec.shape.accepted, rec.shape.field_backend
             sh.views_disagreeing, sh.rejected_reason = rec.shape.views_disagreeing, rec.shape.rejected_reason
+            sh.mirror_asymmetry = rec.shape.mirror_asymmetry
             sh.timings, sh.metrics = rec.shape.timings, rec.shape.metrics
             s.flush()
             poses = {p.image_id: p for p in s.scalars(select(Pose).where(Pose.shape_id == sh.id))}

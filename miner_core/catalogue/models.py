@@ -129,6 +129,8 @@ class Shape(Base):
     accepted: Mapped[bool] = mapped_column(default=False)
     # share of the views the hull of the others leaves unexplained (None: filed before the check, or < 3 views)
     views_disagreeing: Mapped[float | None] = mapped_column(Float)
+    # asymmetry about the best vertical mirror plane (None: filed before the check; miner_core.recon.symmetry)
+    mirror_asymmetry: Mapped[float | None] = mapped_column(Float)
     rejected_reason: Mapped[str | None] = mapped_column(String(200))  # why it is not accepted
     field_backend: Mapped[str] = mapped_column(String(20))
     timings: Mapped[dict[str, Any]] = mapped_column(default=dict)

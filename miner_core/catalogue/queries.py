@@ -92,8 +92,8 @@ def shape_detail(factory: sessionmaker[Session], shape_id: int) -> dict[str, Any
     with factory() as s:
         row = s.execute(
             select(Shape.id, Shape.reprojection_loss, Shape.one_minus_iou, Shape.accepted, Shape.views_disagreeing,
-                   Shape.rejected_reason, Shape.field_backend, Shape.mesh_keys, Shape.thumbnail_keys, Shape.timings,
-                   Shape.metrics, Shape.created_at,
+                   Shape.mirror_asymmetry, Shape.rejected_reason, Shape.field_backend, Shape.mesh_keys,
+                   Shape.thumbnail_keys, Shape.timings, Shape.metrics, Shape.created_at,
                    Cluster.id, Cluster.label, Cluster.threshold, Cluster.size, Run.name, Run.prompt)
             .join(Cluster, Shape.cluster_id == Cluster.id)
             .join(Run, Cluster.run_id == Run.id)
@@ -101,8 +101,8 @@ def shape_detail(factory: sessionmaker[Session], shape_id: int) -> dict[str, Any
         ).first()  # fmt: skip
         if row is None:
             raise InputError(f"shape {shape_id}", "no such shape in the catalogue")
-        (sid, loss, miou, accepted, disagreeing, reason, backend, mesh_keys, thumbs, timings, metrics, created,
-         cl_id, cl_label, cl_threshold, cl_size, run_name, run_prompt) = row  # fmt: skip
+        (sid, loss, miou, accepted, disagreeing, asymmetry, reason, backend, mesh_keys, thumbs, timings, metrics,
+         created, cl_id, cl_label, cl_threshold, cl_size, run_name, run_prompt) = row  # fmt: skip
         poses = s.execute(
             select(Pose.R, Pose.t, Pose.K, Pose.reprojection_loss, Pose.one_minus_iou, Image.source, Image.id,
                    Image.store_key, Image.width, Image.height, Image.sha256, Image.caption, Image.licence,
@@ -125,6 +125,7 @@ def shape_detail(factory: sessionmaker[Session], shape_id: int) -> dict[str, Any
             "one_minus_iou": miou,
             "accepted": accepted,
             "views_disagreeing": disagreeing,
+            "mirror_asymmetry": asymmetry,
             "rejected_reason": reason,
             "field_backend": backend,
             "mesh_keys": mesh_keys,

@@ -47,6 +47,7 @@ class ClusterScore:
     f1: float | None
     cd: float | None
     mesh_path: str | None
+    mirror_asymmetry: float | None = None
 
 
 @dataclass
@@ -119,6 +120,7 @@ def score_manifest(
                 reprojection_error=shape["reprojection_error"] if shape else None,
                 accepted=shape["accepted"] if shape else None,
                 views_disagreeing=shape.get("views_disagreeing") if shape else None,
+                mirror_asymmetry=shape.get("mirror_asymmetry") if shape else None,
                 f1=f1,
                 cd=cd,
                 mesh_path=shape["mesh_path"] if shape else None,

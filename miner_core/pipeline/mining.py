@@ -8,9 +8,10 @@
    adjustment, meshing and reprojection error there.
 4. :func:`file_run` -- images, clusters, shapes and poses into the catalogue and the store, one cluster
    per transaction (:mod:`miner_core.catalogue.filing`); a shape is accepted when its converged
-   reprojection loss is at most ``accept_max_loss`` and at most ``accept_max_disagreeing`` of its views
-   disagree with the hull of the others (:mod:`miner_core.recon.agreement`); otherwise the catalogue records
-   why (:func:`rejection_reason`).
+   reprojection loss is at most ``accept_max_loss``, its mesh's asymmetry about its best vertical mirror plane
+   at most ``accept_max_asymmetry`` (:mod:`miner_core.recon.symmetry`) and at most ``accept_max_disagreeing``
+   of its views disagree with the hull of the others (:mod:`miner_core.recon.agreement`); otherwise the
+   catalogue records why (:func:`rejection_reason`).
 5. :func:`export_manifest` -- the run as the JSON manifest of docs/design.md.
 """
 
@@ -166,6 +167,7 @@ def file_run(
     prompt: str | None = None,
     settings: dict[str, Any] | None = None,
     accept_max_disagreeing: float = 1.0,
+    accept_max_asymmetry: float = float("inf"),
 ) -> dict[str, Any]:
     """File the run (see the module docstring); ``results`` maps cluster id -> reconstruction outcome
     (``{"out": dir, "report": {...}}`` or ``{"error": reason}``). Returns the run summary."""
@@ -193,7 +195,7 @@ def file_run(
         if "report" in res:
             report = ClusterReport.model_validate(res["report"])  # a task's result: JSON again
             shape = shape_record(Path(res["out"]), report, {st: sha[f] for st, f in stem_to_file.items()},
-                                 accept_max_loss, accept_max_disagreeing)  # fmt: skip
+                                 accept_max_loss, accept_max_disagreeing, accept_max_asymmetry)  # fmt: skip
             shapes += 1
             accepted += int(shape.accepted)
         file_cluster(
@@ -236,12 +238,23 @@ def image_records(
 
 
 def rejection_reason(
-    loss: float, views_disagreeing: float | None, accept_max_loss: float, accept_max_disagreeing: float
+    loss: float,
+    views_disagreeing: float | None,
+    accept_max_loss: float,
+    accept_max_disagreeing: float,
+    mirror_asymmetry: float | None = None,
+    accept_max_asymmetry: float = float("inf"),
 ) -> str | None:
-    """Why a shape with reprojection ``loss`` and ``views_disagreeing`` (share of its views; None when not
-    measured) is not accepted, or None when it is."""
+    """Why a shape with reprojection ``loss``, ``views_disagreeing`` (share of its views) and
+    ``mirror_asymmetry`` (:mod:`miner_core.recon.symmetry`; either None when not measured) is not accepted,
+    or None when it is."""
     if loss > accept_max_loss:
         return f"reprojection loss {loss:.4g} above {accept_max_loss:g}"
+    if mirror_asymmetry is not None and mirror_asymmetry > accept_max_asymmetry:
+        return (
+            f"not mirror-symmetric: asymmetry {mirror_asymmetry:.4f} about its best vertical plane "
+            f"(at most {accept_max_asymmetry:g}; wrong cameras carve lopsided shapes)"
+        )
     if views_disagreeing is not None and views_disagreeing > accept_max_disagreeing:
         return (
             f"{views_disagreeing:.0%} of its views disagree with the hull of the others "
@@ -252,7 +265,7 @@ def rejection_reason(
 
 def shape_record(
     out: Path, report: ClusterReport, sha_of_stem: dict[str, str], accept_max_loss: float,
-    accept_max_disagreeing: float = 1.0,
+    accept_max_disagreeing: float = 1.0, accept_max_asymmetry: float = float("inf"),
 ) -> ShapeRecord:  # fmt: skip
     """The catalogue row of a reconstructed cluster's shape from its outputs in ``out`` (mesh, cameras) and
     its report; accepted unless :func:`rejection_reason` gives a reason, which the row keeps."""
@@ -264,7 +277,9 @@ def shape_record(
         loss, miss = (score.reprojection_loss, score.one_minus_iou) if score else (None, None)
         poses.append(PoseRecord(sha_of_stem[e["file"]], e["R"], e["t"], e["K"], loss, miss))
     loss = report.cluster.reprojection_loss
-    reason = rejection_reason(loss, report.cluster.views_disagreeing, accept_max_loss, accept_max_disagreeing)
+    c = report.cluster
+    reason = rejection_reason(loss, c.views_disagreeing, accept_max_loss, accept_max_disagreeing, c.mirror_asymmetry,
+                              accept_max_asymmetry)  # fmt: skip
     return ShapeRecord(
         meshes={f: encode_mesh(mesh, f) for f in ("glb", "ply")},
         reprojection_loss=loss,
@@ -272,6 +287,7 @@ def shape_record(
         accepted=reason is None,
         views_disagreeing=report.cluster.views_disagreeing,
         rejected_reason=reason,
+        mirror_asymmetry=report.cluster.mirror_asymmetry,
         field_backend=report.field_backend,
         thumbnails=turntable_pngs(mesh, 128, 4),
         timings=report.timings_s.model_dump(),
@@ -362,6 +378,7 @@ def export_manifest(database_url: str, store_url: str, run_name: str, out: Path)
                     "mesh_uri": f"{store_url.rstrip('/')}/{key}",
                     "reprojection_error": sh.reprojection_loss,
                     "views_disagreeing": sh.views_disagreeing,
+                    "mirror_asymmetry": sh.mirror_asymmetry,
                     "accepted": sh.accepted,
                     "rejected_reason": sh.rejected_reason,
                 }
@@ -500,7 +517,8 @@ def _mine_stages(
     track.begin("file", total=len(g["clusters"]), unit="clusters")
     summary = file_run(settings.database_url, settings.store_url, run_name, "folder", images_dir, g, results,
                        settings.accept_max_loss, settings=settings.without_secrets(),
-                       accept_max_disagreeing=settings.accept_max_disagreeing)  # fmt: skip
+                       accept_max_disagreeing=settings.accept_max_disagreeing,
+                       accept_max_asymmetry=settings.accept_max_asymmetry)  # fmt: skip
     track.end("file", done=len(g["clusters"]))
     return summary
 

@@ -30,14 +30,17 @@ class ImageScore(_Model):
 
 
 class ClusterScore(_Model):
-    """The cluster's scores (means over its images), its mesh and the share of its views that disagree
-    with the others (``unexplained`` above :data:`~miner_core.recon.agreement.DISAGREE_AT`)."""
+    """The cluster's scores (means over its images), its mesh, the share of its views that disagree
+    with the others (``unexplained`` above :data:`~miner_core.recon.agreement.DISAGREE_AT`) and the mesh's
+    asymmetry about its best vertical mirror plane (:mod:`miner_core.recon.symmetry`; None in the reports
+    written before it)."""
 
     reprojection_loss: float
     one_minus_iou: float
     mesh_level: float
     faces: int
     views_disagreeing: float | None = None
+    mirror_asymmetry: float | None = None
 
 
 class LeftOut(_Model):

@@ -119,6 +119,10 @@ class ShapeDetail(BaseModel):
     views_disagreeing: float | None = Field(
         description="Share of the views that the visual hull of the others cannot explain (null: not measured)."
     )
+    mirror_asymmetry: float | None = Field(
+        description="Asymmetry about the best vertical mirror plane, over the bounding-box diagonal "
+        "(null: not measured)."
+    )
     rejected_reason: str | None = Field(description="Why the shape is not accepted (null when accepted).")
     field_backend: str
     formats: list[str]

@@ -92,6 +92,31 @@ def test_the_hull_and_the_field_from_the_true_cameras_recover_a_chair(tmp_path: 
     assert rungs["true_cameras"]["loss"] > 0 and "loss" not in rungs["oracle"]
 
 
+def test_the_filter_figures_count_the_accepted_shapes_by_hand() -> None:
+    """Defaults: loss <= 0.0677, the agreement check off, asymmetry <= the settings' default."""
+    from miner_core.settings import Settings
+
+    lim = float(Settings.model_fields["accept_max_asymmetry"].default)
+    clusters = [
+        {"seed": 1, "instance": 0, "f1": 0.8, "loss": 0.03, "mirror_asymmetry": lim / 2},  # accepted, good
+        {"seed": 1, "instance": 1, "f1": 0.3, "loss": 0.03, "mirror_asymmetry": lim * 2},  # lopsided: rejected, bad
+        {"seed": 1, "instance": 1, "f1": 0.6, "loss": 0.03, "mirror_asymmetry": lim * 3},  # lopsided: a good one lost
+        {"seed": 2, "instance": 0, "f1": 0.4, "loss": 0.03, "mirror_asymmetry": None},  # not measured: accepted, bad
+        {"seed": 2, "instance": 1, "f1": 0.9, "loss": 0.5, "mirror_asymmetry": 0.0},  # loss: rejected, good
+        {"seed": 2, "instance": None, "f1": None, "loss": 0.01},  # junk only: not scored
+    ]
+    oracle = {(1, 0): 0.9, (1, 1): 0.8, (2, 0): 0.7, (2, 1): 1.0}
+    on = ladder.filter_figures(clusters, oracle, None)
+    assert (on["shapes"], on["accepted"], on["max_asymmetry"]) == (5, 2, lim)
+    assert on["precision"] == pytest.approx(0.5) and on["recall"] == pytest.approx(1 / 3)
+    assert on["mean_f1_accepted"] == pytest.approx(0.6)
+    assert on["accepted_ratio_to_oracle"] == pytest.approx(0.6 / 0.8)  # accepted: (1, 0) and (2, 0)
+    off = ladder.filter_figures(clusters, oracle, float("inf"))
+    assert off["accepted"] == 4 and off["precision"] == pytest.approx(0.5) and off["recall"] == pytest.approx(2 / 3)
+    ratio = np.mean([0.8, 0.3, 0.6, 0.4]) / np.mean([0.9, 0.8, 0.8, 0.7])
+    assert off["accepted_ratio_to_oracle"] == pytest.approx(ratio)
+
+
 def test_the_suite_summarises_each_image_size_apart(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """The suite's bookkeeping with the rungs replaced by known rows: one summary per size, one table row per
     shape, the plot written."""

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from miner_core.bench.threshold import _with_agreement
+from miner_core.bench.threshold import _with_agreement, _with_symmetry
 
 
 def _row(loss: float, disagreeing: float | None, f1: float) -> dict[str, float | None]:
@@ -29,3 +29,17 @@ def test_the_agreement_check_joins_the_loss_threshold() -> None:
     off = _with_agreement(rows, threshold=0.1, good_f1=0.5, beta=0.5, limit=1.0)
     assert off["precision_with_agreement"] == pytest.approx(0.5)
     assert off["recall_with_agreement"] == pytest.approx(2 / 3)
+
+
+def test_the_symmetry_check_joins_the_loss_threshold() -> None:
+    rows = [
+        {**_row(0.01, 0.0, 0.8), "mirror_asymmetry": 0.01},  # accepted, good
+        {**_row(0.02, 0.0, 0.2), "mirror_asymmetry": 0.05},  # lopsided: rejected (a bad shape)
+        {**_row(0.03, 0.0, 0.6), "mirror_asymmetry": None},  # not measured: accepted on its loss (good)
+        {**_row(0.20, 0.0, 0.9), "mirror_asymmetry": 0.0},  # rejected by the loss (good)
+    ]
+    out = _with_symmetry(rows, threshold=0.1, good_f1=0.5, beta=0.5, limit=0.02)
+    assert out["accept_max_asymmetry"] == 0.02
+    assert out["precision_with_symmetry"] == pytest.approx(1.0)
+    assert out["recall_with_symmetry"] == pytest.approx(2 / 3)
+    assert out["mean_f1_accepted_with_symmetry"] == pytest.approx(0.7)

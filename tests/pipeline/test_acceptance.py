@@ -1,4 +1,5 @@
-"""The acceptance rule of a mined shape: the reprojection loss, then the views' agreement, each reason named."""
+"""The acceptance rule of a mined shape: the reprojection loss, the mirror symmetry, then the views' agreement,
+each reason named."""
 
 from __future__ import annotations
 
@@ -25,3 +26,15 @@ def test_views_that_disagree_reject_a_shape_of_low_loss() -> None:
 @pytest.mark.parametrize("disagreeing", [None, 1.0])
 def test_no_measure_or_the_check_off_accepts_on_the_loss_alone(disagreeing: float | None) -> None:
     assert rejection_reason(0.01, disagreeing, accept_max_loss=0.0677, accept_max_disagreeing=1.0) is None
+
+
+def test_a_lopsided_shape_of_low_loss_is_rejected_with_its_asymmetry() -> None:
+    kw = {"accept_max_loss": 0.0677, "accept_max_disagreeing": 0.3, "accept_max_asymmetry": 0.018}
+    assert rejection_reason(0.01, 0.0, mirror_asymmetry=0.018, **kw) is None  # inclusive
+    reason = rejection_reason(0.01, 0.9, mirror_asymmetry=0.0312, **kw)  # named before the agreement
+    assert reason == (
+        "not mirror-symmetric: asymmetry 0.0312 about its best vertical plane (at most 0.018; wrong cameras carve "
+        "lopsided shapes)"
+    )
+    assert rejection_reason(0.08, 0.0, mirror_asymmetry=0.5, **kw) == "reprojection loss 0.08 above 0.0677"
+    assert rejection_reason(0.01, 0.0, mirror_asymmetry=None, **kw) is None  # not measured: not a reason

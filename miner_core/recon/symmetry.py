@@ -1,0 +1,102 @@
+"""Mirror symmetry of a mined shape about a vertical plane: a check on the cameras that the silhouettes
+cannot make.
+
+Beyond the paper. On the synthetic worlds wrong cameras carve shapes that fit every silhouette as well as
+the true cameras' shape does, and the reprojection loss cannot tell them apart (``docs/method.md``, the
+ladder section). Made objects are mostly symmetric about a vertical plane (every family of the synthetic
+world: chairs, tables, stools, sofas, shelves, lamps, mugs), and a shape carved by the right cameras keeps
+that symmetry, while one carved by cameras tens of degrees off seldom does: on worlds 601 and 602 (rung 4 of
+the ladder, 96 and 128 px) the 10 reconstructions of asymmetry at most 0.0208 average F1@0.05 0.69 (9 of them
+at least 0.5), the other 14 average 0.49, at the same reprojection losses
+(``benchmarks/profiles/mirror-filter.md``).
+
+The asymmetry of a point set ``P`` (N, 3) about the plane through its centroid ``c`` with horizontal unit
+normal ``n`` is the mean of the two directed mean nearest-neighbour distances between ``P`` and its mirror
+image ``P - 2 ((P - c) . n) n``, over the diagonal of ``P``'s bounding box (unitless; 0 for a point set
+that the mirror maps onto itself). :func:`point_asymmetry` takes the least over the plane's azimuth about
+the up direction: a grid of ``step_deg`` and a bounded scalar refinement around the grid's best.
+:func:`mirror_asymmetry` samples a mesh's surface (``samples`` points, a fixed seed: the same mesh gives the
+same figure). Sampling alone leaves a floor: two samplings of one surface are not the same points (about
+0.005-0.012 for the synthetic world's true meshes at 5000 samples).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+from numpy.typing import NDArray
+from scipy.optimize import minimize_scalar
+from scipy.spatial import cKDTree
+
+F64 = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class MirrorSymmetry:
+    """The best vertical mirror plane of a shape.
+
+    Attributes:
+        asymmetry: the module docstring's figure at that plane (unitless, >= 0).
+        normal: (3,) the plane's unit normal, horizontal (perpendicular to ``up``), in the shape's frame.
+        point: (3,) a point of the plane (the samples' centroid), in the shape's frame.
+        azimuth_deg: the normal's azimuth about ``up`` in [0, 180), from :func:`horizontal_basis`'s first axis.
+    """
+
+    asymmetry: float
+    normal: F64
+    point: F64
+    azimuth_deg: float
+
+
+def horizontal_basis(up: F64) -> tuple[F64, F64]:
+    """Two unit vectors ``(a, b)`` spanning the plane perpendicular to ``up`` (3,), ``b = up x a``."""
+    u = np.asarray(up, dtype=np.float64)
+    u = u / np.linalg.norm(u)
+    a = np.cross(u, [1.0, 0.0, 0.0] if abs(u[0]) < 0.9 else [0.0, 0.0, 1.0])
+    a /= np.linalg.norm(a)
+    return a, np.cross(u, a)
+
+
+def reflect(points: F64, point: F64, normal: F64) -> F64:
+    """(N, 3) ``points`` mirrored about the plane through ``point`` with unit ``normal``."""
+    return np.asarray(points - 2 * ((points - point) @ normal)[:, None] * normal)
+
+
+def point_asymmetry(points: F64, up: F64, step_deg: float = 3.0) -> MirrorSymmetry:
+    """The least asymmetry of ``points`` (N, 3) over vertical mirror planes through their centroid (see the
+    module docstring); ``up`` (3,) is the shape's up direction (any length)."""
+    P = np.asarray(points, dtype=np.float64)
+    if P.ndim != 2 or P.shape[1] != 3 or len(P) < 2:
+        raise ValueError(f"expected (N >= 2, 3) points, got {P.shape}")
+    c = P.mean(axis=0)
+    diag = float(np.linalg.norm(P.max(axis=0) - P.min(axis=0)))
+    if diag <= 0:
+        raise ValueError("the points all coincide")
+    a, b = horizontal_basis(up)
+    tree = cKDTree(P)
+
+    def normal(phi: float) -> F64:
+        return np.asarray(np.cos(phi) * a + np.sin(phi) * b)
+
+    def cost(phi: float) -> float:
+        Q = reflect(P, c, normal(phi))
+        return float((tree.query(Q)[0].mean() + cKDTree(Q).query(P)[0].mean()) / 2 / diag)
+
+    step = np.radians(step_deg)
+    grid = np.arange(0.0, np.pi, step)
+    costs = [cost(float(p)) for p in grid]
+    best = float(grid[int(np.argmin(costs))])
+    ref = minimize_scalar(cost, bounds=(best - step, best + step), method="bounded", options={"xatol": 1e-7})
+    phi, value = (float(ref.x), float(ref.fun)) if ref.fun < min(costs) else (best, float(min(costs)))
+    phi %= np.pi
+    return MirrorSymmetry(asymmetry=value, normal=normal(phi), point=c, azimuth_deg=float(np.degrees(phi)))
+
+
+def mirror_asymmetry(mesh: trimesh.Trimesh, up: F64, samples: int = 5000, seed: int = 0) -> MirrorSymmetry:
+    """:func:`point_asymmetry` of ``samples`` points drawn on ``mesh``'s surface (area-weighted, ``seed``)."""
+    if len(mesh.faces) == 0:
+        raise ValueError("the mesh has no faces")
+    pts, _ = trimesh.sample.sample_surface(mesh, samples, seed=seed)
+    return point_asymmetry(np.asarray(pts, dtype=np.float64), up)
