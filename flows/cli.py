@@ -118,15 +118,18 @@ def demo(
         summary = mine_folder(str(scene.root / "images"), str(scene.root / "masks"), name, min(5, views), iters)
     manifest = export_manifest(st.database_url, st.store_url, name, target / "manifest.json")
     with progress() as update:
-        rep = demo_report(manifest, scene, target, st.accept_max_loss, progress=update)
+        rep = demo_report(manifest, scene, target, st.accept_max_loss, progress=update,
+                          accept_max_asymmetry=st.accept_max_asymmetry)  # fmt: skip
     sc = rep.score
-    t = Table("cluster", "images", "truth", "purity", "shape", "reproj. loss", "accepted", "F1@0.05",
+    t = Table("cluster", "images", "truth", "purity", "shape", "reproj. loss", "asymmetry", "accepted", "F1@0.05",
               title=f"run {name}: {summary['clusters']} clusters, {summary['shapes']} shapes, "
-              f"{summary['accepted']} accepted (loss <= {st.accept_max_loss:g})")  # fmt: skip
+              f"{summary['accepted']} accepted (loss <= {st.accept_max_loss:g}, "
+              f"mirror asymmetry <= {st.accept_max_asymmetry:g})")  # fmt: skip
     for c in sc.clusters:
         t.add_row(str(c.cluster), str(c.size), f"#{c.instance} {c.family}" if c.instance is not None else "junk",
                   f"{c.purity:.2f}", str(c.shape_id or "-"),
                   f"{c.reprojection_error:.3f}" if c.reprojection_error is not None else "-",
+                  f"{c.mirror_asymmetry:.4f}" if c.mirror_asymmetry is not None else "-",
                   {True: "yes", False: "no", None: "-"}[c.accepted],
                   f"{c.f1:.3f}" if c.f1 is not None else "-")  # fmt: skip
     console.print(t)

@@ -102,8 +102,10 @@ def demo_report(
     out_dir: Path,
     accept_max_loss: float,
     progress: Callable[[str, int, int], None] | None = None,
+    accept_max_asymmetry: float | None = None,
 ) -> DemoReport:
-    """Score the run of ``manifest`` against ``scene`` and draw the module's three pictures into ``out_dir``."""
+    """Score the run of ``manifest`` against ``scene`` and draw the module's three pictures into ``out_dir``;
+    the summary records the run's acceptance limits (``accept_max_asymmetry``: None when not given)."""
     score = score_manifest(manifest, scene, progress)
     truth = {Path(im.file).name: im.instance for im in scene.truth.images}
     size = scene.size
@@ -141,10 +143,12 @@ def demo_report(
         verdict = "accepted" if c.accepted else "rejected"
         tiles[1] = label(np.ascontiguousarray(tiles[1]), f"c{c.cluster} F1 {c.f1:.2f}")
         tiles[2] = label(np.ascontiguousarray(tiles[2]), f"err {c.reprojection_error:.3f} {verdict}")
+        if c.mirror_asymmetry is not None:
+            tiles[3] = label(np.ascontiguousarray(tiles[3]), f"asym {c.mirror_asymmetry:.3f}")
         turn.append(tiles + reprojections(manifest, c.cluster, load_mesh(c.mesh_path), scene.root / "images"))
     turntables_picture = save_grid(turn or [[np.zeros((size, size, 3), np.uint8)]], out_dir / "turntables.png")
 
     summary = out_dir / "summary.json"
-    summary.write_text(json.dumps({"run": manifest["run"], "accept_max_loss": accept_max_loss,
-                                   **score.to_json()}, indent=1))  # fmt: skip
+    limits = {"accept_max_loss": accept_max_loss, "accept_max_asymmetry": accept_max_asymmetry}
+    summary.write_text(json.dumps({"run": manifest["run"], **limits, **score.to_json()}, indent=1))
     return DemoReport(score, clusters_picture, error_picture, turntables_picture, summary)

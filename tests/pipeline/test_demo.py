@@ -13,6 +13,7 @@ from PIL import Image
 from miner_core.io.meshes import load_mesh
 from miner_core.metrics.clustering import clustering_scores
 from miner_core.metrics.shape import evaluate_shape
+from miner_core.pipeline.mining import rejection_reason
 from miner_core.synthetic.scene import load_scene
 from tests.cli.runner import run
 
@@ -49,7 +50,10 @@ def test_demo_small(tmp_path: Path, prefect_home: Callable[[Path], Path]) -> Non
     for c in shapes:  # each reported F1 is the F1 of the mesh on disk against its majority instance
         m = evaluate_shape(load_mesh(c["mesh_path"]), load_mesh(scene.path(by_id[c["instance"]].mesh)))
         assert c["f1"] == pytest.approx(m.f1, abs=1e-9)
-        assert c["accepted"] == (c["reprojection_error"] <= summary["accept_max_loss"])
+        # the filter's rule with the run's limits (the agreement check off by default)
+        rule = rejection_reason(c["reprojection_error"], c["views_disagreeing"], summary["accept_max_loss"], 1.0,
+                                c["mirror_asymmetry"], summary["accept_max_asymmetry"])  # fmt: skip
+        assert c["mirror_asymmetry"] is not None and c["accepted"] == (rule is None)
     for name, rows in (("clusters.png", len(manifest["clusters"])), ("turntables.png", len(shapes))):
         img = Image.open(out / name)
         assert img.format == "PNG" and img.height >= rows * 64, name
