@@ -28,8 +28,8 @@ import numpy as np
 import torch
 
 from miner_core.bench.common import machine_info
-from miner_core.evaluation.run_scoring import choose_accept_threshold
 from miner_core.bench.ladder import _cluster_folder, _scored, ladder_world
+from miner_core.evaluation.run_scoring import choose_accept_threshold
 from miner_core.features.backbones import resolve_backbone
 from miner_core.io.meshes import load_mesh
 from miner_core.recon.cluster_reconstruction import reconstruct_cluster
