@@ -49,7 +49,7 @@ from miner_core.geometry.frame import (
 from miner_core.geometry.init import PerspectiveInit
 from miner_core.geometry.priors import check_camera_prior, check_keypoint_source
 from miner_core.geometry.start import initialise_cameras
-from miner_core.geometry.upright import cheapest_twin, estimate_up, upright_twins
+from miner_core.geometry.upright import cheapest_twin, upright_twins
 from miner_core.io.images import IMAGE_EXTENSIONS, image_size, list_images, read_mask
 from miner_core.io.meshes import save_mesh
 from miner_core.recon.agreement import ViewAgreement, view_agreement
@@ -58,7 +58,7 @@ from miner_core.recon.optimize import ReconConfig, ReconResult, reconstruct
 from miner_core.recon.pose_search import pose_search_report, search_poses
 from miner_core.recon.report import ClusterReport, ClusterScore, ImageScore, InitReport, LeftOut, Timings
 from miner_core.recon.score import ReprojectionError, reprojection_error
-from miner_core.recon.symmetry import MirrorSymmetry, mirror_asymmetry
+from miner_core.recon.symmetry import MirrorSymmetry, cameras_up, mirror_asymmetry
 
 Progress = Callable[[int, int, float], None]
 
@@ -498,14 +498,15 @@ def optimise(
 
 def mesh_and_score(opt: Optimised, frame: WorkingFrame, centre: NDArray[np.float64] | None) -> ScoredShape:
     """The field's mesh, its reprojection error, the views' agreement under the final cameras (from 3
-    views; :mod:`miner_core.recon.agreement`) and its mirror symmetry about a vertical plane (the cameras' up
-    direction; :mod:`miner_core.recon.symmetry`); the mesh and cameras moved back into the frame of the given
-    cameras (``centre``) and each image's own pixel frame."""
+    views; :mod:`miner_core.recon.agreement`) and its mirror symmetry (about vertical planes when the cameras
+    are level, else about every plane; :mod:`miner_core.recon.symmetry`); the mesh and cameras moved back into
+    the frame of the given cameras (``centre``) and each image's own pixel frame."""
     res = opt.result
     fm = extract_mesh(res.field, frame.masks, res.cameras)
     err = reprojection_error(res.field, frame.masks, res.cameras, fm.ious, loss=opt.image_losses)
     agree = view_agreement(frame.masks, res.cameras, res.field.bound) if len(res.cameras) >= 3 else None
-    symmetry = mirror_asymmetry(fm.mesh, estimate_up(np.stack([c.R for c in res.cameras])))
+    # about vertical planes when the cameras are level, else about every plane (rolled photographs give no up)
+    symmetry = mirror_asymmetry(fm.mesh, cameras_up(np.stack([c.R for c in res.cameras])))
     mesh, out_cams = fm.mesh, res.cameras
     if centre is not None:
         mesh = mesh.copy()

@@ -14,7 +14,12 @@ The asymmetry of a point set ``P`` (N, 3) about the plane through its centroid `
 normal ``n`` is the mean of the two directed mean nearest-neighbour distances between ``P`` and its mirror
 image ``P - 2 ((P - c) . n) n``, over the diagonal of ``P``'s bounding box (unitless; 0 for a point set
 that the mirror maps onto itself). :func:`point_asymmetry` takes the least over the plane's azimuth about
-the up direction: a grid of ``step_deg`` and a bounded scalar refinement around the grid's best.
+the up direction: a grid of ``step_deg`` and a bounded scalar refinement around the grid's best. Without an up
+direction (cameras that are not level, such as rolled photographs, do not give one: :func:`cameras_up`) it takes
+the least over every plane through the centroid: 300 normals of a hemisphere on 1500 of the points, then a
+Nelder-Mead refinement of the best three on all of them. (The middlebury dino's hull from its calibrated
+cameras, whose rolled views give no up direction, scores 0.016 over every plane and 0.033 over the planes
+perpendicular to a wrong up direction.)
 :func:`mirror_asymmetry` samples a mesh's surface (``samples`` points, a fixed seed: the same mesh gives the
 same figure). Sampling alone leaves a floor: two samplings of one surface are not the same points (about
 0.005-0.012 for the synthetic world's true meshes at 5000 samples).
@@ -22,13 +27,16 @@ same figure). Sampling alone leaves a floor: two samplings of one surface are no
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 import trimesh
 from numpy.typing import NDArray
-from scipy.optimize import minimize_scalar
+from scipy.optimize import minimize, minimize_scalar
 from scipy.spatial import cKDTree
+
+from miner_core.geometry.upright import estimate_up, sphere_directions
 
 F64 = NDArray[np.float64]
 
@@ -39,15 +47,17 @@ class MirrorSymmetry:
 
     Attributes:
         asymmetry: the module docstring's figure at that plane (unitless, >= 0).
-        normal: (3,) the plane's unit normal, horizontal (perpendicular to ``up``), in the shape's frame.
+        normal: (3,) the plane's unit normal, in the shape's frame: horizontal (perpendicular to ``up``) when
+            an up direction was given.
         point: (3,) a point of the plane (the samples' centroid), in the shape's frame.
-        azimuth_deg: the normal's azimuth about ``up`` in [0, 180), from :func:`horizontal_basis`'s first axis.
+        azimuth_deg: the normal's azimuth about ``up`` in [0, 180), from :func:`horizontal_basis`'s first axis;
+            None when every plane was searched (no up direction).
     """
 
     asymmetry: float
     normal: F64
     point: F64
-    azimuth_deg: float
+    azimuth_deg: float | None
 
 
 def horizontal_basis(up: F64) -> tuple[F64, F64]:
@@ -64,25 +74,79 @@ def reflect(points: F64, point: F64, normal: F64) -> F64:
     return np.asarray(points - 2 * ((points - point) @ normal)[:, None] * normal)
 
 
-def point_asymmetry(points: F64, up: F64, step_deg: float = 3.0) -> MirrorSymmetry:
-    """The least asymmetry of ``points`` (N, 3) over vertical mirror planes through their centroid (see the
-    module docstring); ``up`` (3,) is the shape's up direction (any length)."""
+LEVEL_TOLERANCE = float(np.sin(np.radians(10.0)))
+"""Cameras whose x axes are all within 10 degrees of perpendicular to their up direction are level
+(:func:`cameras_up`)."""
+
+
+def cameras_up(R: F64) -> F64 | None:
+    """The up direction of cameras (F, 3, 3) (:func:`~miner_core.geometry.upright.estimate_up`) when they are
+    level (every x axis within :data:`LEVEL_TOLERANCE` of perpendicular to it), else None."""
+    u = estimate_up(R)
+    return u if float(np.max(np.abs(np.asarray(R)[:, 0, :] @ u))) <= LEVEL_TOLERANCE else None
+
+
+def _asymmetry_cost(P: F64, c: F64, diag: float) -> Callable[[F64], float]:
+    tree = cKDTree(P)
+
+    def cost(n: F64) -> float:
+        Q = reflect(P, c, n)
+        return float((tree.query(Q)[0].mean() + cKDTree(Q).query(P)[0].mean()) / 2 / diag)
+
+    return cost
+
+
+def _checked(points: F64) -> tuple[F64, F64, float]:
     P = np.asarray(points, dtype=np.float64)
     if P.ndim != 2 or P.shape[1] != 3 or len(P) < 2:
         raise ValueError(f"expected (N >= 2, 3) points, got {P.shape}")
-    c = P.mean(axis=0)
     diag = float(np.linalg.norm(P.max(axis=0) - P.min(axis=0)))
     if diag <= 0:
         raise ValueError("the points all coincide")
+    return P, P.mean(axis=0), diag
+
+
+def _unit(theta: float, phi: float) -> F64:
+    return np.array([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)])
+
+
+def any_plane_asymmetry(points: F64, coarse_points: int = 1500, seed: int = 0) -> MirrorSymmetry:
+    """The least asymmetry of ``points`` (N, 3) over every mirror plane through their centroid (the module
+    docstring's search without an up direction)."""
+    P, c, diag = _checked(points)
+    sub = P[np.random.default_rng(seed).choice(len(P), min(coarse_points, len(P)), replace=False)]
+    coarse = _asymmetry_cost(sub, sub.mean(axis=0), float(np.linalg.norm(sub.max(axis=0) - sub.min(axis=0))))
+    normals = sphere_directions(600)
+    normals = normals[normals[:, 2] >= 0]  # a plane's normal and its opposite are one plane
+    starts = normals[np.argsort([coarse(n) for n in normals])[:3]]
+    cost = _asymmetry_cost(P, c, diag)
+    best: tuple[float, F64] | None = None
+    for n0 in starts:
+        x0 = [float(np.arccos(np.clip(n0[2], -1, 1))), float(np.arctan2(n0[1], n0[0]))]
+        ref = minimize(lambda x: cost(_unit(x[0], x[1])), x0, method="Nelder-Mead",
+                       options={"xatol": 1e-5, "fatol": 1e-9, "maxiter": 300})  # fmt: skip
+        n = _unit(float(ref.x[0]), float(ref.x[1]))
+        if best is None or float(ref.fun) < best[0]:
+            best = (float(ref.fun), n)
+    assert best is not None
+    return MirrorSymmetry(asymmetry=best[0], normal=best[1], point=c, azimuth_deg=None)
+
+
+def point_asymmetry(points: F64, up: F64 | None, step_deg: float = 3.0) -> MirrorSymmetry:
+    """The least asymmetry of ``points`` (N, 3) over vertical mirror planes through their centroid (see the
+    module docstring); ``up`` (3,) is the shape's up direction (any length), None to search every plane
+    (:func:`any_plane_asymmetry`)."""
+    if up is None:
+        return any_plane_asymmetry(points)
+    P, c, diag = _checked(points)
     a, b = horizontal_basis(up)
-    tree = cKDTree(P)
+    plane_cost = _asymmetry_cost(P, c, diag)
 
     def normal(phi: float) -> F64:
         return np.asarray(np.cos(phi) * a + np.sin(phi) * b)
 
     def cost(phi: float) -> float:
-        Q = reflect(P, c, normal(phi))
-        return float((tree.query(Q)[0].mean() + cKDTree(Q).query(P)[0].mean()) / 2 / diag)
+        return plane_cost(normal(phi))
 
     step = np.radians(step_deg)
     grid = np.arange(0.0, np.pi, step)
@@ -94,8 +158,9 @@ def point_asymmetry(points: F64, up: F64, step_deg: float = 3.0) -> MirrorSymmet
     return MirrorSymmetry(asymmetry=value, normal=normal(phi), point=c, azimuth_deg=float(np.degrees(phi)))
 
 
-def mirror_asymmetry(mesh: trimesh.Trimesh, up: F64, samples: int = 5000, seed: int = 0) -> MirrorSymmetry:
-    """:func:`point_asymmetry` of ``samples`` points drawn on ``mesh``'s surface (area-weighted, ``seed``)."""
+def mirror_asymmetry(mesh: trimesh.Trimesh, up: F64 | None, samples: int = 5000, seed: int = 0) -> MirrorSymmetry:
+    """:func:`point_asymmetry` of ``samples`` points drawn on ``mesh``'s surface (area-weighted, ``seed``);
+    ``up`` None searches every plane."""
     if len(mesh.faces) == 0:
         raise ValueError("the mesh has no faces")
     pts, _ = trimesh.sample.sample_surface(mesh, samples, seed=seed)

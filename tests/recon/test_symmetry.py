@@ -8,7 +8,16 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from miner_core.recon.symmetry import horizontal_basis, mirror_asymmetry, point_asymmetry, reflect
+from miner_core.geometry.cameras import look_at
+from miner_core.recon.symmetry import (
+    LEVEL_TOLERANCE,
+    any_plane_asymmetry,
+    cameras_up,
+    horizontal_basis,
+    mirror_asymmetry,
+    point_asymmetry,
+    reflect,
+)
 from miner_core.settings import Settings
 from miner_core.synthetic.families import FAMILIES
 from miner_core.synthetic.world import build_instance
@@ -88,3 +97,35 @@ def test_same_mesh_same_figure_and_bad_input_is_named() -> None:
         point_asymmetry(np.ones((5, 3)), UP)
     with pytest.raises(ValueError, match=r"\(N >= 2, 3\)"):
         point_asymmetry(np.ones((5, 2)), UP)
+
+
+def test_without_an_up_direction_every_plane_is_searched() -> None:
+    rng = np.random.default_rng(4)
+    n = np.array([0.3, -0.8, 0.52])
+    n /= np.linalg.norm(n)  # neither vertical nor horizontal
+    half = rng.normal(size=(300, 3)) * [1.0, 0.6, 0.4]
+    half = np.where((half @ n < 0)[:, None], reflect(half, np.zeros(3), n), half)
+    P = np.concatenate([half, reflect(half, np.zeros(3), n)])
+    got = any_plane_asymmetry(P)
+    assert got.asymmetry == pytest.approx(0.0, abs=1e-5) and got.azimuth_deg is None
+    assert abs(float(got.normal @ n)) == pytest.approx(1.0, abs=1e-6)
+    assert point_asymmetry(P, None).asymmetry == got.asymmetry
+    # the vertical planes of any up direction do no better than every plane
+    assert point_asymmetry(P, UP).asymmetry >= got.asymmetry
+    assert got.asymmetry == pytest.approx(_naive_asymmetry(P, got.point, got.normal), abs=1e-12)
+
+
+def test_level_cameras_give_their_up_direction_and_rolled_ones_none() -> None:
+    eyes = [np.array([3 * np.cos(a), 1.0, 3 * np.sin(a)]) for a in np.linspace(0, 2 * np.pi, 8, endpoint=False)]
+    R = np.stack([look_at(e, np.zeros(3), UP)[0] for e in eyes])
+    assert cameras_up(R) == pytest.approx(UP, abs=1e-9)
+    roll = np.radians(15.0)  # one view rolled about its axis by more than the tolerance (10 degrees)
+    Rz = np.array([[np.cos(roll), -np.sin(roll), 0], [np.sin(roll), np.cos(roll), 0], [0, 0, 1]])
+    rolled = R.copy()
+    rolled[3] = Rz @ R[3]
+    assert cameras_up(rolled) is None
+    five = np.radians(5.0)  # within the tolerance: still level
+    Rs = np.array([[np.cos(five), -np.sin(five), 0], [np.sin(five), np.cos(five), 0], [0, 0, 1]])
+    small = R.copy()
+    small[3] = Rs @ R[3]
+    assert cameras_up(small) is not None and LEVEL_TOLERANCE == pytest.approx(np.sin(np.radians(10.0)))
