@@ -293,7 +293,8 @@ def mined_folder(d: Path, hull: trimesh.Trimesh, truth: dict[str, Camera], tmp: 
                          **_f1(load_mesh(out / "mesh.ply"), hull, align=True),
                          "rotation_median_deg": rot["median_deg"], "rotation_per_view_deg": rot["per_view_deg"],
                          "rotation_median_deg_least_squares": rot["median_deg_least_squares"],
-                         "reprojection_loss": rc.cluster.reprojection_loss})  # fmt: skip
+                         "reprojection_loss": rc.cluster.reprojection_loss,
+                         "mirror_asymmetry": rc.cluster.mirror_asymmetry})  # fmt: skip
     picture = mined_picture(run, d / "images", list(truth), Path("benchmarks") / "real-mined.png")
     ious = [_iou(read_mask(run / "masks" / f"{s}.png"), read_mask(d / "masks" / f"{s}.png"))
             for s in truth if (run / "masks" / f"{s}.png").is_file()]  # fmt: skip
