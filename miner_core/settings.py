@@ -119,12 +119,12 @@ class Settings(BaseSettings):
     accept_max_asymmetry: float = Field(
         0.0208,
         gt=0,
-        description="A shape is accepted only when its mesh's asymmetry about its best vertical mirror plane is at "
-        "most this (miner_core.recon.symmetry: the mean distance between the surface and its mirror image, over "
-        "the bounding-box diagonal; the synthetic world's true meshes give 0.005-0.012). Wrong cameras carve shapes "
-        "that fit every silhouette but are lopsided. Chosen on worlds 601 and 602 (best F0.5 of accepting shapes with "
-        "F1 >= 0.5, benchmarks/profiles/mirror-filter.md); set it high (e.g. 1) for objects that are not "
-        "mirror-symmetric.",
+        description="A shape whose cameras came from co-part keypoints is accepted only when its mesh's asymmetry "
+        "about its best mirror plane is at most this (miner_core.recon.symmetry: the mean distance between the "
+        "surface and its mirror image, over the bounding-box diagonal; the synthetic world's true meshes give "
+        "0.005-0.012). Wrong cameras carve shapes that fit every silhouette but are lopsided. Chosen on worlds 601 "
+        "and 602 (best F0.5 of accepting shapes with F1 >= 0.5, benchmarks/profiles/mirror-filter.md); point tracks "
+        "and given cameras are not held to it; set it high (e.g. 1) for objects that are not mirror-symmetric.",
     )
     camera_prior: str = Field(
         "upright",

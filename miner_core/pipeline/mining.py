@@ -8,10 +8,10 @@
    adjustment, meshing and reprojection error there.
 4. :func:`file_run` -- images, clusters, shapes and poses into the catalogue and the store, one cluster
    per transaction (:mod:`miner_core.catalogue.filing`); a shape is accepted when its converged
-   reprojection loss is at most ``accept_max_loss``, its mesh's asymmetry about its best vertical mirror plane
-   at most ``accept_max_asymmetry`` (:mod:`miner_core.recon.symmetry`) and at most ``accept_max_disagreeing``
-   of its views disagree with the hull of the others (:mod:`miner_core.recon.agreement`); otherwise the
-   catalogue records why (:func:`rejection_reason`).
+   reprojection loss is at most ``accept_max_loss``, its mesh's asymmetry about its best mirror plane at most
+   ``accept_max_asymmetry`` when its cameras came from co-part keypoints (:mod:`miner_core.recon.symmetry`) and
+   at most ``accept_max_disagreeing`` of its views disagree with the hull of the others
+   (:mod:`miner_core.recon.agreement`); otherwise the catalogue records why (:func:`rejection_reason`).
 5. :func:`export_manifest` -- the run as the JSON manifest of docs/design.md.
 """
 
@@ -278,7 +278,11 @@ def shape_record(
         poses.append(PoseRecord(sha_of_stem[e["file"]], e["R"], e["t"], e["K"], loss, miss))
     loss = report.cluster.reprojection_loss
     c = report.cluster
-    reason = rejection_reason(loss, c.views_disagreeing, accept_max_loss, accept_max_disagreeing, c.mirror_asymmetry,
+    # the symmetry check guards against the co-part keypoints' wrong cameras (which fit every silhouette); point
+    # tracks and given cameras come from the object's own points, and real objects are only nearly symmetric (the
+    # middlebury dino mined from its tracks: F1 0.946 against its hull, asymmetry 0.0219)
+    checked = c.mirror_asymmetry if report.init.source == "copart" else None
+    reason = rejection_reason(loss, c.views_disagreeing, accept_max_loss, accept_max_disagreeing, checked,
                               accept_max_asymmetry)  # fmt: skip
     return ShapeRecord(
         meshes={f: encode_mesh(mesh, f) for f in ("glb", "ply")},

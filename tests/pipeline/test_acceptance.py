@@ -3,9 +3,16 @@ each reason named."""
 
 from __future__ import annotations
 
-import pytest
+import json
+from pathlib import Path
 
-from miner_core.pipeline.mining import rejection_reason
+import numpy as np
+import pytest
+import trimesh
+
+from miner_core.io.meshes import save_mesh
+from miner_core.pipeline.mining import rejection_reason, shape_record
+from miner_core.recon.report import ClusterReport, ClusterScore, ImageScore, InitReport, Timings
 
 
 def test_a_shape_within_both_limits_is_accepted() -> None:
@@ -38,3 +45,28 @@ def test_a_lopsided_shape_of_low_loss_is_rejected_with_its_asymmetry() -> None:
     )
     assert rejection_reason(0.08, 0.0, mirror_asymmetry=0.5, **kw) == "reprojection loss 0.08 above 0.0677"
     assert rejection_reason(0.01, 0.0, mirror_asymmetry=None, **kw) is None  # not measured: not a reason
+
+
+@pytest.mark.parametrize(("source", "accepted"), [("copart", False), ("points", True), ("cameras", True)])
+def test_only_co_part_cameras_are_held_to_the_symmetry_check(tmp_path: Path, source: str, accepted: bool) -> None:
+    """Point tracks and given cameras come from the object's own points: their shapes keep the figure but
+    are not rejected for it (a real object is only nearly symmetric)."""
+    mesh = trimesh.creation.box(extents=(1.0, 0.5, 0.3))
+    save_mesh(mesh, tmp_path / "mesh.ply")
+    cam = {"file": "a", "R": np.eye(3).tolist(), "t": [0.0, 0.0, 3.0], "K": np.eye(3).tolist()}
+    (tmp_path / "cameras.json").write_text(json.dumps({"images": [cam]}))
+    report = ClusterReport(
+        images=[ImageScore(file="a", reprojection_loss=0.01, one_minus_iou=0.1)],
+        cluster=ClusterScore(
+            reprojection_loss=0.01, one_minus_iou=0.1, mesh_level=0.5, faces=12, mirror_asymmetry=0.03
+        ),
+        init=InitReport(source=source),
+        timings_s=Timings(init=0.0, optimise=0.0, mesh_and_score=0.0),
+        working_size=(64, 64),
+        image_size=(64, 64),
+        device="cpu",
+        settings={"backend": "grid"},
+    )
+    rec = shape_record(tmp_path, report, {"a": "0" * 64}, accept_max_loss=0.0677, accept_max_asymmetry=0.02)
+    assert rec.accepted is accepted and rec.mirror_asymmetry == 0.03
+    assert (rec.rejected_reason or "").startswith("not mirror-symmetric") is not accepted
