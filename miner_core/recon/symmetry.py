@@ -1,5 +1,5 @@
-"""Mirror symmetry of a mined shape about a vertical plane: a check on the cameras that the silhouettes
-cannot make.
+"""Mirror symmetry of a mined shape about its best mirror plane (vertical when its cameras are level): a
+check on the cameras that the silhouettes cannot make.
 
 Beyond the paper. On the synthetic worlds wrong cameras carve shapes that fit every silhouette as well as
 the true cameras' shape does, and the reprojection loss cannot tell them apart (``docs/method.md``, the
@@ -8,10 +8,11 @@ world: chairs, tables, stools, sofas, shelves, lamps, mugs), and a shape carved 
 that symmetry, while one carved by cameras tens of degrees off seldom does: on worlds 601 and 602 (rung 4 of
 the ladder, 96 and 128 px) the 10 reconstructions of asymmetry at most 0.0208 average F1@0.05 0.69 (9 of them
 at least 0.5), the other 14 average 0.49, at the same reprojection losses
-(``benchmarks/profiles/mirror-filter.md``).
+(``benchmarks/profiles/mirror-filter.md``). The filter holds only the shapes whose cameras came from co-part
+keypoints to it (:func:`miner_core.pipeline.mining.shape_record`).
 
-The asymmetry of a point set ``P`` (N, 3) about the plane through its centroid ``c`` with horizontal unit
-normal ``n`` is the mean of the two directed mean nearest-neighbour distances between ``P`` and its mirror
+The asymmetry of a point set ``P`` (N, 3) about the plane through its centroid ``c`` with unit normal ``n``
+is the mean of the two directed mean nearest-neighbour distances between ``P`` and its mirror
 image ``P - 2 ((P - c) . n) n``, over the diagonal of ``P``'s bounding box (unitless; 0 for a point set
 that the mirror maps onto itself). :func:`point_asymmetry` takes the least over the plane's azimuth about
 the up direction: a grid of ``step_deg`` and a bounded scalar refinement around the grid's best. Without an up
