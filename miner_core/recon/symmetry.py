@@ -15,7 +15,8 @@ The asymmetry of a point set ``P`` (N, 3) about the plane through its centroid `
 is the mean of the two directed mean nearest-neighbour distances between ``P`` and its mirror
 image ``P - 2 ((P - c) . n) n``, over the diagonal of ``P``'s bounding box (unitless; 0 for a point set
 that the mirror maps onto itself). :func:`point_asymmetry` takes the least over the plane's azimuth about
-the up direction: a grid of ``step_deg`` and a bounded scalar refinement around the grid's best. Without an up
+the up direction: a grid of ``step_deg`` on 1500 of the points, its three best angles on all of them and a
+bounded scalar refinement around the best. Without an up
 direction (cameras that are not level, such as rolled photographs, do not give one: :func:`cameras_up`) it takes
 the least over every plane through the centroid: 300 normals of a hemisphere on 1500 of the points, then a
 Nelder-Mead refinement of the best three on all of them. (The middlebury dino's hull from its calibrated
@@ -88,11 +89,14 @@ def cameras_up(R: F64) -> F64 | None:
 
 
 def _asymmetry_cost(P: F64, c: F64, diag: float) -> Callable[[F64], float]:
+    """The module docstring's figure of ``P`` about the plane through ``c`` with unit normal ``n``. The two
+    directed distances are equal: the mirror ``M`` is an isometry and its own inverse, so ``P``'s nearest
+    neighbour in ``M P`` is as far from it as ``M p`` is from its nearest neighbour in ``P``; one tree query
+    gives both."""
     tree = cKDTree(P)
 
     def cost(n: F64) -> float:
-        Q = reflect(P, c, n)
-        return float((tree.query(Q)[0].mean() + cKDTree(Q).query(P)[0].mean()) / 2 / diag)
+        return float(tree.query(reflect(P, c, n))[0].mean() / diag)
 
     return cost
 
@@ -115,7 +119,7 @@ def any_plane_asymmetry(points: F64, coarse_points: int = 1500, seed: int = 0) -
     """The least asymmetry of ``points`` (N, 3) over every mirror plane through their centroid (the module
     docstring's search without an up direction)."""
     P, c, diag = _checked(points)
-    sub = P[np.random.default_rng(seed).choice(len(P), min(coarse_points, len(P)), replace=False)]
+    sub = _subset(P, coarse_points, seed)
     coarse = _asymmetry_cost(sub, sub.mean(axis=0), float(np.linalg.norm(sub.max(axis=0) - sub.min(axis=0))))
     normals = sphere_directions(600)
     normals = normals[normals[:, 2] >= 0]  # a plane's normal and its opposite are one plane
@@ -133,7 +137,12 @@ def any_plane_asymmetry(points: F64, coarse_points: int = 1500, seed: int = 0) -
     return MirrorSymmetry(asymmetry=best[0], normal=best[1], point=c, azimuth_deg=None)
 
 
-def point_asymmetry(points: F64, up: F64 | None, step_deg: float = 3.0) -> MirrorSymmetry:
+def _subset(P: F64, n: int, seed: int = 0) -> F64:
+    """``n`` of the points ``P`` drawn without replacement (all of them when there are fewer)."""
+    return P if len(P) <= n else P[np.random.default_rng(seed).choice(len(P), n, replace=False)]
+
+
+def point_asymmetry(points: F64, up: F64 | None, step_deg: float = 3.0, coarse_points: int = 1500) -> MirrorSymmetry:
     """The least asymmetry of ``points`` (N, 3) over vertical mirror planes through their centroid (see the
     module docstring); ``up`` (3,) is the shape's up direction (any length), None to search every plane
     (:func:`any_plane_asymmetry`)."""
@@ -142,6 +151,8 @@ def point_asymmetry(points: F64, up: F64 | None, step_deg: float = 3.0) -> Mirro
     P, c, diag = _checked(points)
     a, b = horizontal_basis(up)
     plane_cost = _asymmetry_cost(P, c, diag)
+    sub = _subset(P, coarse_points)
+    coarse_cost = _asymmetry_cost(sub, c, diag)
 
     def normal(phi: float) -> F64:
         return np.asarray(np.cos(phi) * a + np.sin(phi) * b)
@@ -151,10 +162,12 @@ def point_asymmetry(points: F64, up: F64 | None, step_deg: float = 3.0) -> Mirro
 
     step = np.radians(step_deg)
     grid = np.arange(0.0, np.pi, step)
-    costs = [cost(float(p)) for p in grid]
-    best = float(grid[int(np.argmin(costs))])
+    # the grid on a subset of the points (a fifth of the time), its three best angles, the refinement and the
+    # figure on all of them
+    top = grid[np.argsort([coarse_cost(normal(float(p))) for p in grid])[:3]]
+    at_best, best = min((cost(float(p)), float(p)) for p in top)
     ref = minimize_scalar(cost, bounds=(best - step, best + step), method="bounded", options={"xatol": 1e-7})
-    phi, value = (float(ref.x), float(ref.fun)) if ref.fun < min(costs) else (best, float(min(costs)))
+    phi, value = (float(ref.x), float(ref.fun)) if ref.fun < at_best else (best, at_best)
     phi %= np.pi
     return MirrorSymmetry(asymmetry=value, normal=normal(phi), point=c, azimuth_deg=float(np.degrees(phi)))
 
