@@ -22,6 +22,7 @@ import json
 import multiprocessing as mp
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -73,29 +74,35 @@ def anneal(masks: list[np.ndarray], start: list[Camera], tol: int, rng: np.rando
     return best[1]
 
 
+def true_clusters(seed: int, size: int) -> Iterator[tuple[Any, list[Camera], list[np.ndarray]]]:
+    """Each true cluster of the ladder-configured world ``seed`` at ``size`` px: its instance, true cameras and
+    the world's masks (the world lives in a temporary folder while the generator runs)."""
+    with tempfile.TemporaryDirectory() as tmp_name:
+        scene = ladder_world(Path(tmp_name) / "w", seed, size)
+        for inst in scene.truth.instances:
+            ims = scene.images_of(inst.id)
+            truth = [scene.camera(i) for i in ims]
+            yield inst, truth, [read_mask(scene.root / "masks" / f"{Path(i.file).stem}.png") for i in ims]
+
+
 def world_rows(seed: int) -> list[dict[str, Any]]:
     torch.set_num_threads(1)
     rng = np.random.default_rng(0)
     rows = []
-    with tempfile.TemporaryDirectory() as tmp_name:
-        scene = ladder_world(Path(tmp_name) / "w", seed, SIZE)
-        for inst in scene.truth.instances:
-            t0 = time.perf_counter()
-            ims = scene.images_of(inst.id)
-            truth = [scene.camera(i) for i in ims]
-            masks = [read_mask(scene.root / "masks" / f"{Path(i.file).stem}.png") for i in ims]
-            row: dict[str, Any] = {"seed": seed, "instance": inst.id, "family": inst.family, "views": len(ims)}
-            for name, tol in (("tolerance 3 %", carving_tolerance_px(masks, 0.03)), ("tolerance 1 px", 1)):
+    for inst, truth, masks in true_clusters(seed, SIZE):
+        t0 = time.perf_counter()
+        row: dict[str, Any] = {"seed": seed, "instance": inst.id, "family": inst.family, "views": len(truth)}
+        for name, tol in (("tolerance 3 %", carving_tolerance_px(masks, 0.03)), ("tolerance 1 px", 1)):
 
-                def scored(cams: list[Camera], tol: int = tol, masks: Any = masks, truth: Any = truth) -> list[float]:
-                    c = SilhouetteCoherence(masks, cams, tolerance_px=tol).score()
-                    return [round(c, 4), rotation_error(cams, truth)]
+            def scored(cams: list[Camera], tol: int = tol, masks: Any = masks, truth: Any = truth) -> list[float]:
+                c = SilhouetteCoherence(masks, cams, tolerance_px=tol).score()
+                return [round(c, 4), rotation_error(cams, truth)]
 
-                found = grid_ascent(masks, anneal(masks, random_start(truth, rng), tol, rng), tol)
-                row[name] = {"px": tol, "truth": scored(truth)[0], "found": scored(found)}
-            row["seconds"] = round(time.perf_counter() - t0, 1)
-            print(row, flush=True)
-            rows.append(row)
+            found = grid_ascent(masks, anneal(masks, random_start(truth, rng), tol, rng), tol)
+            row[name] = {"px": tol, "truth": scored(truth)[0], "found": scored(found)}
+        row["seconds"] = round(time.perf_counter() - t0, 1)
+        print(row, flush=True)
+        rows.append(row)
     return rows
 
 

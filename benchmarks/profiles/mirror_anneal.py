@@ -22,21 +22,18 @@ Run: ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/profiles/mirror_anneal.py``
 
 import json
 import multiprocessing as mp
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-from coherence_anneal import STEPS, TEMPERATURE, turned
+from coherence_anneal import STEPS, TEMPERATURE, true_clusters, turned
 from silhouette_search import SEARCH_RESOLUTION, random_start, rotation_error
 
 from miner_core.bench.common import machine_info
-from miner_core.bench.ladder import ladder_world
 from miner_core.geometry.cameras import Camera
 from miner_core.geometry.upright import estimate_up, upright_rotation
-from miner_core.io.images import read_mask
 from miner_core.recon.coherence import SilhouetteCoherence, carving_tolerance_px
 
 SEEDS = (601, 602)
@@ -131,32 +128,27 @@ def world_rows(seed: int) -> list[dict[str, Any]]:
     torch.set_num_threads(1)
     rng = np.random.default_rng(0)
     rows = []
-    with tempfile.TemporaryDirectory() as tmp_name:
-        scene = ladder_world(Path(tmp_name) / "w", seed, SIZE)
-        for inst in scene.truth.instances:
-            t0 = time.perf_counter()
-            ims = scene.images_of(inst.id)
-            truth = [scene.camera(i) for i in ims]
-            masks = [read_mask(scene.root / "masks" / f"{Path(i.file).stem}.png") for i in ims]
-            tol = carving_tolerance_px(masks, 0.03)
-            u = estimate_up(np.stack([c.R for c in truth]))
+    for inst, truth, masks in true_clusters(seed, SIZE):
+        t0 = time.perf_counter()
+        tol = carving_tolerance_px(masks, 0.03)
+        u = estimate_up(np.stack([c.R for c in truth]))
 
-            def mirror_score(cams: list[Camera], phi: float, masks: Any = masks, tol: int = tol, u: Any = u) -> float:
-                return round(MirrorCoherence(masks, cams, u, phi, tol, 48).score(), 4)
+        def mirror_score(cams: list[Camera], phi: float, masks: Any = masks, tol: int = tol, u: Any = u) -> float:
+            return round(MirrorCoherence(masks, cams, u, phi, tol, 48).score(), 4)
 
-            truth_phi = max(np.linspace(0, np.pi, 36, endpoint=False), key=lambda p: mirror_score(truth, float(p)))
-            mirror_truth = [mirrored(c, plane_normal(u, float(truth_phi))) for c in truth]
-            found, phi = anneal(masks, random_start(truth, rng), tol, rng)
-            row: dict[str, Any] = {
-                "seed": seed, "instance": inst.id, "family": inst.family, "views": len(ims), "px": tol,
-                "truth": [mirror_score(truth, float(truth_phi)),
-                          SilhouetteCoherence(masks, truth, tolerance_px=tol).score()],
-                "found": [mirror_score(found, phi), SilhouetteCoherence(masks, found, tolerance_px=tol).score()],
-                "found_error_deg": min(rotation_error(found, truth), rotation_error(found, mirror_truth)),
-                "seconds": round(time.perf_counter() - t0, 1),
-            }  # fmt: skip
-            print(row, flush=True)
-            rows.append(row)
+        truth_phi = max(np.linspace(0, np.pi, 36, endpoint=False), key=lambda p: mirror_score(truth, float(p)))
+        mirror_truth = [mirrored(c, plane_normal(u, float(truth_phi))) for c in truth]
+        found, phi = anneal(masks, random_start(truth, rng), tol, rng)
+        row: dict[str, Any] = {
+            "seed": seed, "instance": inst.id, "family": inst.family, "views": len(truth), "px": tol,
+            "truth": [mirror_score(truth, float(truth_phi)),
+                      SilhouetteCoherence(masks, truth, tolerance_px=tol).score()],
+            "found": [mirror_score(found, phi), SilhouetteCoherence(masks, found, tolerance_px=tol).score()],
+            "found_error_deg": min(rotation_error(found, truth), rotation_error(found, mirror_truth)),
+            "seconds": round(time.perf_counter() - t0, 1),
+        }  # fmt: skip
+        print(row, flush=True)
+        rows.append(row)
     return rows
 
 
