@@ -194,7 +194,7 @@ def _mined_rungs(scene: Scene, backbone: str, tmp: Path) -> tuple[dict[int, Rung
     """Rung 5 for every instance (the best-F1 shape among the clusters whose majority it is) and each mined
     cluster's size, purity and the number of instances its images show."""
     from miner_core.evaluation.run_scoring import score_manifest
-    from miner_core.pipeline.mining import export_manifest, mine_sequential
+    from miner_core.pipeline.mining import camera_sources, export_manifest, mine_sequential
     from miner_core.settings import Settings, get_settings
 
     here = get_settings()
@@ -204,6 +204,7 @@ def _mined_rungs(scene: Scene, backbone: str, tmp: Path) -> tuple[dict[int, Rung
     mine_sequential(scene.root / "images", scene.root / "masks", f"ladder-{backbone}", st, min_size=5)
     manifest = export_manifest(st.database_url, st.store_url, f"ladder-{backbone}", tmp / f"manifest-{backbone}.json")
     score = score_manifest(manifest, scene)
+    sources = camera_sources(st.data_dir, f"ladder-{backbone}")
     truth = {Path(im.file).name: im for im in scene.truth.images}
     per: dict[int, Rung] = {}
     clusters = []
@@ -215,7 +216,8 @@ def _mined_rungs(scene: Scene, backbone: str, tmp: Path) -> tuple[dict[int, Rung
                            [_camera(im["pose"], scene.size) for im in posed])  # fmt: skip
         clusters.append({"cluster": c.cluster, "images": c.size, "purity": round(c.purity, 3), "instance": c.instance,
                          "instances_shown": len(shown), "f1": c.f1, "loss": c.reprojection_error,
-                         "mirror_asymmetry": c.mirror_asymmetry, **agree})  # fmt: skip
+                         "mirror_asymmetry": c.mirror_asymmetry, "camera_source": sources.get(c.cluster),
+                         **agree})  # fmt: skip
         if c.instance is None or c.f1 is None or (c.instance in per and per[c.instance]["f1"] >= c.f1):
             continue
         mine = [im for im in ims if im["pose"] is not None and truth[im["file"]].instance == c.instance]
@@ -348,11 +350,13 @@ def filter_figures(
 ) -> dict[str, Any]:
     """The acceptance rule (:func:`~miner_core.pipeline.mining.rejection_reason` at the settings' defaults,
     the symmetry check at ``max_asymmetry``: None the default, infinity off) over the mined ``clusters`` with
-    a shape and a majority instance: how many it accepts, its precision and recall as a detector of good
+    a shape and a majority instance (the check holds those whose ``camera_source`` is ``copart``, as
+    :func:`~miner_core.pipeline.mining.held_asymmetry`; rows without one, from before it was recorded, are
+    taken as co-part): how many it accepts, its precision and recall as a detector of good
     shapes (F1 >= :data:`GOOD_F1`), the mean F1 of the accepted shapes and its ratio to the mean oracle-hull
     F1 of their instances (``oracle``: ``(seed, instance)`` -> F1)."""
     from miner_core.evaluation.run_scoring import detector_scores
-    from miner_core.pipeline.mining import rejection_reason
+    from miner_core.pipeline.mining import held_asymmetry, rejection_reason
     from miner_core.settings import Settings
 
     d = {k: float(Settings.model_fields[k].default) for k in
@@ -361,7 +365,9 @@ def filter_figures(
     scored = [c for c in clusters if c.get("f1") is not None and c.get("loss") is not None
               and c.get("instance") is not None]  # fmt: skip
     acc = np.array([rejection_reason(c["loss"], c.get("views_disagreeing"), d["accept_max_loss"],
-                                     d["accept_max_disagreeing"], c.get("mirror_asymmetry"), limit) is None
+                                     d["accept_max_disagreeing"],
+                                     held_asymmetry(c.get("mirror_asymmetry"), c.get("camera_source", "copart")),
+                                     limit) is None
                     for c in scored], dtype=bool)  # fmt: skip
     f1 = np.array([c["f1"] for c in scored], dtype=float)
     p, r, _ = detector_scores(acc, f1 >= GOOD_F1, 0.5)

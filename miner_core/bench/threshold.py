@@ -19,7 +19,7 @@ import numpy as np
 
 from miner_core.bench.common import peak_rss_mib
 from miner_core.evaluation.run_scoring import accept_scores, choose_accept_threshold, detector_scores, score_manifest
-from miner_core.pipeline.mining import export_manifest, mine_sequential
+from miner_core.pipeline.mining import camera_sources, export_manifest, mine_sequential
 from miner_core.render.figures import plot_error_vs_f1
 from miner_core.settings import Settings
 from miner_core.synthetic.scene import load_scene
@@ -31,7 +31,8 @@ PAPER_THRESHOLD = 0.4
 
 def threshold_rows(seeds: tuple[int, ...], tmp: Path, shapes: int = 8, views: int = 10, size: int = 96,
                    iters: int = 800, backbone: str | None = None) -> list[dict[str, Any]]:  # fmt: skip
-    """One row per mined shape of the worlds of ``seeds``: its loss, F1, cluster size and purity. ``backbone``:
+    """One row per mined shape of the worlds of ``seeds``: its loss, F1, cluster size, purity, mirror asymmetry and
+    camera source (its report's ``init.source``). ``backbone``:
     the settings' default (the models of ``shapeminer models fetch``, from this process's weights folder)."""
     from miner_core.settings import get_settings
 
@@ -47,13 +48,14 @@ def threshold_rows(seeds: tuple[int, ...], tmp: Path, shapes: int = 8, views: in
         mine_sequential(world / "images", world / "masks", f"threshold-{seed}", st, min_size=5, iters=iters)
         manifest = export_manifest(st.database_url, st.store_url, f"threshold-{seed}", tmp / f"manifest_{seed}.json")
         score = score_manifest(manifest, load_scene(world))
+        sources = camera_sources(st.data_dir, f"threshold-{seed}")
         used = next((f["used"] for f in manifest["run"]["fallbacks"] if f.get("component") == "backbone"), st.backbone)
         for c in score.clusters:
             if c.f1 is not None and c.reprojection_error is not None:
                 rows.append({"seed": seed, "cluster": c.cluster, "size": c.size, "purity": round(c.purity, 3),
                              "family": c.family, "reprojection_loss": c.reprojection_error, "f1": c.f1,
                              "views_disagreeing": c.views_disagreeing, "mirror_asymmetry": c.mirror_asymmetry,
-                             "backbone": used})  # fmt: skip
+                             "camera_source": sources.get(c.cluster), "backbone": used})  # fmt: skip
     return rows
 
 
@@ -85,11 +87,14 @@ def _detected(
     rows: list[dict[str, Any]], threshold: float, good_f1: float, beta: float, agree: float, asym: float, tag: str
 ) -> dict[str, Any]:
     """Precision, recall, F-beta and mean F1 of the shapes that :func:`~miner_core.pipeline.mining.rejection_reason`
-    accepts at these limits, as detections of good shapes (F1 >= ``good_f1``), keyed ``<figure>_<tag>``."""
-    from miner_core.pipeline.mining import rejection_reason
+    accepts at these limits, as detections of good shapes (F1 >= ``good_f1``), keyed ``<figure>_<tag>``. The
+    symmetry check holds the rows whose ``camera_source`` is ``copart``
+    (:func:`~miner_core.pipeline.mining.held_asymmetry`; rows from before it was recorded are taken as co-part)."""
+    from miner_core.pipeline.mining import held_asymmetry, rejection_reason
 
     acc = np.array([rejection_reason(r["reprojection_loss"], r["views_disagreeing"], threshold, agree,
-                                     r.get("mirror_asymmetry"), asym) is None for r in rows])  # fmt: skip
+                                     held_asymmetry(r.get("mirror_asymmetry"), r.get("camera_source", "copart")),
+                                     asym) is None for r in rows])  # fmt: skip
     f1 = np.array([r["f1"] for r in rows])
     p, r, f = detector_scores(acc, f1 >= good_f1, beta)
     return {f"precision_{tag}": p, f"recall_{tag}": r, f"f05_{tag}": f,

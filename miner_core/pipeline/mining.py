@@ -252,7 +252,7 @@ def rejection_reason(
         return f"reprojection loss {loss:.4g} above {accept_max_loss:g}"
     if mirror_asymmetry is not None and mirror_asymmetry > accept_max_asymmetry:
         return (
-            f"not mirror-symmetric: asymmetry {mirror_asymmetry:.4f} about its best vertical plane "
+            f"not mirror-symmetric: asymmetry {mirror_asymmetry:.4f} about its best mirror plane "
             f"(at most {accept_max_asymmetry:g}; wrong cameras carve lopsided shapes)"
         )
     if views_disagreeing is not None and views_disagreeing > accept_max_disagreeing:
@@ -261,6 +261,26 @@ def rejection_reason(
             f"(at most {accept_max_disagreeing:.0%})"
         )
     return None
+
+
+def held_asymmetry(mirror_asymmetry: float | None, camera_source: str | None) -> float | None:
+    """The asymmetry :func:`rejection_reason` holds a shape to: its ``mirror_asymmetry`` when its cameras came
+    from co-part keypoints (``camera_source``, its report's ``init.source``), else None. The check guards
+    against the co-part keypoints' wrong cameras, which fit every silhouette; point tracks and given cameras
+    come from the object's own points, and real objects are only nearly symmetric (the middlebury dino mined
+    from its tracks: F1 0.946 against its hull, asymmetry 0.0219)."""
+    return mirror_asymmetry if camera_source == "copart" else None
+
+
+def camera_sources(data_dir: Path, run_name: str) -> dict[int, str]:
+    """Each reconstructed cluster of the run ``run_name`` (its folder under ``data_dir``) -> where its cameras
+    came from (its report's ``init.source``: ``copart``, ``points`` or ``cameras``); a cluster that was not
+    reconstructed has no report and no entry."""
+    clusters = run_names.run_dir(data_dir, run_name) / "clusters"
+    return {
+        int(rep.parent.parent.name): ClusterReport.model_validate_json(rep.read_text()).init.source
+        for rep in sorted(clusters.glob("*/out/report.json"))
+    }
 
 
 def shape_record(
@@ -278,10 +298,7 @@ def shape_record(
         poses.append(PoseRecord(sha_of_stem[e["file"]], e["R"], e["t"], e["K"], loss, miss))
     loss = report.cluster.reprojection_loss
     c = report.cluster
-    # the symmetry check guards against the co-part keypoints' wrong cameras (which fit every silhouette); point
-    # tracks and given cameras come from the object's own points, and real objects are only nearly symmetric (the
-    # middlebury dino mined from its tracks: F1 0.946 against its hull, asymmetry 0.0219)
-    checked = c.mirror_asymmetry if report.init.source == "copart" else None
+    checked = held_asymmetry(c.mirror_asymmetry, report.init.source)
     reason = rejection_reason(loss, c.views_disagreeing, accept_max_loss, accept_max_disagreeing, checked,
                               accept_max_asymmetry)  # fmt: skip
     return ShapeRecord(

@@ -115,6 +115,12 @@ def test_the_filter_figures_count_the_accepted_shapes_by_hand() -> None:
     assert off["accepted"] == 4 and off["precision"] == pytest.approx(0.5) and off["recall"] == pytest.approx(2 / 3)
     ratio = np.mean([0.8, 0.3, 0.6, 0.4]) / np.mean([0.9, 0.8, 0.8, 0.7])
     assert off["accepted_ratio_to_oracle"] == pytest.approx(ratio)
+    # the good lopsided shape, its cameras from point tracks: not held to the check (rows without a source are
+    # taken as co-part, as the benches assumed before it was recorded)
+    clusters[2]["camera_source"], clusters[1]["camera_source"] = "points", "copart"
+    tracks = ladder.filter_figures(clusters, oracle, None)
+    assert tracks["accepted"] == 3 and tracks["precision"] == pytest.approx(2 / 3)
+    assert tracks["recall"] == pytest.approx(2 / 3)
 
 
 def test_the_suite_summarises_each_image_size_apart(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -43,3 +43,8 @@ def test_the_symmetry_check_joins_the_loss_threshold() -> None:
     assert out["precision_with_symmetry"] == pytest.approx(1.0)
     assert out["recall_with_symmetry"] == pytest.approx(2 / 3)
     assert out["mean_f1_accepted_with_symmetry"] == pytest.approx(0.7)
+    # the lopsided shape's cameras from point tracks: not held to the check (rows without a source: co-part)
+    rows[1]["camera_source"] = "points"
+    tracks = _with_symmetry(rows, threshold=0.1, good_f1=0.5, beta=0.5, limit=0.02)
+    assert tracks["precision_with_symmetry"] == pytest.approx(2 / 3)
+    assert tracks["mean_f1_accepted_with_symmetry"] == pytest.approx((0.8 + 0.2 + 0.6) / 3)

@@ -11,7 +11,8 @@ import pytest
 import trimesh
 
 from miner_core.io.meshes import save_mesh
-from miner_core.pipeline.mining import rejection_reason, shape_record
+from miner_core.pipeline.mining import camera_sources, held_asymmetry, rejection_reason, shape_record
+from miner_core.pipeline.run_names import run_dir
 from miner_core.recon.report import ClusterReport, ClusterScore, ImageScore, InitReport, Timings
 
 
@@ -40,7 +41,7 @@ def test_a_lopsided_shape_of_low_loss_is_rejected_with_its_asymmetry() -> None:
     assert rejection_reason(0.01, 0.0, mirror_asymmetry=0.018, **kw) is None  # inclusive
     reason = rejection_reason(0.01, 0.9, mirror_asymmetry=0.0312, **kw)  # named before the agreement
     assert reason == (
-        "not mirror-symmetric: asymmetry 0.0312 about its best vertical plane (at most 0.018; wrong cameras carve "
+        "not mirror-symmetric: asymmetry 0.0312 about its best mirror plane (at most 0.018; wrong cameras carve "
         "lopsided shapes)"
     )
     assert rejection_reason(0.08, 0.0, mirror_asymmetry=0.5, **kw) == "reprojection loss 0.08 above 0.0677"
@@ -55,7 +56,26 @@ def test_only_co_part_cameras_are_held_to_the_symmetry_check(tmp_path: Path, sou
     save_mesh(mesh, tmp_path / "mesh.ply")
     cam = {"file": "a", "R": np.eye(3).tolist(), "t": [0.0, 0.0, 3.0], "K": np.eye(3).tolist()}
     (tmp_path / "cameras.json").write_text(json.dumps({"images": [cam]}))
-    report = ClusterReport(
+    rec = shape_record(tmp_path, _report(source), {"a": "0" * 64}, accept_max_loss=0.0677, accept_max_asymmetry=0.02)
+    assert rec.accepted is accepted and rec.mirror_asymmetry == 0.03
+    assert (rec.rejected_reason or "").startswith("not mirror-symmetric") is not accepted
+    assert held_asymmetry(0.03, source) == (None if accepted else 0.03)
+
+
+def test_the_camera_source_of_each_reconstructed_cluster_is_read_from_its_report(tmp_path: Path) -> None:
+    """The benches learn which shapes the check holds from the run's reports; a cluster that failed (no
+    report) has no entry."""
+    base = run_dir(tmp_path, "r") / "clusters"
+    for cid, source in ((0, "copart"), (2, "points"), (11, "cameras")):
+        (base / f"{cid:03d}" / "out").mkdir(parents=True)
+        (base / f"{cid:03d}" / "out" / "report.json").write_text(json.dumps(_report(source).to_json()))
+    (base / "001" / "images").mkdir(parents=True)  # not reconstructed
+    assert camera_sources(tmp_path, "r") == {0: "copart", 2: "points", 11: "cameras"}
+
+
+def _report(source: str) -> ClusterReport:
+    """A one-image report of asymmetry 0.03 whose cameras came from ``source``."""
+    return ClusterReport(
         images=[ImageScore(file="a", reprojection_loss=0.01, one_minus_iou=0.1)],
         cluster=ClusterScore(
             reprojection_loss=0.01, one_minus_iou=0.1, mesh_level=0.5, faces=12, mirror_asymmetry=0.03
@@ -67,6 +87,3 @@ def test_only_co_part_cameras_are_held_to_the_symmetry_check(tmp_path: Path, sou
         device="cpu",
         settings={"backend": "grid"},
     )
-    rec = shape_record(tmp_path, report, {"a": "0" * 64}, accept_max_loss=0.0677, accept_max_asymmetry=0.02)
-    assert rec.accepted is accepted and rec.mirror_asymmetry == 0.03
-    assert (rec.rejected_reason or "").startswith("not mirror-symmetric") is not accepted
