@@ -133,11 +133,13 @@ def demo(
                   {True: "yes", False: "no", None: "-"}[c.accepted],
                   f"{c.f1:.3f}" if c.f1 is not None else "-")  # fmt: skip
     console.print(t)
-    acc = sc.accepted_f1
+    acc, every = sc.accepted_f1, sc.shape_f1
+    accepted = f"{len(acc)}, mean F1@0.05 {np.mean(acc):.3f}" if acc else "none"
+    scored = f"; all {len(every)} shapes: mean F1@0.05 {np.mean(every):.3f}" if every else ""
     console.print(
         f"clustering: NMI {sc.nmi:.3f}, ARI {sc.ari:.3f}, purity {sc.purity:.3f}; {sc.clustered} of "
         f"{sc.object_images} object images clustered, {sc.instances} true instances. Accepted shapes: "
-        f"{len(acc)}, mean F1@0.05 {np.mean(acc) if acc else float('nan'):.3f}."
+        f"{accepted}{scored}."
     )
     backbone_fb = [f for f in manifest["run"]["fallbacks"] if f.get("component") == "backbone"]
     if backbone_fb or st.backbone == "silhouette":

@@ -69,6 +69,11 @@ class RunScore:
         """F1 of every accepted shape."""
         return [c.f1 for c in self.clusters if c.accepted and c.f1 is not None]
 
+    @property
+    def shape_f1(self) -> list[float]:
+        """F1 of every scored shape, accepted or not."""
+        return [c.f1 for c in self.clusters if c.f1 is not None]
+
     def to_json(self) -> dict[str, Any]:
         acc = self.accepted_f1
         return {
@@ -81,6 +86,7 @@ class RunScore:
             "shapes": sum(c.shape_id is not None for c in self.clusters),
             "accepted": len(acc),
             "mean_f1_accepted": float(np.mean(acc)) if acc else None,
+            "mean_f1_all": float(np.mean(self.shape_f1)) if self.shape_f1 else None,
             "clusters": [asdict(c) for c in self.clusters],
         }
 

@@ -7,6 +7,7 @@ import json
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import pytest
 from PIL import Image
 
@@ -54,6 +55,11 @@ def test_demo_small(tmp_path: Path, prefect_home: Callable[[Path], Path]) -> Non
         rule = rejection_reason(c["reprojection_error"], c["views_disagreeing"], summary["accept_max_loss"], 1.0,
                                 c["mirror_asymmetry"], summary["accept_max_asymmetry"])  # fmt: skip
         assert c["mirror_asymmetry"] is not None and c["accepted"] == (rule is None)
+    # the printed line: the accepted shapes' mean F1 (or none) and every scored shape's
+    acc = [c["f1"] for c in shapes if c["accepted"]]
+    assert summary["mean_f1_all"] == pytest.approx(np.mean([c["f1"] for c in shapes]), abs=1e-12)
+    line = f"Accepted shapes: {len(acc)}, mean F1@0.05 {np.mean(acc):.3f}" if acc else "Accepted shapes: none"
+    assert f"{line}; all {len(shapes)} shapes: mean F1@0.05 {summary['mean_f1_all']:.3f}." in out_text
     for name, rows in (("clusters.png", len(manifest["clusters"])), ("turntables.png", len(shapes))):
         img = Image.open(out / name)
         assert img.format == "PNG" and img.height >= rows * 64, name
