@@ -5,7 +5,8 @@ held-out worlds (seeds 501 and 502, which nothing was chosen on) at 96 and 128 p
 pipeline (rung 5 of the ladder: :func:`~miner_core.bench.ladder._mined_rungs`, the default DINOv2-initialised
 backbone, the world's masks), and every mined cluster with a shape and a majority instance is scored by
 :func:`~miner_core.bench.ladder.filter_figures` at the settings' defaults: the loss alone, then joined by the
-symmetry check: how many shapes are accepted, the precision and recall as a detector of shapes with F1 >= 0.5,
+symmetry check (for the clusters whose cameras came from co-part keypoints, as the mining run's rule): how
+many shapes are accepted, the precision and recall as a detector of shapes with F1 >= 0.5,
 the mean F1 of the accepted shapes and its ratio to the oracle hull's F1 of their instances (rung 1: the
 visual hull from the true cameras and the views without an occluder). The full ladder
 (``shapeminer bench --suite ladder``; 50 minutes on 2 AMD EPYC cores before the check) reports the same
@@ -97,14 +98,14 @@ def write(out: dict[str, Any]) -> None:
                          f"{f(v['recall'])} | {f(v['mean_f1_accepted'])} | "
                          f"{f(v['accepted_ratio_to_oracle'])} |")  # fmt: skip
     lines += ["", "Every mined cluster with a shape (F1 against its majority instance):", "",
-              "| world | px | cluster | images | purity | instances shown | F1 | loss | asymmetry |",
-              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+              "| world | px | cluster | images | purity | instances shown | F1 | loss | asymmetry | cameras from |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
     for c in out["clusters"]:
         if c.get("f1") is None:
             continue
         lines.append(f"| {c['seed']} | {c['px']} | {c['cluster']} | {c['images']} | {c['purity']} | "
                      f"{c['instances_shown']} | {c['f1']:.3f} | {c['loss']:.4f} | "
-                     f"{c['mirror_asymmetry']:.4f} |")  # fmt: skip
+                     f"{c['mirror_asymmetry']:.4f} | {c.get('camera_source', '(not recorded)')} |")  # fmt: skip
     Path(f"{OUT}.md").write_text("\n".join(lines) + "\n")
 
 
