@@ -18,7 +18,6 @@ One torch thread per process, two processes. Writes ``benchmarks/profiles/candid
 import json
 import multiprocessing as mp
 import sys
-import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -26,10 +25,11 @@ from typing import Any
 
 import numpy as np
 import torch
+from mirror_filter import true_cluster_folders
 
 import miner_core.recon.cluster_reconstruction as cr
 from miner_core.bench.common import machine_info
-from miner_core.bench.ladder import _cluster_folder, _rotation_error, _scored, ladder_world
+from miner_core.bench.ladder import _rotation_error, _scored
 from miner_core.features.backbones import resolve_backbone
 from miner_core.io.meshes import load_mesh
 from miner_core.recon.candidates import reconstruct_best
@@ -78,24 +78,20 @@ def world_rows(job: tuple[int, int]) -> list[dict[str, Any]]:
     cr.search_poses = _search  # the profile's search: every start to the end, each scored
     bb = resolve_backbone("silhouette", None, get_settings().weights_dir, "cpu", strict=True).backbone
     rows = []
-    with tempfile.TemporaryDirectory() as tmp_name:
-        tmp = Path(tmp_name)
-        scene = ladder_world(tmp / "w", seed, size)
-        for inst in scene.truth.instances:
-            ims = scene.images_of(inst.id)
-            images = _cluster_folder(scene, [Path(i.file).name for i in ims], tmp / f"c-{inst.id}")
-            _CTX.update(gt=load_mesh(scene.path(inst.mesh)), truth={Path(i.file).stem: scene.camera(i) for i in ims})
-            row: dict[str, Any] = {"seed": seed, "px": size, "instance": inst.id, "family": inst.family}
-            t0 = time.perf_counter()
-            try:
-                cr.reconstruct_cluster(images, images.parent / "out", cr.ReconConfig(), backbone=bb)
-            except _Recorded:
-                row["runs"] = _CTX.pop("runs")
-            except Exception as e:  # too few keypoints: recorded
-                row["error"] = str(e)[:120]
-            row["seconds"] = round(time.perf_counter() - t0, 1)
-            print(json.dumps(row), flush=True)
-            rows.append(row)
+    for scene, inst, images in true_cluster_folders(seed, size):
+        ims = scene.images_of(inst.id)
+        _CTX.update(gt=load_mesh(scene.path(inst.mesh)), truth={Path(i.file).stem: scene.camera(i) for i in ims})
+        row: dict[str, Any] = {"seed": seed, "px": size, "instance": inst.id, "family": inst.family}
+        t0 = time.perf_counter()
+        try:
+            cr.reconstruct_cluster(images, images.parent / "out", cr.ReconConfig(), backbone=bb)
+        except _Recorded:
+            row["runs"] = _CTX.pop("runs")
+        except Exception as e:  # too few keypoints: recorded
+            row["error"] = str(e)[:120]
+        row["seconds"] = round(time.perf_counter() - t0, 1)
+        print(json.dumps(row), flush=True)
+        rows.append(row)
     return rows
 
 

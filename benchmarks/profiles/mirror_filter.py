@@ -21,6 +21,7 @@ import multiprocessing as mp
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -36,10 +37,23 @@ from miner_core.recon.cluster_reconstruction import reconstruct_cluster
 from miner_core.recon.optimize import ReconConfig
 from miner_core.recon.symmetry import mirror_asymmetry
 from miner_core.settings import Settings, get_settings
+from miner_core.synthetic.scene import Scene
 
 JOBS = ((601, 96), (602, 96), (601, 128), (602, 128))
 GOOD_F1 = 0.5
 OUT = Path("benchmarks/profiles/mirror-filter")
+
+
+def true_cluster_folders(seed: int, size: int) -> Iterator[tuple[Scene, Any, Path]]:
+    """The ladder's world ``seed`` at ``size`` px (in a temporary folder, gone after the last): each true
+    cluster as ``(scene, instance, images)``, ``images`` a folder linking its images (masks beside it), as rung 4
+    of the ladder reconstructs it."""
+    with tempfile.TemporaryDirectory() as tmp_name:
+        tmp = Path(tmp_name)
+        scene = ladder_world(tmp / "w", seed, size)
+        for inst in scene.truth.instances:
+            ims = scene.images_of(inst.id)
+            yield scene, inst, _cluster_folder(scene, [Path(i.file).name for i in ims], tmp / f"c-{inst.id}")
 
 
 def world_rows(job: tuple[int, int]) -> list[dict[str, Any]]:
@@ -47,25 +61,20 @@ def world_rows(job: tuple[int, int]) -> list[dict[str, Any]]:
     torch.set_num_threads(1)
     bb = resolve_backbone("silhouette", None, get_settings().weights_dir, "cpu", strict=True).backbone
     rows = []
-    with tempfile.TemporaryDirectory() as tmp_name:
-        tmp = Path(tmp_name)
-        scene = ladder_world(tmp / "w", seed, size)
-        for inst in scene.truth.instances:
-            ims = scene.images_of(inst.id)
-            images = _cluster_folder(scene, [Path(i.file).name for i in ims], tmp / f"c-{inst.id}")
-            row: dict[str, Any] = {"seed": seed, "px": size, "instance": inst.id, "family": inst.family}
-            gt = load_mesh(scene.path(inst.mesh))
-            row["truth_asymmetry"] = round(mirror_asymmetry(gt, np.array([0.0, 1.0, 0.0])).asymmetry, 4)
-            try:
-                out = reconstruct_cluster(images, images.parent / "out", ReconConfig(), backbone=bb)
-            except Exception as e:  # too few keypoints: recorded
-                row["error"] = str(e)[:120]
-            else:
-                c = out.report.cluster
-                row.update(f1=round(float(_scored(load_mesh(out.mesh_ply), gt)["f1"]), 4),
-                           loss=round(c.reprojection_loss, 4), asymmetry=c.mirror_asymmetry)  # fmt: skip
-            print(row, flush=True)
-            rows.append(row)
+    for scene, inst, images in true_cluster_folders(seed, size):
+        row: dict[str, Any] = {"seed": seed, "px": size, "instance": inst.id, "family": inst.family}
+        gt = load_mesh(scene.path(inst.mesh))
+        row["truth_asymmetry"] = round(mirror_asymmetry(gt, np.array([0.0, 1.0, 0.0])).asymmetry, 4)
+        try:
+            out = reconstruct_cluster(images, images.parent / "out", ReconConfig(), backbone=bb)
+        except Exception as e:  # too few keypoints: recorded
+            row["error"] = str(e)[:120]
+        else:
+            c = out.report.cluster
+            row.update(f1=round(float(_scored(load_mesh(out.mesh_ply), gt)["f1"]), 4),
+                       loss=round(c.reprojection_loss, 4), asymmetry=c.mirror_asymmetry)  # fmt: skip
+        print(row, flush=True)
+        rows.append(row)
     return rows
 
 
