@@ -91,7 +91,8 @@ def search_inputs(scene: Scene, inst: Any) -> dict[str, Any]:
     pts = kp.points[keep]
     good_pts = np.isfinite(pts).all(2).sum(0) >= 2
     W, vis = measurement_matrix(pts[:, good_pts])
-    out: dict[str, Any] = {"keep": keep, "good_pts": good_pts, "W": W, "visibility": float(vis.mean()),
+    seen = float(vis.mean()) if vis.size else 0.0  # no view keeps 3 keypoints: the factorization below says so
+    out: dict[str, Any] = {"keep": keep, "good_pts": good_pts, "W": W, "visibility": seen,
                            "keypoints": kp, "gt": load_mesh(scene.path(inst.mesh)), "fact": None}  # fmt: skip
     try:
         fact = rigid_factorization(W, vis)
