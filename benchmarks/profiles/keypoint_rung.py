@@ -29,13 +29,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from miner_core.bench.common import geometry_world, machine_info, search_inputs
+from miner_core.bench.common import geometry_world, machine_info, search_inputs, write_profile
 from miner_core.bench.ladder import LADDER_SEEDS, LADDER_SIZES, ladder_world
 from miner_core.geometry.cameras import Camera
 from miner_core.metrics.cameras import rotation_errors
 from miner_core.recon.coherence import select_poses
 
-OUT = Path("benchmarks/profiles")
 torch.set_num_threads(2)
 
 
@@ -132,17 +131,12 @@ def main() -> None:
             "geometry world 101": [r for r in rows if r["world"] == "101"]}  # fmt: skip
     summaries = {k: summary(v) for k, v in sets.items()}
     res = {"machine": machine_info(), "seconds": round(time.time() - t0), "summary": summaries, "rows": rows}
-    (OUT / "keypoint-rung.json").write_text(json.dumps(res, indent=1))
-    m = res["machine"]
-    md = ["# Rung 3 of the ladder: where cameras from corrupted oracle keypoints go wrong (issue 16)", "",
-          f"{time.strftime('%Y-%m-%d')} on {m['cpu']} ({m['cpus']} CPUs), torch {m['torch']}, no GPU, "
-          f"{res['seconds']} s. Command: `.venv/bin/python benchmarks/profiles/keypoint_rung.py` (method in its "
-          "docstring; no bundle adjustment). Rotation errors are medians over a shape's kept views, in degrees.", "",
-          "| set | figure | value |", "| --- | --- | --- |"]  # fmt: skip
+    body = ["| set | figure | value |", "| --- | --- | --- |"]
     for name, s in summaries.items():
-        md += [f"| {name} | {k} | {v} |" for k, v in s.items()]
-    md += ["", *table(rows), ""]
-    (OUT / "keypoint-rung.md").write_text("\n".join(md))
+        body += [f"| {name} | {k} | {v} |" for k, v in s.items()]
+    write_profile("keypoint-rung", res, "Rung 3 of the ladder: where cameras from corrupted oracle keypoints go wrong "
+                  "(issue 16)", "method in its docstring; no bundle adjustment. Rotation errors are medians over a "
+                  "shape's kept views, in degrees", [*body, "", *table(rows)])  # fmt: skip
     print(json.dumps(summaries, indent=1))
 
 

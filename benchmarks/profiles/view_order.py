@@ -37,7 +37,7 @@ import torch
 from keypoint_consistency import copart_start  # the sibling profile: run from this folder's scripts
 from scipy.stats import spearmanr
 
-from miner_core.bench.common import machine_info
+from miner_core.bench.common import machine_info, write_profile
 from miner_core.bench.ladder import LADDER_BACKBONES, ladder_world
 from miner_core.evaluation.oracle import visual_hull
 from miner_core.features.backbones import resolve_backbone
@@ -50,7 +50,6 @@ from miner_core.settings import get_settings
 SEEDS = (601, 602)
 SIZE = 96
 MID_ELEVATION = 27.5  # the middle of SynthConfig.elevation_deg (5, 50)
-OUT = Path("benchmarks/profiles")
 torch.set_num_threads(2)
 
 
@@ -168,13 +167,7 @@ def main() -> None:
                            ("true_median_deg", "true pair angle, median of the medians (deg)")):  # fmt: skip
             summary[f"{name}: {label}"] = round(float(np.median([o[key] for o in ok])), 3)
     res = {"machine": machine_info(), "seconds": round(time.time() - t0), "summary": summary, "rows": rows}
-    (OUT / "view-order.json").write_text(json.dumps(res, indent=1))
-    m = res["machine"]
-    md = ["# What the co-part starts and the silhouettes know of the views' arrangement (issue 16)", "",
-          f"{time.strftime('%Y-%m-%d')} on {m['cpu']} ({m['cpus']} CPUs), torch {m['torch']}, no GPU, "
-          f"{res['seconds']} s. Command: `.venv/bin/python benchmarks/profiles/view_order.py` (method in its "
-          f"docstring; worlds {SEEDS[0]} and {SEEDS[1]} at {SIZE} px).", "", "| figure | value |", "| --- | --- |",
-          *[f"| {k} | {v} |" for k, v in summary.items()], "",
+    md = ["| figure | value |", "| --- | --- |", *[f"| {k} | {v} |" for k, v in summary.items()], "",
           "| world | cluster | hull F1: truth / true azimuth, mid elevation / folded / seriation path / circle / "
           "random; path rank vs folded truth | " + " | ".join(f"{n}: Spearman (pair angle medians: true, start)"
                                                               for n in bbs) + " |",
@@ -189,7 +182,9 @@ def main() -> None:
             cells.append(k["error"] if "error" in k else
                          f"{k['spearman']} ({k['true_median_deg']}, {k['start_median_deg']} deg)")  # fmt: skip
         md.append(f"| {r['world']} | {r['instance']} {r['family']} | " + " | ".join(cells) + " |")
-    (OUT / "view-order.md").write_text("\n".join(md) + "\n")
+    title = "What the co-part starts and the silhouettes know of the views' arrangement (issue 16)"
+    write_profile("view-order", res, title, f"method in its docstring; worlds {SEEDS[0]} and {SEEDS[1]} at {SIZE} px",
+                  md)  # fmt: skip
     print(json.dumps(summary, indent=1))
 
 

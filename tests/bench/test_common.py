@@ -1,11 +1,15 @@
-"""miner_core.bench.common: the geometry bench's keypoint start on a shape with too few parts for it."""
+"""miner_core.bench.common: the geometry bench's keypoint start on a shape with too few parts for it, and a
+profile's files."""
 
 from __future__ import annotations
 
+import json
 import warnings
 from pathlib import Path
 
-from miner_core.bench.common import search_inputs
+import pytest
+
+from miner_core.bench.common import search_inputs, write_profile
 from miner_core.synthetic.scene import load_scene
 from miner_core.synthetic.world import SynthConfig, generate_world
 
@@ -20,3 +24,17 @@ def test_a_mug_keeps_no_view_and_the_start_says_why_without_a_warning(tmp_path: 
         inp = search_inputs(scene, inst)
     assert inp["keep"] == [] and inp["visibility"] == 0.0 and inp["fact"] is None
     assert "rigid factorization needs at least 3" in inp["error"]
+
+
+def test_a_profile_is_written_as_json_and_markdown_with_its_machine_and_command(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "benchmarks" / "profiles").mkdir(parents=True)
+    res = {"machine": {"cpu": "Test CPU", "cpus": 2, "torch": "2.13.0+cpu", "gpu": None}, "seconds": 7, "rows": [1]}
+    md = write_profile("view-order", res, "A title", "how to read it", ["| a |", "| --- |", "| 1 |"])
+    assert json.loads((tmp_path / "benchmarks/profiles/view-order.json").read_text()) == res
+    lines = md.read_text().splitlines()
+    assert md == Path("benchmarks/profiles/view-order.md") and lines[0] == "# A title" and lines[-1] == "| 1 |"
+    assert "on Test CPU (2 CPUs), torch 2.13.0+cpu, GPU: none, 7 s." in lines[2]
+    assert "Command: `.venv/bin/python benchmarks/profiles/view_order.py` (how to read it)." in lines[2]
