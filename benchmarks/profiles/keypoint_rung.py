@@ -30,17 +30,11 @@ import numpy as np
 import torch
 
 from miner_core.bench.common import geometry_world, machine_info, search_inputs, write_profile
-from miner_core.bench.ladder import LADDER_SEEDS, LADDER_SIZES, ladder_world
-from miner_core.geometry.cameras import Camera
+from miner_core.bench.ladder import LADDER_SEEDS, LADDER_SIZES, _rotation_error, ladder_world
 from miner_core.metrics.cameras import rotation_errors
 from miner_core.recon.coherence import select_poses
 
 torch.set_num_threads(2)
-
-
-def rot(cams: list[Camera], R_gt: np.ndarray) -> float:
-    """Median rotation error (degrees) after one global rotation, no reflection (as the ladder measures)."""
-    return float(rotation_errors(np.stack([c.R for c in cams]), R_gt, allow_reflection=False).median_deg)
 
 
 def flatness(anchors: np.ndarray) -> float:
@@ -59,6 +53,7 @@ def instance_row(scene: Any, inst: Any) -> dict[str, Any]:
     if "error" in inp:
         return {**row, "error": inp["error"]}
     keep, fact = inp["keep"], inp["fact"]
+    kept_truth = [scene.camera(ims[k]) for k in keep]
     row["flatness"] = round(flatness(anchors[inp["good_pts"]]), 3)
     row["orthographic_deg"] = round(float(rotation_errors(fact.rotations(), R_gt[keep]).median_deg), 1)
     twins: dict[str, dict[str, float]] = {}
@@ -66,8 +61,8 @@ def instance_row(scene: Any, inst: Any) -> dict[str, Any]:
         sel = select_poses(inp["masks"], tw, inp["W"], fact.inliers)
         twins["reversed" if tw.reflected else "direct"] = {
             "cost": round(float(cost), 1),
-            "start_deg": round(rot(tw.cameras, R_gt[keep]), 1),
-            "selected_deg": round(rot(sel.cameras, R_gt[keep]), 1),
+            "start_deg": round(_rotation_error(tw.cameras, kept_truth), 1),
+            "selected_deg": round(_rotation_error(sel.cameras, kept_truth), 1),
             "coherence": round(sel.coherence_after, 4),
         }
     row["twins"] = twins

@@ -38,13 +38,12 @@ from keypoint_consistency import copart_start  # the sibling profile: run from t
 from scipy.stats import spearmanr
 
 from miner_core.bench.common import machine_info, write_profile
-from miner_core.bench.ladder import LADDER_BACKBONES, ladder_world
+from miner_core.bench.ladder import LADDER_BACKBONES, _scored, ladder_world
 from miner_core.evaluation.oracle import visual_hull
 from miner_core.features.backbones import resolve_backbone
 from miner_core.geometry.cameras import Camera, look_at, rotation_angle_deg
 from miner_core.io.images import read_mask
 from miner_core.io.meshes import load_mesh
-from miner_core.metrics.shape import evaluate_shape
 from miner_core.settings import get_settings
 
 SEEDS = (601, 602)
@@ -85,7 +84,7 @@ def seriation(masks: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
 
 def azimuth_elevation(c: Camera) -> tuple[float, float]:
     """Degrees of the camera centre about the world's y axis (0 on +z) and above the horizon."""
-    C = -c.R.T @ c.t
+    C = c.center
     return float(np.degrees(np.arctan2(C[0], C[2]))), float(np.degrees(np.arcsin(C[1] / np.linalg.norm(C))))
 
 
@@ -94,14 +93,14 @@ def level_cameras(az: np.ndarray, el: np.ndarray, truth: list[Camera]) -> list[C
     camera's distance with its intrinsics."""
     out = []
     for a, e, c in zip(np.radians(az), np.radians(el), truth, strict=True):
-        eye = np.linalg.norm(c.R.T @ c.t) * np.array([np.cos(e) * np.sin(a), np.sin(e), np.cos(e) * np.cos(a)])
+        eye = np.linalg.norm(c.center) * np.array([np.cos(e) * np.sin(a), np.sin(e), np.cos(e) * np.cos(a)])
         R, t = look_at(eye, np.zeros(3))
         out.append(Camera(R=R, t=t, K=c.K, width=c.width, height=c.height))
     return out
 
 
 def hull_f1(masks: list[np.ndarray], cams: list[Camera], gt: Any) -> float:
-    return round(float(evaluate_shape(visual_hull(masks, cams, resolution=64).to_mesh(), gt, align=True).f1), 4)
+    return round(_scored(visual_hull(masks, cams, resolution=64).to_mesh(), gt)["f1"], 4)
 
 
 def silhouette_row(scene: Any, inst: Any) -> dict[str, Any]:
