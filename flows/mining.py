@@ -127,13 +127,12 @@ def masks_task(
     from miner_core.pipeline.mining import prepare_masks
 
     if masks_dir is not None:
-        return {"masks": masks_dir, "refused": [], "fallbacks": []}
+        return {"masks": masks_dir, "refused": [], "fallbacks": [], "sources": {}}
     st = Settings.from_params(settings)
     progress = RunTracker(open_catalogue(st.database_url), run_name).callback("masks")
-    folder, refused, fallbacks = prepare_masks(
-        Path(images_dir), Path(run_dir), st.mask_method, st.mask_options(), st.strict, progress=progress
-    )
-    return {"masks": str(folder), "refused": refused, "fallbacks": fallbacks}
+    pm = prepare_masks(Path(images_dir), Path(run_dir), st.mask_method, st.mask_options(), st.strict,
+                       progress=progress, cutouts=st.cutout_masks)  # fmt: skip
+    return {"masks": str(pm.folder), "refused": pm.refused, "fallbacks": pm.fallbacks, "sources": pm.sources}
 
 
 @task(cache_policy=CACHE, persist_result=True)
@@ -272,7 +271,13 @@ def _body(images_dir: str, masks: str | None, name: str, source_kind: str, promp
           track: RunTracker) -> dict[str, Any]:  # fmt: skip
     import dask
 
-    from miner_core.pipeline.mining import cluster_timings, code_fingerprint, folder_fingerprint, group_counts
+    from miner_core.pipeline.mining import (
+        cluster_timings,
+        code_fingerprint,
+        folder_fingerprint,
+        group_counts,
+        sources_counts,
+    )
 
     run_dir = str(run_dir_of(settings["data_dir"], name))
     preflight_task(settings)
@@ -281,7 +286,8 @@ def _body(images_dir: str, masks: str | None, name: str, source_kind: str, promp
     n_images = _count_images(images_dir)
     track.begin("masks", total=n_images)
     m = masks_task(images_dir, masks, run_dir, settings, print_, name)
-    track.end("masks", done=(n_images or 0) - len(m["refused"]), refused=len(m["refused"]))
+    track.end("masks", done=(n_images or 0) - len(m["refused"]), refused=len(m["refused"]),
+              **sources_counts(m.get("sources", {})))  # fmt: skip
     track.begin("group", total=n_images)
     grouping = group_task(images_dir, m["masks"], settings, min_size, print_, name)
     grouping["fallbacks"] = [*m["fallbacks"], *grouping["fallbacks"]]

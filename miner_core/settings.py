@@ -59,6 +59,11 @@ class Settings(BaseSettings):
         "saliency | grabcut | provided. u2net was chosen by IoU on real photos and a synthetic world "
         "(benchmarks/real.md); grabcut, logged and recorded, when its model is missing.",
     )
+    cutout_masks: bool = Field(
+        True,
+        description="Take an image's own transparency (a cut-out, a render's alpha: opaque where alpha >= 128) as "
+        "its mask instead of computing one; a provided mask folder still wins.",
+    )
     isnet_model: Path = Field(
         DEFAULT_DATA_DIR / "weights" / "isnet-general-use.onnx", description="IS-Net ONNX model file."
     )

@@ -2,7 +2,7 @@
 
 An image that cannot be decoded, whose provided mask is missing or of another size, or whose mask is
 refused (empty, near-full) is skipped with its reason; the rest proceeds. Masks come from a folder
-(matched by file stem) or from a mask method.
+(matched by file stem), else from each image's own cut-out (its transparency) or a mask method.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 
 from miner_core.errors import InputError
 from miner_core.features.masks import Masker, ProvidedMasks, compute_mask
-from miner_core.io.images import list_images, read_rgb
+from miner_core.io.images import list_images, read_image
 
 
 @dataclass
@@ -28,12 +28,14 @@ class Collection:
         images: their pixels.
         masks: their masks, or None when the collection is unmasked.
         skipped: (file name, reason) of each image left out.
+        mask_sources: how many masks each source gave ("provided", "alpha", the mask method's name).
     """
 
     names: list[str]
     images: list[NDArray[np.uint8]]
     masks: list[NDArray[np.bool_]] | None
     skipped: list[tuple[str, str]] = field(default_factory=list)
+    mask_sources: dict[str, int] = field(default_factory=dict)
 
 
 def load_collection(
@@ -41,25 +43,28 @@ def load_collection(
     mask_dir: Path | None = None,
     masker: Masker | None = None,
     progress: Callable[[int, int], None] | None = None,
+    cutouts: bool = True,
 ) -> Collection:
-    """Read ``folder`` (see the module docstring); ``mask_dir`` wins over ``masker``. Raises InputError
-    when the folder has no image or none is usable."""
+    """Read ``folder`` (see the module docstring); ``mask_dir`` wins over the images' cut-outs (used when
+    ``cutouts``), which win over ``masker``. Raises InputError when the folder has no image or none is
+    usable."""
     paths = list_images(folder)
     if not paths:
         raise InputError(folder, "no images in this folder")
     if mask_dir is not None:
-        masker = ProvidedMasks(mask_dir)
+        masker, cutouts = ProvidedMasks(mask_dir), False
     col = Collection([], [], [] if masker is not None else None)
     for n, p in enumerate(paths):
         try:
-            img = read_rgb(p)
+            img, cut = read_image(p)
             if masker is not None:
-                outcome = compute_mask(masker, img, p.name)
+                outcome = compute_mask(masker, img, p.name, cut if cutouts else None)
                 if outcome.mask is None:
                     col.skipped.append((p.name, str(outcome.reason)))
                     continue
                 assert col.masks is not None
                 col.masks.append(outcome.mask)
+                col.mask_sources[outcome.source] = col.mask_sources.get(outcome.source, 0) + 1
         except InputError as e:
             col.skipped.append((p.name, e.problem if Path(e.source).name == p.name else str(e)))
             continue

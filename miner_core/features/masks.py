@@ -18,6 +18,10 @@ saliency, grabcut.
     where saliency > 0.5, probable background elsewhere, the image border definite background).
   - ``grabcut``: classical GrabCut from a centre prior (a rectangle inset by ``margin`` of each side).
 
+An image that carries its own cut-out (transparency: :func:`~miner_core.io.images.cutout_mask`) takes it as
+its mask instead of the method's (``source`` "alpha" in :class:`MaskOutcome`), unless a mask folder is
+provided; ``SHAPEMINER_CUTOUT_MASKS=false`` turns this off.
+
 Every mask is checked: an empty or near-full mask is refused with a reason (:func:`check_mask`), which
 the caller records for the image instead of using it.
 """
@@ -55,11 +59,13 @@ MASKERS: Registry[Callable[..., Masker]] = Registry("mask method")
 
 @dataclass(frozen=True)
 class MaskOutcome:
-    """The mask of one image, or None with the reason it was refused."""
+    """The mask of one image, or None with the reason it was refused; ``source`` is the mask method's name,
+    or "alpha" when the image's own cut-out gave it."""
 
     file: str
     mask: NDArray[np.bool_] | None
     reason: str | None = None
+    source: str = ""
 
 
 def check_mask(
@@ -74,13 +80,22 @@ def check_mask(
     return None
 
 
-def compute_mask(masker: Masker, image: NDArray[np.uint8], file: str) -> MaskOutcome:
-    """Run ``masker`` and check its result; a mask of the wrong size is an error naming the file."""
-    m = np.asarray(masker(image, file), dtype=bool)
+def compute_mask(
+    masker: Masker | None, image: NDArray[np.uint8], file: str, cutout: NDArray[np.bool_] | None = None
+) -> MaskOutcome:
+    """The image's ``cutout`` when given (its alpha), else ``masker``'s mask, checked; a mask of the wrong size
+    is an error naming the file. ``masker`` may be None only with a cutout (a folder of cut-outs needs no
+    mask model)."""
+    if cutout is not None:
+        m, source = np.asarray(cutout, dtype=bool), "alpha"
+    elif masker is not None:
+        m, source = np.asarray(masker(image, file), dtype=bool), masker.name
+    else:
+        raise InputError(file, "no mask method to compute its mask with, and no cut-out")
     if m.shape != image.shape[:2]:
         raise InputError(file, f"mask is {m.shape[1]}x{m.shape[0]} but the image is {image.shape[1]}x{image.shape[0]}")
     reason = check_mask(m)
-    return MaskOutcome(file, None if reason else m, reason)
+    return MaskOutcome(file, None if reason else m, reason, source)
 
 
 @MASKERS.register("provided")

@@ -2,6 +2,9 @@
 
 Images are decoded by Pillow into upright 8-bit RGB whatever their mode (grayscale, CMYK, palette, 16-bit,
 alpha) and EXIF orientation (:func:`to_rgb`, shared with the downloader); too-small photos are refused.
+An image with transparency (a cut-out: a product photo on a transparent background, a render's alpha)
+also yields its opaque pixels as a mask (:func:`cutout_mask`), which the mask stage takes instead of
+computing one.
 """
 
 from __future__ import annotations
@@ -30,28 +33,56 @@ IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".webp", ".bmp", ".tif", ".tiff")
 MIN_SIDE = 32  # a photo with a shorter side is skipped with its reason: nothing to segment or match
 
 
+CUTOUT_LEVEL = 128  # alpha at or above it is the object (of 255)
+
+
+_WIDE_MODES = ("I;16", "I;16B", "I;16L", "I;16N", "I", "F")  # one channel, more than 8 bits
+
+
+def _has_alpha(im: Image.Image) -> bool:
+    return im.mode in ("RGBA", "LA", "PA", "RGBa", "La") or ("transparency" in im.info and im.mode not in _WIDE_MODES)
+
+
 def to_rgb(im: Image.Image) -> Image.Image:
     """A decoded Pillow image as 8-bit RGB, upright: the EXIF orientation applied; grayscale, CMYK and palette
     converted; 16- and 32-bit integer and float images scaled from their own range (Pillow's plain convert
     would clip them to 255); transparency composited on white."""
     im = ImageOps.exif_transpose(im) or im
-    if im.mode in ("I;16", "I;16B", "I;16L", "I;16N", "I", "F"):
+    if im.mode in _WIDE_MODES:
         a = np.asarray(im, dtype=np.float64)
         hi = 65535.0 if im.mode.startswith("I;16") else max(float(a.max()), 1.0)
         if im.mode in ("I", "F") and a.max() <= 1.0:  # float images in [0, 1]
             hi = 1.0
         im = Image.fromarray(np.clip(np.round(a / hi * 255.0), 0, 255).astype(np.uint8), "L")
-    if im.mode in ("RGBA", "LA", "PA") or (im.mode == "P" and "transparency" in im.info):
+    if _has_alpha(im):
         rgba = im.convert("RGBA")
         bg = Image.new("RGBA", rgba.size, (255, 255, 255, 255))
         return Image.alpha_composite(bg, rgba).convert("RGB")
     return im.convert("RGB")
 
 
+def cutout_mask(im: Image.Image) -> NDArray[np.bool_] | None:
+    """(H, W) bool, the pixels whose alpha is at least ``CUTOUT_LEVEL`` of 255, upright as :func:`to_rgb`
+    turns the image; None when the image has no transparency or no pixel under that level (an opaque
+    image with an alpha channel cuts nothing out)."""
+    if not _has_alpha(im):
+        return None
+    im = ImageOps.exif_transpose(im) or im
+    a = np.asarray(im.convert("RGBA"))[..., 3]
+    if a.size == 0 or int(a.min()) >= CUTOUT_LEVEL:
+        return None
+    return np.asarray(a >= CUTOUT_LEVEL)
+
+
 def read_rgb(path: Path, min_side: int = MIN_SIDE) -> NDArray[np.uint8]:
     """Read an image file as (H, W, 3) uint8 RGB, upright (:func:`to_rgb`: EXIF orientation, any mode or bit
     depth); raises InputError naming the file when it cannot be decoded or its shorter side is under
     ``min_side`` pixels."""
+    return read_image(path, min_side)[0]
+
+
+def read_image(path: Path, min_side: int = MIN_SIDE) -> tuple[NDArray[np.uint8], NDArray[np.bool_] | None]:
+    """:func:`read_rgb`'s pixels and the image's :func:`cutout_mask` (None when it cuts nothing out)."""
     path = Path(path)
     if not path.is_file() or path.stat().st_size == 0:
         raise InputError(path, "missing, empty or not a decodable image")
@@ -60,11 +91,12 @@ def read_rgb(path: Path, min_side: int = MIN_SIDE) -> NDArray[np.uint8]:
             opened.seek(0)  # the first frame of an animation
             opened.load()
             rgb = np.asarray(to_rgb(opened), dtype=np.uint8)
+            cut = cutout_mask(opened)
     except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as e:
         raise InputError(path, f"not a decodable image ({type(e).__name__}: {e})") from None
     if min(rgb.shape[:2]) < min_side:
         raise InputError(path, f"too small: {rgb.shape[1]}x{rgb.shape[0]} px (minimum side {min_side})")
-    return rgb
+    return rgb, cut
 
 
 def image_size(path: Path) -> tuple[int, int]:

@@ -1,7 +1,7 @@
 """The stages of one mining run over a folder of images, as plain functions (the flows wrap them).
 
-1. :func:`prepare_masks` -- masks for every image: the provided folder, or computed with the configured
-   mask method and written to ``run_dir/masks/<stem>.png`` (refused masks recorded).
+1. :func:`prepare_masks` -- masks for every image: the provided folder, else each image's own cut-out or one
+   computed with the configured mask method, written to ``run_dir/masks/<stem>.png`` (refused masks recorded).
 2. grouping -- embeddings and clustering (:func:`miner_core.features.grouping.group_folder`).
 3. per cluster -- :func:`cluster_folder` links its images and masks under ``run_dir/clusters/<id>/`` and
    :func:`miner_core.recon.cluster_reconstruction.reconstruct_cluster` runs co-part keypoints, factorization, bundle
@@ -24,8 +24,9 @@ import os
 import shutil
 import time
 import uuid
+from collections import Counter
 from collections.abc import Callable
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -47,8 +48,8 @@ from miner_core.catalogue.filing import (
 from miner_core.catalogue.lifecycle import RunTracker, record_failure, running
 from miner_core.catalogue.models import Cluster, Image, Pose, Run, Shape, utcnow
 from miner_core.errors import InputError, ShapeMinerError
-from miner_core.features.masks import compute_mask, resolve_masker
-from miner_core.io.images import list_images, read_rgb
+from miner_core.features.masks import MASKERS, ResolvedMasker, compute_mask, resolve_masker
+from miner_core.io.images import list_images, read_image
 from miner_core.io.meshes import encode_mesh, load_mesh
 from miner_core.pipeline import run_names
 from miner_core.recon.report import ClusterReport
@@ -103,6 +104,18 @@ def package_root() -> Path:
     return Path(miner_core.__file__).resolve().parent
 
 
+@dataclass(frozen=True)
+class PreparedMasks:
+    """What the mask stage wrote: the folder of masks (``<stem>.png``, 255 = object), the images refused
+    ``[{file, reason}]``, the fallback taken to get the mask method (as dicts), and how many masks each source
+    gave (``{"alpha": n, "u2net": m}``)."""
+
+    folder: Path
+    refused: list[dict[str, str]]
+    fallbacks: list[dict[str, Any]]
+    sources: dict[str, int]
+
+
 def prepare_masks(
     images_dir: Path,
     run_dir: Path,
@@ -110,29 +123,45 @@ def prepare_masks(
     mask_options: dict[str, Any],
     strict: bool,
     progress: Callable[[int, int], None] | None = None,
-) -> tuple[Path, list[dict[str, str]], list[dict[str, Any]]]:
-    """Compute and write a mask per image; returns (mask folder, refused [{file, reason}], fallbacks).
-    ``progress(done, total)`` after each image."""
-    rm = resolve_masker(mask_method, strict=strict, **mask_options)
+    cutouts: bool = True,
+) -> PreparedMasks:
+    """Write a mask per image: its own cut-out when it has one and ``cutouts`` (no model is loaded for a folder
+    of cut-outs; never with the ``provided`` method), else computed with ``mask_method`` (resolved, with its
+    fallback, at the first image that needs it). ``progress(done, total)`` after each image."""
+    MASKERS.get(mask_method)  # an unknown name fails here, even when every image brings its cut-out
+    cutouts = cutouts and mask_method != "provided"  # a provided mask folder wins
+    rm: ResolvedMasker | None = None
     out = run_dir / "masks"
     out.mkdir(parents=True, exist_ok=True)
     refused = []
+    sources: Counter[str] = Counter()
     paths = list_images(images_dir)
     for n, p in enumerate(paths):
         if progress is not None and n:
             progress(n, len(paths))
         try:
-            outcome = compute_mask(rm.masker, read_rgb(p), p.name)
+            rgb, cut = read_image(p)
+        except InputError as e:
+            refused.append({"file": p.name, "reason": e.problem})
+            continue
+        if not cutouts:
+            cut = None
+        if cut is None and rm is None:
+            rm = resolve_masker(mask_method, strict=strict, **mask_options)
+        try:
+            outcome = compute_mask(rm.masker if rm is not None else None, rgb, p.name, cut)
         except InputError as e:
             refused.append({"file": p.name, "reason": e.problem})
             continue
         if outcome.mask is None:
             refused.append({"file": p.name, "reason": str(outcome.reason)})
             continue
+        sources[outcome.source] += 1
         cv2.imwrite(str(out / f"{p.stem}.png"), outcome.mask.astype(np.uint8) * 255)
     if progress is not None:
         progress(len(paths), len(paths))
-    return out, refused, [asdict(rm.fallback)] if rm.fallback is not None else []
+    fallbacks = [asdict(rm.fallback)] if rm is not None and rm.fallback is not None else []
+    return PreparedMasks(out, refused, fallbacks, dict(sorted(sources.items())))
 
 
 def cluster_folder(run_dir: Path, cluster_id: int, files: list[str], images_dir: Path, masks_dir: Path) -> Path:
@@ -506,11 +535,13 @@ def _mine_stages(
     n_images = len(list_images(images_dir))
     track.begin("masks", total=n_images)
     refused: list[dict[str, str]] = []
+    sources: dict[str, int] = {}
     if masks_dir is None:
         mask_opts = settings.mask_options()
-        masks_dir, refused, fallbacks = prepare_masks(images_dir, run_dir, settings.mask_method, mask_opts,
-                                                      settings.strict, track.callback("masks"))  # fmt: skip
-    track.end("masks", done=n_images - len(refused), refused=len(refused))
+        pm = prepare_masks(images_dir, run_dir, settings.mask_method, mask_opts, settings.strict,
+                           track.callback("masks"), cutouts=settings.cutout_masks)  # fmt: skip
+        masks_dir, refused, fallbacks, sources = pm.folder, pm.refused, pm.fallbacks, pm.sources
+    track.end("masks", done=n_images - len(refused), refused=len(refused), **sources_counts(sources))
     device = settings.resolved_device()
     track.begin("group", total=n_images)
     embedded = track.callback("group")
@@ -542,6 +573,12 @@ def _mine_stages(
                        accept_max_asymmetry=settings.accept_max_asymmetry)  # fmt: skip
     track.end("file", done=len(g["clusters"]))
     return summary
+
+
+def sources_counts(sources: dict[str, int]) -> dict[str, int]:
+    """The masks stage's counts in ``runs.stages`` by source: ``from_alpha`` (the images' own cut-outs) and
+    ``computed`` (the mask method's)."""
+    return {"from_alpha": sources.get("alpha", 0), "computed": sum(v for k, v in sources.items() if k != "alpha")}
 
 
 def group_counts(grouping: dict[str, Any]) -> dict[str, int]:

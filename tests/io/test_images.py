@@ -9,7 +9,7 @@ import pytest
 from PIL import Image
 
 from miner_core.errors import InputError
-from miner_core.io.images import image_size, read_rgb
+from miner_core.io.images import cutout_mask, image_size, read_image, read_rgb
 
 
 def _gradient(w: int = 80, h: int = 48) -> np.ndarray:
@@ -103,8 +103,124 @@ def test_bad_photos_are_skipped_with_reasons_not_fatal(tmp_path: Path) -> None:
     m[16:48, 24:72] = 255
     for name, arr in (("good", m), ("empty", np.zeros_like(m)), ("full", np.full_like(m, 255))):
         Image.fromarray(arr).save(masks / f"{name}.png")
-    out, refused, _ = prepare_masks(imgs, tmp_path / "run", "provided", {"folder": masks}, strict=False)
-    reasons = {r["file"]: r["reason"] for r in refused}
-    assert sorted(p.name for p in out.iterdir()) == ["good.png"]
+    pm = prepare_masks(imgs, tmp_path / "run", "provided", {"folder": masks}, strict=False)
+    reasons = {r["file"]: r["reason"] for r in pm.refused}
+    assert sorted(p.name for p in pm.folder.iterdir()) == ["good.png"] and pm.sources == {"provided": 1}
     assert "too small" in reasons["tiny.png"] and "not a decodable image" in reasons["broken.jpg"]
     assert "empty" in reasons["empty.png"] and "nearly the whole image" in reasons["full.png"]
+
+
+def _disc(w: int = 96, h: int = 64) -> np.ndarray:
+    """(h, w) bool: a disc right of centre (so that a rotation shows)."""
+    yy, xx = np.mgrid[:h, :w]
+    return np.asarray((xx - 0.6 * w) ** 2 + (yy - 0.5 * h) ** 2 < (0.3 * h) ** 2)
+
+
+class TestCutout:
+    """An image's transparency is its mask: opaque (alpha >= 128) = object."""
+
+    def test_rgba_alpha_is_the_mask_and_soft_edges_split_at_128(self, tmp_path: Path) -> None:
+        d = _disc()
+        alpha = np.where(d, 255, 0).astype(np.uint8)
+        alpha[0, :4] = (127, 128, 1, 254)  # soft edge values either side of the level
+        Image.fromarray(np.dstack([_gradient(96, 64), alpha]), "RGBA").save(tmp_path / "c.png")
+        rgb, cut = read_image(tmp_path / "c.png")
+        expected = d.copy()
+        expected[0, :4] = (False, True, False, True)
+        assert cut is not None and np.array_equal(cut, expected)
+        assert np.array_equal(rgb, read_rgb(tmp_path / "c.png"))
+
+    def test_opaque_alpha_and_plain_images_cut_nothing(self, tmp_path: Path) -> None:
+        img = _gradient()
+        Image.fromarray(np.dstack([img, np.full(img.shape[:2], 200, np.uint8)]), "RGBA").save(tmp_path / "o.png")
+        Image.fromarray(img).save(tmp_path / "p.png")
+        Image.fromarray(img).save(tmp_path / "j.jpg")
+        assert all(read_image(tmp_path / n)[1] is None for n in ("o.png", "p.png", "j.jpg"))
+
+    def test_grey_alpha_and_palette_transparency(self, tmp_path: Path) -> None:
+        d = _disc()
+        la = np.dstack([np.full(d.shape, 90, np.uint8), np.where(d, 255, 0).astype(np.uint8)])
+        Image.fromarray(la, "LA").save(tmp_path / "la.png")
+        pal = Image.fromarray(np.where(d, 1, 0).astype(np.uint8), "P")
+        pal.putpalette([0, 0, 0, 200, 30, 30] + [0] * 762)
+        pal.save(tmp_path / "p.png", transparency=0)  # palette index 0 transparent
+        for name in ("la.png", "p.png"):
+            with Image.open(tmp_path / name) as im:
+                cut = cutout_mask(im)
+            assert cut is not None and np.array_equal(cut, d), name
+
+    def test_exif_orientation_turns_the_mask_with_the_pixels(self, tmp_path: Path) -> None:
+        d = _disc()
+        exif = Image.Exif()
+        exif[0x0112] = 6  # shown rotated 90 degrees clockwise
+        rgba = np.dstack([_gradient(96, 64), np.where(d, 255, 0).astype(np.uint8)])
+        Image.fromarray(rgba, "RGBA").save(tmp_path / "r.png", exif=exif)
+        rgb, cut = read_image(tmp_path / "r.png")
+        assert cut is not None and rgb.shape[:2] == cut.shape == (96, 64)
+        assert np.array_equal(cut, np.rot90(d, -1))
+
+
+def _cutout_folder(root: Path) -> tuple[Path, np.ndarray]:
+    """``root/images``: a cut-out (RGBA, the disc opaque) and an opaque photo of a dark box on grey."""
+    imgs = root / "images"
+    imgs.mkdir(parents=True)
+    d = _disc()
+    Image.fromarray(np.dstack([_gradient(96, 64), np.where(d, 255, 0).astype(np.uint8)]), "RGBA").save(imgs / "a.png")
+    photo = np.full((64, 96, 3), 200, np.uint8)
+    photo[16:48, 30:66] = (40, 60, 180)
+    Image.fromarray(photo).save(imgs / "b.png")
+    return imgs, d
+
+
+class TestCutoutMasksStage:
+    def test_a_folder_of_cutouts_needs_no_mask_model(self, tmp_path: Path) -> None:
+        """u2net strictly, with no weights installed: the cut-out needs none, the opaque photo does."""
+        from miner_core.errors import WeightsMissingError
+        from miner_core.pipeline.mining import prepare_masks
+
+        imgs, d = _cutout_folder(tmp_path)
+        (imgs / "b.png").unlink()
+        opts = {"weights_dir": tmp_path / "none", "model": tmp_path / "none.onnx", "device": "cpu"}
+        pm = prepare_masks(imgs, tmp_path / "run", "u2net", opts, strict=True)
+        assert pm.sources == {"alpha": 1} and pm.refused == [] and pm.fallbacks == []
+        assert np.array_equal(np.asarray(Image.open(pm.folder / "a.png")) > 127, d)
+        _cutout_folder(tmp_path / "two")
+        with pytest.raises(WeightsMissingError):
+            prepare_masks(tmp_path / "two" / "images", tmp_path / "run2", "u2net", opts, strict=True)
+
+    def test_mixed_folder_and_switched_off(self, tmp_path: Path) -> None:
+        from miner_core.pipeline.mining import prepare_masks
+
+        imgs, d = _cutout_folder(tmp_path)
+        pm = prepare_masks(imgs, tmp_path / "run", "grabcut", {}, strict=True)
+        assert pm.sources == {"alpha": 1, "grabcut": 1}
+        assert np.array_equal(np.asarray(Image.open(pm.folder / "a.png")) > 127, d)
+        off = prepare_masks(imgs, tmp_path / "off", "grabcut", {}, strict=True, cutouts=False)
+        assert off.sources == {"grabcut": 2}
+
+    def test_unknown_method_fails_even_when_every_image_is_a_cutout(self, tmp_path: Path) -> None:
+        from miner_core.errors import UnknownNameError
+        from miner_core.pipeline.mining import prepare_masks
+
+        imgs, _ = _cutout_folder(tmp_path)
+        (imgs / "b.png").unlink()
+        with pytest.raises(UnknownNameError, match="u2nett"):
+            prepare_masks(imgs, tmp_path / "run", "u2nett", {}, strict=False)
+
+    def test_collection_takes_cutouts_but_a_mask_folder_wins(self, tmp_path: Path) -> None:
+        from miner_core.features.collection import load_collection
+        from miner_core.features.masks import make_masker
+
+        imgs, d = _cutout_folder(tmp_path)
+        col = load_collection(imgs, masker=make_masker("grabcut"))
+        assert col.mask_sources == {"alpha": 1, "grabcut": 1} and col.masks is not None
+        assert np.array_equal(col.masks[0], d)
+        given = tmp_path / "given"
+        given.mkdir()
+        box = np.zeros((64, 96), np.uint8)
+        box[10:20, 10:20] = 255
+        for n in ("a", "b"):
+            Image.fromarray(box).save(given / f"{n}.png")
+        col = load_collection(imgs, mask_dir=given)
+        assert col.mask_sources == {"provided": 2} and col.masks is not None
+        assert np.array_equal(col.masks[0], box > 0)
