@@ -192,19 +192,29 @@ def _cameras_json(path: Path) -> list[dict[str, Any]]:
 
 def _mined_rungs(scene: Scene, backbone: str, tmp: Path) -> tuple[dict[int, Rung], list[dict[str, Any]]]:
     """Rung 5 for every instance (the best-F1 shape among the clusters whose majority it is) and each mined
-    cluster's size, purity and the number of instances its images show."""
-    from miner_core.evaluation.run_scoring import score_manifest
-    from miner_core.pipeline.mining import camera_sources, export_manifest, mine_sequential
+    cluster's size, purity and the number of instances its images show: :func:`mined_rungs` with the world's
+    masks."""
     from miner_core.settings import Settings, get_settings
 
     here = get_settings()
     st = Settings(data_dir=tmp / f"data-{backbone}", database_url=f"sqlite:///{tmp}/cat-{backbone}.db",
                   store_url=f"file://{tmp}/store-{backbone}", backbone=backbone, weights_dir=here.weights_dir,
                   accept_max_loss=1e9, seed=0)  # fmt: skip
-    mine_sequential(scene.root / "images", scene.root / "masks", f"ladder-{backbone}", st, min_size=5)
-    manifest = export_manifest(st.database_url, st.store_url, f"ladder-{backbone}", tmp / f"manifest-{backbone}.json")
+    return mined_rungs(scene, st, f"ladder-{backbone}", tmp, scene.root / "masks")
+
+
+def mined_rungs(
+    scene: Scene, st: Any, run: str, tmp: Path, masks_dir: Path | None
+) -> tuple[dict[int, Rung], list[dict[str, Any]]]:
+    """:func:`_mined_rungs` for the mining run ``run`` of ``scene``'s images under settings ``st``, with the masks
+    of ``masks_dir`` (None: the run's masks stage makes them); the agreement is measured on the world's masks."""
+    from miner_core.evaluation.run_scoring import score_manifest
+    from miner_core.pipeline.mining import camera_sources, export_manifest, mine_sequential
+
+    mine_sequential(scene.root / "images", masks_dir, run, st, min_size=5)
+    manifest = export_manifest(st.database_url, st.store_url, run, tmp / f"manifest-{run}.json")
     score = score_manifest(manifest, scene)
-    sources = camera_sources(st.data_dir, f"ladder-{backbone}")
+    sources = camera_sources(st.data_dir, run)
     truth = {Path(im.file).name: im for im in scene.truth.images}
     per: dict[int, Rung] = {}
     clusters = []
