@@ -2,7 +2,10 @@
 EXIF orientation, RGB conversion, minimum size, resize policy, perceptual hash.
 
 Accepted: JPEG, PNG, WebP and GIF (first frame). CMYK, L, LA, P (palette), RGBA and others become RGB
-(transparency composited on white). Frames: (H, W, 3) uint8, row = y.
+(transparency composited on white). A cut-out (transparency that leaves some pixel under the cut-out level,
+:func:`~miner_core.io.images.cutout_mask`) also keeps its RGBA pixels, upright and resized as the RGB, so that
+the downloader stores it as a PNG whose alpha the masks stage takes as the mask. Frames: (H, W, 3) uint8,
+row = y; RGBA (H, W, 4).
 """
 
 from __future__ import annotations
@@ -13,9 +16,9 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from PIL import Image
+from PIL import Image, ImageOps
 
-from miner_core.io.images import to_rgb
+from miner_core.io.images import cutout_mask, to_rgb
 
 MAGIC = {
     "jpeg": (b"\xff\xd8\xff",),
@@ -46,6 +49,7 @@ class Decoded:
     original_size: tuple[int, int]
     phash: str
     unchanged: bool = False  # an RGB JPEG kept as it came: its original bytes can be stored as they are
+    rgba: NDArray[np.uint8] | None = None  # a cut-out's (H, W, 4) straight (not composited) RGBA, else None
 
 
 def decode(data: bytes, min_side: int = 64, max_pixels: int = 40_000_000, max_side: int | None = 1024) -> Decoded:
@@ -72,19 +76,32 @@ def decode(data: bytes, min_side: int = 64, max_pixels: int = 40_000_000, max_si
     rotated = opened.getexif().get(0x0112, 1) not in (0, 1)
     unchanged = fmt == "jpeg" and opened.mode == "RGB" and not rotated
     im = to_rgb(opened)
+    cut = None
+    if cutout_mask(opened) is not None:
+        cut = (ImageOps.exif_transpose(opened) or opened).convert("RGBA")
     if min(im.size) < min_side:
         raise Refused(f"too small: {im.size[0]}x{im.size[1]} (minimum side {min_side})")
     if max_side is not None and max(im.size) > max_side:
         unchanged = False
         s = max_side / max(im.size)
-        im = im.resize((max(1, round(im.size[0] * s)), max(1, round(im.size[1] * s))), Image.Resampling.LANCZOS)
-    return Decoded(np.asarray(im, dtype=np.uint8), fmt, (w, h), str(imagehash.phash(im)), unchanged)
+        new = (max(1, round(im.size[0] * s)), max(1, round(im.size[1] * s)))
+        im = im.resize(new, Image.Resampling.LANCZOS)
+        cut = cut.resize(new, Image.Resampling.LANCZOS) if cut is not None else None
+    return Decoded(np.asarray(im, dtype=np.uint8), fmt, (w, h), str(imagehash.phash(im)), unchanged,
+                   np.asarray(cut, dtype=np.uint8) if cut is not None else None)  # fmt: skip
 
 
 def encode_jpeg(rgb: NDArray[np.uint8], quality: int = 95) -> bytes:
     """RGB pixels as JPEG bytes (what the store keeps after the resize policy)."""
     buf = io.BytesIO()
     Image.fromarray(rgb).save(buf, format="JPEG", quality=quality)
+    return buf.getvalue()
+
+
+def encode_png(rgba: NDArray[np.uint8]) -> bytes:
+    """(H, W, 4) RGBA pixels as PNG bytes (a cut-out, its alpha kept)."""
+    buf = io.BytesIO()
+    Image.fromarray(rgba, "RGBA").save(buf, format="PNG")
     return buf.getvalue()
 
 

@@ -1,7 +1,8 @@
 """The downloader: many URLs, concurrently, each ending with a recorded status and reason.
 
 Statuses: ``ok`` (decoded, stored, written to ``out/images/<sha256>.jpg``: the original bytes of an RGB
-JPEG that needed no change, else a re-encoded JPEG), ``duplicate`` (the same bytes,
+JPEG that needed no change, else a re-encoded JPEG; a cut-out, an image with transparency, as
+``<sha256>.png`` with its alpha, which the masks stage takes as its mask), ``duplicate`` (the same bytes,
 or a perceptual hash within ``near_duplicate_bits`` of an image already kept, under another URL),
 ``skipped`` (blocked by the SSRF guard, not an http(s) URL, opted out, not a regular file) and ``failed``
 (network, HTTP, size, type, decode).
@@ -34,7 +35,7 @@ from urllib.parse import urlsplit
 import httpx
 
 from miner_core import __version__
-from miner_core.acquire.decode import Decoded, Refused, decode, encode_jpeg, phash_distance
+from miner_core.acquire.decode import Decoded, Refused, decode, encode_jpeg, encode_png, phash_distance
 from miner_core.acquire.fetch import FetchConfig, fetch, guarded_client
 from miner_core.acquire.guard import HostGuard
 from miner_core.store.base import Store
@@ -250,16 +251,19 @@ class _Fetcher:
         return res
 
     def keep(self, res: Result, data: bytes, dec: Decoded) -> None:
-        """Write the kept image as ``img_dir/<sha256>.jpg`` (atomically) and into the store (with the original
-        when ``keep_originals``), recording where in ``res``."""
-        jpeg = data if dec.unchanged else encode_jpeg(dec.rgb)
-        path = self.img_dir / f"{res.sha256}.jpg"
+        """Write the kept image as ``img_dir/<sha256>.jpg`` (a cut-out: ``.png`` with its alpha) atomically and into
+        the store (with the original when ``keep_originals``), recording where in ``res``."""
+        if dec.rgba is not None:
+            kept, ext = encode_png(dec.rgba), ".png"
+        else:
+            kept, ext = (data if dec.unchanged else encode_jpeg(dec.rgb)), ".jpg"
+        path = self.img_dir / f"{res.sha256}{ext}"
         tmp = path.with_name(path.name + ".tmp")
-        tmp.write_bytes(jpeg)
+        tmp.write_bytes(kept)
         tmp.replace(path)
         res.path = str(path)
         if self.store is not None:
-            res.store_key = self.store.put(jpeg, "images", ".jpg")
+            res.store_key = self.store.put(kept, "images", ext)
             if self.cfg.keep_originals:
                 self.store.put(data, "originals", f".{dec.format}")
 

@@ -13,7 +13,9 @@ from miner_core.cli.app import app, console, err_console, load_settings, progres
 
 @app.command()
 def acquire(
-    out: Annotated[Path, typer.Option("--out", help="Output folder (images/<sha256>.jpg).")],
+    out: Annotated[
+        Path, typer.Option("--out", help="Output folder (images/<sha256>.jpg; cut-outs with transparency .png).")
+    ],
     report: Annotated[Path, typer.Option("--report", help="Report JSON (also the resume state).")],
     prompt: Annotated[str | None, typer.Option(help="Text prompt for a search source.")] = None,
     source: Annotated[

@@ -50,7 +50,7 @@ from miner_core.geometry.init import PerspectiveInit
 from miner_core.geometry.priors import check_camera_prior, check_keypoint_source
 from miner_core.geometry.start import initialise_cameras
 from miner_core.geometry.upright import cheapest_twin, upright_twins
-from miner_core.io.images import IMAGE_EXTENSIONS, image_size, list_images, read_mask
+from miner_core.io.images import IMAGE_EXTENSIONS, image_size, list_images, read_image, read_mask
 from miner_core.io.meshes import save_mesh
 from miner_core.recon.agreement import ViewAgreement, view_agreement
 from miner_core.recon.mesh import FieldMesh, extract_mesh
@@ -194,11 +194,12 @@ def _matrix(entry: dict[str, Any], key: str, shape: tuple[int, ...], src: Path) 
 def load_cluster(
     folder: Path, masks_dir: Path, listing: dict[str, Any], src: Path
 ) -> tuple[list[str], list[NDArray[np.bool_]], int, int]:
-    """Names (file stems), masks (H, W) and the common image size of the images a file lists."""
+    """Names (file stems), masks (H, W) and the common image size of the images a file lists. Without a mask
+    folder each image's own cut-out (its transparency, :func:`~miner_core.io.images.cutout_mask`) is its mask,
+    and an image without one is an error naming it."""
     if not folder.is_dir():
         raise InputError(folder, "not a folder")
-    if not masks_dir.is_dir():
-        raise InputError(masks_dir, "not a folder (pass --masks)")
+    cutouts = not masks_dir.is_dir()
     stems, masks = [], []
     size: tuple[int, int] | None = None
     for entry in listing["images"]:
@@ -211,7 +212,14 @@ def load_cluster(
             size = wh
         elif wh != size:
             raise InputError(img_path, f"is {wh[0]}x{wh[1]} but the cluster's images are {size[0]}x{size[1]}")
-        m = read_mask(_find(masks_dir, stem, (".png",), "mask"))
+        if cutouts:
+            cut = read_image(img_path)[1]
+            if cut is None:
+                raise InputError(img_path, f"no mask: {masks_dir} is not a folder (pass --masks) and the image has "
+                                 "no transparency to cut the object out by")  # fmt: skip
+            m = cut
+        else:
+            m = read_mask(_find(masks_dir, stem, (".png",), "mask"))
         if m.shape != (wh[1], wh[0]):
             raise InputError(
                 masks_dir / f"{stem}.png", f"mask is {m.shape[1]}x{m.shape[0]} but its image is {wh[0]}x{wh[1]}"

@@ -267,3 +267,54 @@ def test_near_duplicates_user_agent_and_originals(tmp_path: Path) -> None:
     assert all(a.startswith("ShapeMiner/") and "ops@shapes.example" in a for a in agents)
     kinds = sorted(k.split("/")[0] for k in store.keys())
     assert kinds == ["images", "originals"]  # the PNG kept as it came, beside the stored JPEG
+
+
+def test_a_downloaded_cutout_keeps_its_alpha_as_the_mask(tmp_path: Path) -> None:
+    """A PNG with transparency is stored as ``<sha256>.png`` with its alpha (resized with the pixels by the
+    resize policy), and the masks stage takes that alpha as its mask; an opaque RGBA stays a JPEG."""
+    from http.server import BaseHTTPRequestHandler
+
+    from miner_core.io.images import read_image
+    from miner_core.pipeline.mining import prepare_masks
+    from tests.acquire.hosts import image_bytes
+
+    rgb = np.asarray(Image.open(io.BytesIO(image_bytes("PNG", size=(400, 200), seed=31))).convert("RGB"))
+    alpha = np.zeros((200, 400), np.uint8)
+    alpha[40:160, 100:300] = 255  # the object: a box, half the width, three fifths of the height
+    buf = io.BytesIO()
+    Image.fromarray(np.dstack([rgb, alpha]), "RGBA").save(buf, format="PNG")
+    files = {"/cut.png": buf.getvalue(), "/opaque.png": image_bytes("PNG", "RGBA", size=(160, 120), seed=32)}
+
+    class H(BaseHTTPRequestHandler):
+        def log_message(self, *args: object) -> None:
+            pass
+
+        def do_GET(self) -> None:
+            body = files[self.path]
+            self.send_response(200)
+            self.send_header("Content-Type", "image/png")
+            self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            self.wfile.write(body)
+
+    with serve(H) as url:
+        guard = HostGuard([url.replace("http://", "")])
+        store = FileStore(f"file://{tmp_path}/s")
+        cfg = DownloadConfig(concurrency=1, per_host=1, max_side=200, fetch=FAST)
+        rep = acquire([Item(url + p) for p in files], tmp_path / "o", tmp_path / "r.json", guard, store, cfg)
+    by = {r.url.replace(url, ""): r for r in rep.items.values()}
+    cut, opaque = by["/cut.png"], by["/opaque.png"]
+    assert cut.status == opaque.status == "ok"
+    assert Path(cut.path).suffix == ".png" and cut.store_key.endswith(".png")
+    assert Path(opaque.path).suffix == ".jpg" and opaque.store_key.endswith(".jpg")
+    pixels, mask = read_image(Path(cut.path))
+    assert pixels.shape == (100, 200, 3) and mask is not None  # resized to 200 on the longer side
+    expected = np.zeros((100, 200), bool)
+    expected[20:80, 50:150] = True
+    assert np.mean(mask != expected) < 0.01  # only the resampled edge may differ
+    small = np.asarray(Image.fromarray(rgb).resize((200, 100), Image.Resampling.LANCZOS)).astype(int)
+    assert np.abs(pixels[25:75, 55:145].astype(int) - small[25:75, 55:145]).mean() < 2  # the object's own pixels
+    assert (pixels[:15] == 255).all()  # the transparent rest composited on white
+    pm = prepare_masks(tmp_path / "o" / "images", tmp_path / "run", "grabcut", {}, strict=True)
+    assert pm.sources.get("alpha") == 1  # the opaque noise goes to grabcut (which may refuse it)
+    assert np.array_equal(np.asarray(Image.open(pm.folder / f"{cut.sha256}.png")) > 127, mask)

@@ -177,3 +177,27 @@ def test_copart_keypoints_path(tmp_path: Path) -> None:
     assert len(init["perspective_residual_px"]) + len(init["left_out"]) == 8
     assert all("co-part keypoints" in x["reason"] for x in init["left_out"])
     assert (out / "mesh.ply").is_file()
+
+
+def test_cutouts_need_no_mask_folder(small_world: Scene, tmp_path: Path) -> None:
+    """A folder of cut-outs (RGBA, alpha = the world's mask) and no mask folder: each image's alpha is its mask;
+    one image without transparency is an error naming it and saying what to pass."""
+    from PIL import Image
+
+    from miner_core.io.images import read_mask
+    from miner_core.recon.cluster_reconstruction import read_cluster
+
+    folder = tmp_path / "cut" / "images"
+    folder.mkdir(parents=True)
+    ims = small_world.images_of(0)
+    truth = [read_mask(small_world.path(im.mask)) for im in ims]
+    for im, m in zip(ims, truth, strict=True):
+        rgb = np.asarray(Image.open(small_world.path(im.file)).convert("RGB"))
+        Image.fromarray(np.dstack([rgb, m.astype(np.uint8) * 255]), "RGBA").save(folder / f"{Path(im.file).stem}.png")
+    cams = cameras_file(small_world, tmp_path / "cams.json")
+    got = read_cluster(folder, tmp_path / "cut" / "masks", cameras_file=cams)
+    assert len(got.masks) == len(truth) and all(np.array_equal(a, b) for a, b in zip(got.masks, truth, strict=True))
+    first = folder / f"{Path(ims[0].file).stem}.png"
+    Image.open(first).convert("RGB").save(first)  # its transparency gone
+    with pytest.raises(InputError, match=rf"{first.name}: no mask: .*masks is not a folder \(pass --masks\)"):
+        read_cluster(folder, tmp_path / "cut" / "masks", cameras_file=cams)
