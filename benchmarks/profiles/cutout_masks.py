@@ -19,11 +19,13 @@ masks' IoU with the world's (per image, the median and the lowest decile, over t
 the clusters, their purity, and each mined shape's F1@0.05 against its majority instance (the ladder's
 scoring); the mean F1 over the instances as the ladder's rung 5 counts it (each instance's best cluster).
 Writes ``benchmarks/profiles/cutout-masks.md`` and ``.json``.
-Run: ``.venv/bin/python benchmarks/profiles/cutout_masks.py``
+Run: ``.venv/bin/python benchmarks/profiles/cutout_masks.py`` (``--summary-only`` rewrites the tables from the
+committed ``.json``).
 """
 
 import json
 import shutil
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -83,7 +85,8 @@ def mine(scene: Scene, name: str, tmp: Path, cutouts: bool) -> dict[str, Any]:
     return {"run": name, "seconds": round(seconds, 1), "masks_stage": stages.get("masks", {}),
             "mask_iou_median": round(float(np.median(ious)), 4),
             "mask_iou_p10": round(float(np.percentile(ious, 10)), 4),
-            "clusters": len(clusters), "mean_purity": round(float(np.mean([c["purity"] for c in clusters])), 3) if clusters else None,
+            "clusters": len(clusters),
+            "mean_purity": round(float(np.mean([c["purity"] for c in clusters])), 3) if clusters else None,
             "instances_with_shape": len(per), "mean_f1": round(float(np.mean(f1s)), 4) if f1s else None,
             "f1_by_instance": {str(k): round(v["f1"], 4) for k, v in sorted(per.items())},
             "cluster_rows": [{k: v for k, v in c.items() if k != "unexplained"} for c in clusters]}  # fmt: skip
@@ -103,21 +106,34 @@ def main() -> None:
             print(f"{name}: {runs[-1]['mean_f1']} in {runs[-1]['seconds']} s", flush=True)
     res = {"seed": SEED, "px": SIZE, "runs": runs, "machine": machine_info(),
            "seconds": round(time.perf_counter() - t0)}  # fmt: skip
+    write(res)
+
+
+def write(res: dict[str, Any]) -> None:
+    runs = res["runs"]
     body = ["| run | masks stage (s) | from alpha / computed | mask IoU median (p10) | clusters | mean purity | "
-            "instances with a shape | mean F1 |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+            "shapes mined | their mean F1 | instances with a shape | mean F1 of each one's best |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
     for r in runs:
         ms = r["masks_stage"]
+        shapes = [c["f1"] for c in r["cluster_rows"] if c.get("f1") is not None]
         body.append(f"| {r['run']} | {ms.get('seconds', 0):.1f} | {ms.get('from_alpha')} / {ms.get('computed')} | "
                     f"{r['mask_iou_median']:.3f} ({r['mask_iou_p10']:.3f}) | {r['clusters']} | {r['mean_purity']} | "
+                    f"{len(shapes)} | {np.mean(shapes) if shapes else float('nan'):.3f} | "
                     f"{r['instances_with_shape']} | {r['mean_f1']} |")  # fmt: skip
-    body += ["", "F1 per instance (its best cluster):", "", "| run | " + " | ".join(
-        f"#{k}" for k in runs[0]["f1_by_instance"]) + " |", "| --- |" + " --- |" * len(runs[0]["f1_by_instance"])]
+    keys = sorted({k for r in runs for k in r["f1_by_instance"]}, key=int)
+    body += ["", "F1 per instance (its best cluster; - where no cluster it is the majority of gave a mesh):", "",
+             "| run | " + " | ".join(f"#{k}" for k in keys) + " |", "| --- |" + " --- |" * len(keys)]  # fmt: skip
     for r in runs:
-        body.append(f"| {r['run']} | " + " | ".join(str(r["f1_by_instance"].get(k, "-"))
-                                                 for k in runs[0]["f1_by_instance"]) + " |")  # fmt: skip
+        body.append(f"| {r['run']} | " + " | ".join(str(r["f1_by_instance"].get(k, "-")) for k in keys) + " |")
     write_profile("cutout-masks", res, f"Cut-outs as their own masks (world {SEED} at {SIZE} px)",
                   "method in its docstring", body)
 
 
+def rewrite() -> None:
+    """The tables again from the committed ``.json`` (``--summary-only``)."""
+    write(json.loads(Path("benchmarks/profiles/cutout-masks.json").read_text()))
+
+
 if __name__ == "__main__":
-    main()
+    rewrite() if "--summary-only" in sys.argv else main()
