@@ -143,6 +143,13 @@ class Settings(BaseSettings):
         "else co-part keypoints; the choice is in each report), copart (the paper's co-part keypoints) or points "
         "(SIFT point tracks and incremental structure from motion; docs/method.md#real-photographs).",
     )
+    keypoint_fallback: str = Field(
+        "silhouette",
+        description="The backbone whose co-part keypoints a cluster falls back to when the run's backbone's give no "
+        "cameras (too few parts seen in enough views to factorize), logged and recorded in its report; empty: none, "
+        "the cluster is recorded without a shape. The weights-free stand-in reads the silhouettes, so it always has "
+        "parts (docs/method.md#the-attribution-ladder).",
+    )
     merge_registered: bool = Field(
         True,
         description="Merge the clusters whose images SIFT point tracks register into one rigid reconstruction (one "

@@ -469,19 +469,25 @@ def reconstruct_one(
     :func:`~miner_core.recon.cluster_reconstruction.reconstruct_cluster` with ``backbone``'s co-part keypoints): returns
     ``{"out": dir, "report": {...}}``, or ``{"error": reason}`` -- a failed cluster is recorded, the run
     goes on -- each with ``seconds`` (wall time) and the ``device`` it ran on."""
+    from miner_core.features.backbones import resolve_backbone
     from miner_core.recon.cluster_reconstruction import reconstruct_cluster
     from miner_core.recon.optimize import ReconConfig
 
     t0 = time.perf_counter()
     base = cluster_folder(run_dir, cluster_id, files, images_dir, masks_dir)
     fallbacks = [asdict(backbone.fallback)] if backbone.fallback is not None else []
+    spare = None  # the keypoints' fallback backbone: an unknown name fails the run here, not each cluster
+    if settings.keypoint_fallback and settings.keypoint_fallback != backbone.backbone.name:
+        spare = resolve_backbone(settings.keypoint_fallback, None, settings.weights_dir, settings.resolved_device(),
+                                 strict=True).backbone  # fmt: skip
     cfg = ReconConfig(iters=iters, seed=settings.seed, device=settings.device)
     ran = {"device": settings.resolved_device()}
     try:
         res = reconstruct_cluster(base / "images", base / "out", cfg, masks_dir=base / "masks",
                                   backbone=backbone.backbone, fallbacks=fallbacks,
                                   camera_prior=settings.camera_prior, pose_search=settings.pose_search,
-                                  max_side=settings.recon_max_side, keypoint_source=settings.tracks)  # fmt: skip
+                                  max_side=settings.recon_max_side, keypoint_source=settings.tracks,
+                                  keypoint_fallback=spare)  # fmt: skip
     except ShapeMinerError as e:
         return {"error": str(e), "seconds": time.perf_counter() - t0, **ran}
     return {"out": str(base / "out"), "report": res.report.to_json(), "seconds": time.perf_counter() - t0, **ran}

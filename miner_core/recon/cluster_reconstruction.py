@@ -24,6 +24,7 @@ The stages, each with a named result: :func:`read_cluster` (:class:`ClusterInput
 from __future__ import annotations
 
 import json
+import logging
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
@@ -36,6 +37,7 @@ import trimesh
 from numpy.typing import NDArray
 
 from miner_core.errors import InputError
+from miner_core.features.backbones import Fallback
 from miner_core.geometry.cameras import Camera
 from miner_core.geometry.factorization import FactorizationResult, measurement_matrix, rigid_factorization
 from miner_core.geometry.focal import choose_focal
@@ -59,6 +61,8 @@ from miner_core.recon.pose_search import pose_search_report, search_poses
 from miner_core.recon.report import ClusterReport, ClusterScore, ImageScore, InitReport, LeftOut, Timings
 from miner_core.recon.score import ReprojectionError, reprojection_error
 from miner_core.recon.symmetry import MirrorSymmetry, cameras_up, mirror_asymmetry
+
+log = logging.getLogger(__name__)
 
 Progress = Callable[[int, int, float], None]
 
@@ -552,9 +556,13 @@ def reconstruct_cluster(
     pose_search: bool = True,
     max_side: int | None = 160,
     keypoint_source: str = "copart",
+    keypoint_fallback: Any = None,
 ) -> ClusterOutputs:
     """Reconstruct one cluster and write its outputs to ``out`` (see the module docstring). ``backbone``
-    (a :class:`~miner_core.features.backbones.Backbone`) is needed when neither file is given.
+    (a :class:`~miner_core.features.backbones.Backbone`) is needed when neither file is given; when its co-part
+    keypoints give no cameras (too few parts seen in enough views to factorize, too few views with three),
+    ``keypoint_fallback`` (another Backbone: the mining run's is the silhouette stand-in) gives them instead,
+    logged and recorded as a fallback in the report's ``init``.
     ``camera_prior`` (:data:`~miner_core.geometry.priors.CAMERA_PRIORS`) shapes the cameras initialised from
     keypoints; with ``pose_search`` and the upright prior, the silhouettes also settle the depth reversal and
     choose the views' poses among their keypoint hypotheses, alternated with the bundle adjustment
@@ -568,18 +576,34 @@ def reconstruct_cluster(
         raise InputError("--cameras/--keypoints", "give at most one of them")
     check_camera_prior(camera_prior, "--camera-prior")
     t0 = time.perf_counter()
-    inputs = read_cluster(folder, masks_dir or folder.parent / "masks", cameras_file, keypoints_file, backbone,
-                          keypoint_source)  # fmt: skip
-    frame = working_frame(inputs, max_side)
-    if keypoint_source == "auto" and inputs.source == "points":
-        # the tracks' cameras as they are: measured on the dino, the silhouettes' refinement turns them 1.3 ->
-        # 3.2 deg off (F1 0.970 -> 0.909), and the upright prior does not hold for rolled photographs
-        camera_prior, pose_search = "none", False
-        cfg = replace(cfg, optimize_rotation=False, optimize_translation=False, optimize_focal=False)
-    if inputs.cameras is not None:
-        start = start_from_cameras(inputs.cameras, frame)
-    else:
-        start = start_from_keypoints(inputs, frame, cfg, z, camera_prior, pose_search, fallbacks or [])
+    masks_dir = masks_dir or folder.parent / "masks"
+
+    def started(bb: Any, source: str, taken: list[dict[str, Any]]) -> tuple[ClusterInputs, WorkingFrame, CameraStart]:
+        nonlocal camera_prior, pose_search, cfg
+        inputs = read_cluster(folder, masks_dir, cameras_file, keypoints_file, bb, source)
+        frame = working_frame(inputs, max_side)
+        if source == "auto" and inputs.source == "points":
+            # the tracks' cameras as they are: measured on the dino, the silhouettes' refinement turns them 1.3 ->
+            # 3.2 deg off (F1 0.970 -> 0.909), and the upright prior does not hold for rolled photographs
+            camera_prior, pose_search = "none", False
+            cfg = replace(cfg, optimize_rotation=False, optimize_translation=False, optimize_focal=False)
+        if inputs.cameras is not None:
+            return inputs, frame, start_from_cameras(inputs.cameras, frame)
+        return inputs, frame, start_from_keypoints(inputs, frame, cfg, z, camera_prior, pose_search, taken)
+
+    can_fall_back = (keypoint_fallback is not None and backbone is not None and cameras_file is None
+                     and keypoints_file is None and keypoint_source in ("copart", "auto")
+                     and keypoint_fallback.name != backbone.name)  # fmt: skip
+    asked = (camera_prior, pose_search, cfg)
+    try:
+        inputs, frame, start = started(backbone, keypoint_source, list(fallbacks or []))
+    except InputError as e:
+        if not can_fall_back:
+            raise
+        camera_prior, pose_search, cfg = asked  # as asked, whatever the first try changed
+        log.warning("%s: %s; co-part keypoints from %s instead", folder, e, keypoint_fallback.name)
+        why = Fallback("keypoints", backbone.name, keypoint_fallback.name, str(e))
+        inputs, frame, start = started(keypoint_fallback, "copart", [*(fallbacks or []), asdict(why)])
     t_init = time.perf_counter() - t0
     opt = optimise(start, frame, cfg, inputs.stems, progress)
     t1 = time.perf_counter()

@@ -201,3 +201,44 @@ def test_cutouts_need_no_mask_folder(small_world: Scene, tmp_path: Path) -> None
     Image.open(first).convert("RGB").save(first)  # its transparency gone
     with pytest.raises(InputError, match=rf"{first.name}: no mask: .*masks is not a folder \(pass --masks\)"):
         read_cluster(folder, tmp_path / "cut" / "masks", cameras_file=cams)
+
+
+def test_keypoint_fallback_when_the_backbones_parts_cannot_factorize(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A backbone whose co-part stage keeps 3 parts (as DINOv2 does on the ladder's small renders) gives no
+    factorization; with a fallback backbone the cluster gets the fallback's co-part cameras, exactly those of
+    running it directly, and the report records the substitution and why; without one the error stands."""
+    import miner_core.recon.cluster_reconstruction as cr
+    from miner_core.features.backbones import resolve_backbone
+
+    generate_world(SynthConfig(shapes=1, views=6, size=64, seed=5, families=["chair"]), tmp_path / "w")
+    folder = tmp_path / "w" / "images"
+    standin = resolve_backbone("silhouette").backbone
+    real = cr.copart_keypoints
+
+    class Blind:
+        name = "blind"
+
+    def three_parts(folder: Path, stems: list[str], masks: list[np.ndarray], backbone: object) -> tuple:
+        if getattr(backbone, "name", None) != "blind":
+            return real(folder, stems, masks, backbone)
+        pts, info = real(folder, stems, masks, standin)
+        return pts[:, :3], {**info, "backbone": "blind"}
+
+    monkeypatch.setattr(cr, "copart_keypoints", three_parts)
+    cfg = ReconConfig(iters=40)
+    with pytest.raises(InputError, match="needs at least 4 points, got 3"):
+        reconstruct_cluster(folder, tmp_path / "none", cfg, backbone=Blind(), keypoint_source="copart")
+    fast = {"keypoint_source": "copart", "pose_search": False}
+    got = reconstruct_cluster(folder, tmp_path / "fb", cfg, backbone=Blind(), keypoint_fallback=standin, **fast)
+    direct = reconstruct_cluster(folder, tmp_path / "direct", cfg, backbone=standin, **fast)
+    init = got.report.to_json()["init"]
+    assert init["backbone"] == "silhouette" and len(init["fallbacks"]) == 1
+    fb = init["fallbacks"][0]
+    assert (fb["component"], fb["requested"], fb["used"]) == ("keypoints", "blind", "silhouette")
+    assert "needs at least 4 points, got 3" in fb["reason"]
+    a = json.loads(got.cameras_json.read_text())["images"]
+    b = json.loads(direct.cameras_json.read_text())["images"]
+    np.testing.assert_allclose([c["R"] for c in a], [c["R"] for c in b], atol=1e-9)
+    assert got.report.cluster.reprojection_loss == pytest.approx(direct.report.cluster.reprojection_loss, abs=1e-9)
