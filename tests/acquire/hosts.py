@@ -275,6 +275,20 @@ class FakeApi:
         return H
 
 
+class Files(FakeApi):
+    """Static files by path, ``{path: (content type, bytes)}``; any other path is a 404."""
+
+    def __init__(self, files: dict[str, tuple[str, bytes]]) -> None:
+        super().__init__()
+        self.files = files
+
+    def answer(self, req: Seen) -> Reply:
+        if req.path not in self.files:
+            return Reply(404, b"")
+        ctype, body = self.files[req.path]
+        return Reply(200, body, {"Content-Type": ctype})
+
+
 def openverse_result(i: int, license: str = "by-sa", version: str | None = "4.0", **over: Any) -> dict[str, Any]:
     """An Openverse image result as the API returns it (fields of its ``Image`` schema)."""
     rec: dict[str, Any] = {

@@ -229,42 +229,26 @@ def test_wikimedia_source_records_licence_and_artist() -> None:
 
 
 def test_near_duplicates_user_agent_and_originals(tmp_path: Path) -> None:
-    from http.server import BaseHTTPRequestHandler
-
-    from tests.acquire.hosts import image_bytes
+    from tests.acquire.hosts import Files, image_bytes
 
     png = image_bytes("PNG", size=(160, 120), seed=21)
     rgb = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
     buf = io.BytesIO()
     Image.fromarray(rgb).save(buf, format="JPEG", quality=70)  # the same picture, other bytes
-    files = {"/orig.png": png, "/recompressed.jpg": buf.getvalue()}
-    agents: list[str] = []
-
-    class H(BaseHTTPRequestHandler):
-        def log_message(self, *args: object) -> None:
-            pass
-
-        def do_GET(self) -> None:
-            agents.append(self.headers.get("User-Agent", ""))
-            body = files[self.path]
-            self.send_response(200)
-            self.send_header("Content-Type", "image/png" if self.path.endswith("png") else "image/jpeg")
-            self.send_header("Content-Length", str(len(body)))
-            self.end_headers()
-            self.wfile.write(body)
-
-    with serve(H) as url:
+    files = Files({"/orig.png": ("image/png", png), "/recompressed.jpg": ("image/jpeg", buf.getvalue())})
+    with serve(files.handler()) as url:
         guard = HostGuard([url.replace("http://", "")])
         store = FileStore(f"file://{tmp_path}/s")
         cfg = DownloadConfig(concurrency=1, per_host=1, keep_originals=True, contact="ops@shapes.example", fetch=FAST)
-        rep = acquire([Item(url + p) for p in files], tmp_path / "o", tmp_path / "r.json", guard, store, cfg)
+        rep = acquire([Item(url + p) for p in files.files], tmp_path / "o", tmp_path / "r.json", guard, store, cfg)
+    agents = [r.headers.get("user-agent", "") for r in files.requests]
     statuses = {r.url.replace(url, ""): r for r in rep.items.values()}
     assert statuses["/orig.png"].status == "ok"
     assert (
         statuses["/recompressed.jpg"].status == "duplicate"
         and "perceptual hash" in statuses["/recompressed.jpg"].reason
     )
-    assert all(a.startswith("ShapeMiner/") and "ops@shapes.example" in a for a in agents)
+    assert agents and all(a.startswith("ShapeMiner/") and "ops@shapes.example" in a for a in agents)
     kinds = sorted(k.split("/")[0] for k in store.keys())
     assert kinds == ["images", "originals"]  # the PNG kept as it came, beside the stored JPEG
 
@@ -272,36 +256,22 @@ def test_near_duplicates_user_agent_and_originals(tmp_path: Path) -> None:
 def test_a_downloaded_cutout_keeps_its_alpha_as_the_mask(tmp_path: Path) -> None:
     """A PNG with transparency is stored as ``<sha256>.png`` with its alpha (resized with the pixels by the
     resize policy), and the masks stage takes that alpha as its mask; an opaque RGBA stays a JPEG."""
-    from http.server import BaseHTTPRequestHandler
-
     from miner_core.io.images import read_image
     from miner_core.pipeline.mining import prepare_masks
-    from tests.acquire.hosts import image_bytes
+    from tests.acquire.hosts import Files, image_bytes
 
     rgb = np.asarray(Image.open(io.BytesIO(image_bytes("PNG", size=(400, 200), seed=31))).convert("RGB"))
     alpha = np.zeros((200, 400), np.uint8)
     alpha[40:160, 100:300] = 255  # the object: a box, half the width, three fifths of the height
     buf = io.BytesIO()
     Image.fromarray(np.dstack([rgb, alpha]), "RGBA").save(buf, format="PNG")
-    files = {"/cut.png": buf.getvalue(), "/opaque.png": image_bytes("PNG", "RGBA", size=(160, 120), seed=32)}
-
-    class H(BaseHTTPRequestHandler):
-        def log_message(self, *args: object) -> None:
-            pass
-
-        def do_GET(self) -> None:
-            body = files[self.path]
-            self.send_response(200)
-            self.send_header("Content-Type", "image/png")
-            self.send_header("Content-Length", str(len(body)))
-            self.end_headers()
-            self.wfile.write(body)
-
-    with serve(H) as url:
+    files = Files({"/cut.png": ("image/png", buf.getvalue()),
+                   "/opaque.png": ("image/png", image_bytes("PNG", "RGBA", size=(160, 120), seed=32))})  # fmt: skip
+    with serve(files.handler()) as url:
         guard = HostGuard([url.replace("http://", "")])
         store = FileStore(f"file://{tmp_path}/s")
         cfg = DownloadConfig(concurrency=1, per_host=1, max_side=200, fetch=FAST)
-        rep = acquire([Item(url + p) for p in files], tmp_path / "o", tmp_path / "r.json", guard, store, cfg)
+        rep = acquire([Item(url + p) for p in files.files], tmp_path / "o", tmp_path / "r.json", guard, store, cfg)
     by = {r.url.replace(url, ""): r for r in rep.items.values()}
     cut, opaque = by["/cut.png"], by["/opaque.png"]
     assert cut.status == opaque.status == "ok"
