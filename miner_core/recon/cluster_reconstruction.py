@@ -601,7 +601,7 @@ def reconstruct_cluster(
         if not can_fall_back:
             raise
         camera_prior, pose_search, cfg = asked  # as asked, whatever the first try changed
-        log.warning("%s: %s; co-part keypoints from %s instead", folder, e, keypoint_fallback.name)
+        log.warning("%s; co-part keypoints from %s instead", e, keypoint_fallback.name)
         why = Fallback("keypoints", backbone.name, keypoint_fallback.name, str(e))
         inputs, frame, start = started(keypoint_fallback, "copart", [*(fallbacks or []), asdict(why)])
     t_init = time.perf_counter() - t0
