@@ -25,17 +25,16 @@ def _copart_backbone(backbone: str | None, weights: Path | None) -> tuple[Any, l
     return rb.backbone, [asdict(rb.fallback)]
 
 
+MASKS_HELP = (
+    "Folder of masks matched by file stem (default ../masks; where it does not exist, the images' transparency)."
+)
+
+
 @app.command()
 def reconstruct(
     folder: Annotated[Path, typer.Option("--folder", help="Folder with the cluster's images.")],
     out: Annotated[Path, typer.Option("--out", help="Output folder (mesh.ply, mesh.glb, cameras.json, report.json).")],
-    masks: Annotated[
-        Path | None,
-        typer.Option(
-            help="Folder of masks matched by file stem (default ../masks; where it does not exist, the images' "
-            "transparency)."
-        ),
-    ] = None,
+    masks: Annotated[Path | None, typer.Option(help=MASKS_HELP)] = None,
     cameras: Annotated[Path | None, typer.Option(help="Initial cameras JSON (OpenCV, world-to-camera).")] = None,
     keypoints: Annotated[Path | None, typer.Option(help="Keypoints JSON: initial cameras by factorization.")] = None,
     backbone: Annotated[

@@ -541,6 +541,53 @@ def write_outputs(out: Path, stems: list[str], shape: ScoredShape, report: Clust
     return ClusterOutputs(ply, glb, cams_json, rep, report)
 
 
+@dataclass(frozen=True)
+class ClusterSource:
+    """Where a cluster's images, masks and camera source are (:func:`read_cluster`)."""
+
+    folder: Path
+    masks_dir: Path
+    cameras_file: Path | None
+    keypoints_file: Path | None
+
+    def may_fall_back(self, backbone: Any, keypoint_source: str, fallback: Any) -> bool:
+        """Whether a cluster whose co-part keypoints from ``backbone`` fail may take ``fallback``'s: no cameras
+        or keypoints file, co-part keypoints asked for (or ``auto``), and another backbone."""
+        return (backbone is not None and self.cameras_file is None and self.keypoints_file is None
+                and keypoint_source in ("copart", "auto") and fallback.name != backbone.name)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class StartOptions:
+    """The camera options of :func:`reconstruct_cluster` that :func:`start_cluster` applies."""
+
+    cfg: ReconConfig
+    z: float
+    camera_prior: str
+    pose_search: bool
+    max_side: int | None
+
+
+def start_cluster(
+    where: ClusterSource, opts: StartOptions, backbone: Any, keypoint_source: str, fallbacks: list[dict[str, Any]]
+) -> tuple[ClusterInputs, WorkingFrame, CameraStart, ReconConfig]:
+    """Read the cluster and start its cameras: the inputs, the working frame, the start and the bundle
+    adjustment's settings as they apply (point tracks that ``auto`` chose keep their cameras as they are)."""
+    cfg, camera_prior, pose_search = opts.cfg, opts.camera_prior, opts.pose_search
+    inputs = read_cluster(where.folder, where.masks_dir, where.cameras_file, where.keypoints_file, backbone,
+                          keypoint_source)  # fmt: skip
+    frame = working_frame(inputs, opts.max_side)
+    if keypoint_source == "auto" and inputs.source == "points":
+        # the tracks' cameras as they are: measured on the dino, the silhouettes' refinement turns them 1.3 ->
+        # 3.2 deg off (F1 0.970 -> 0.909), and the upright prior does not hold for rolled photographs
+        camera_prior, pose_search = "none", False
+        cfg = replace(cfg, optimize_rotation=False, optimize_translation=False, optimize_focal=False)
+    if inputs.cameras is not None:
+        return inputs, frame, start_from_cameras(inputs.cameras, frame), cfg
+    start = start_from_keypoints(inputs, frame, cfg, opts.z, camera_prior, pose_search, fallbacks)
+    return inputs, frame, start, cfg
+
+
 def reconstruct_cluster(
     folder: Path,
     out: Path,
@@ -576,34 +623,16 @@ def reconstruct_cluster(
         raise InputError("--cameras/--keypoints", "give at most one of them")
     check_camera_prior(camera_prior, "--camera-prior")
     t0 = time.perf_counter()
-    masks_dir = masks_dir or folder.parent / "masks"
-
-    def started(bb: Any, source: str, taken: list[dict[str, Any]]) -> tuple[ClusterInputs, WorkingFrame, CameraStart]:
-        nonlocal camera_prior, pose_search, cfg
-        inputs = read_cluster(folder, masks_dir, cameras_file, keypoints_file, bb, source)
-        frame = working_frame(inputs, max_side)
-        if source == "auto" and inputs.source == "points":
-            # the tracks' cameras as they are: measured on the dino, the silhouettes' refinement turns them 1.3 ->
-            # 3.2 deg off (F1 0.970 -> 0.909), and the upright prior does not hold for rolled photographs
-            camera_prior, pose_search = "none", False
-            cfg = replace(cfg, optimize_rotation=False, optimize_translation=False, optimize_focal=False)
-        if inputs.cameras is not None:
-            return inputs, frame, start_from_cameras(inputs.cameras, frame)
-        return inputs, frame, start_from_keypoints(inputs, frame, cfg, z, camera_prior, pose_search, taken)
-
-    can_fall_back = (keypoint_fallback is not None and backbone is not None and cameras_file is None
-                     and keypoints_file is None and keypoint_source in ("copart", "auto")
-                     and keypoint_fallback.name != backbone.name)  # fmt: skip
-    asked = (camera_prior, pose_search, cfg)
+    where = ClusterSource(folder, masks_dir or folder.parent / "masks", cameras_file, keypoints_file)
+    opts = StartOptions(cfg, z, camera_prior, pose_search, max_side)
     try:
-        inputs, frame, start = started(backbone, keypoint_source, list(fallbacks or []))
+        inputs, frame, start, cfg = start_cluster(where, opts, backbone, keypoint_source, list(fallbacks or []))
     except InputError as e:
-        if not can_fall_back:
+        if keypoint_fallback is None or not where.may_fall_back(backbone, keypoint_source, keypoint_fallback):
             raise
-        camera_prior, pose_search, cfg = asked  # as asked, whatever the first try changed
         log.warning("%s; co-part keypoints from %s instead", e, keypoint_fallback.name)
-        why = Fallback("keypoints", backbone.name, keypoint_fallback.name, str(e))
-        inputs, frame, start = started(keypoint_fallback, "copart", [*(fallbacks or []), asdict(why)])
+        why = asdict(Fallback("keypoints", backbone.name, keypoint_fallback.name, str(e)))
+        inputs, frame, start, cfg = start_cluster(where, opts, keypoint_fallback, "copart", [*(fallbacks or []), why])
     t_init = time.perf_counter() - t0
     opt = optimise(start, frame, cfg, inputs.stems, progress)
     t1 = time.perf_counter()
