@@ -3,7 +3,7 @@ EXIF orientation, RGB conversion, minimum size, resize policy, perceptual hash.
 
 Accepted: JPEG, PNG, WebP and GIF (first frame). CMYK, L, LA, P (palette), RGBA and others become RGB
 (transparency composited on white). A cut-out (transparency that leaves some pixel under the cut-out level,
-:func:`~miner_core.io.images.cutout_mask`) also keeps its RGBA pixels, upright and resized as the RGB, so that
+:func:`~miner_core.io.images.cutout_rgba`) also keeps its RGBA pixels, upright and resized as the RGB, so that
 the downloader stores it as a PNG whose alpha the masks stage takes as the mask. Frames: (H, W, 3) uint8,
 row = y; RGBA (H, W, 4).
 """
@@ -16,9 +16,9 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from PIL import Image, ImageOps
+from PIL import Image
 
-from miner_core.io.images import cutout_mask, to_rgb
+from miner_core.io.images import cutout_rgba, to_rgb
 
 MAGIC = {
     "jpeg": (b"\xff\xd8\xff",),
@@ -76,9 +76,7 @@ def decode(data: bytes, min_side: int = 64, max_pixels: int = 40_000_000, max_si
     rotated = opened.getexif().get(0x0112, 1) not in (0, 1)
     unchanged = fmt == "jpeg" and opened.mode == "RGB" and not rotated
     im = to_rgb(opened)
-    cut = None
-    if cutout_mask(opened) is not None:
-        cut = (ImageOps.exif_transpose(opened) or opened).convert("RGBA")
+    cut = cutout_rgba(opened)
     if min(im.size) < min_side:
         raise Refused(f"too small: {im.size[0]}x{im.size[1]} (minimum side {min_side})")
     if max_side is not None and max(im.size) > max_side:

@@ -28,14 +28,12 @@ class Collection:
         images: their pixels.
         masks: their masks, or None when the collection is unmasked.
         skipped: (file name, reason) of each image left out.
-        mask_sources: how many masks each source gave ("provided", "alpha", the mask method's name).
     """
 
     names: list[str]
     images: list[NDArray[np.uint8]]
     masks: list[NDArray[np.bool_]] | None
     skipped: list[tuple[str, str]] = field(default_factory=list)
-    mask_sources: dict[str, int] = field(default_factory=dict)
 
 
 def load_collection(
@@ -64,7 +62,6 @@ def load_collection(
                     continue
                 assert col.masks is not None
                 col.masks.append(outcome.mask)
-                col.mask_sources[outcome.source] = col.mask_sources.get(outcome.source, 0) + 1
         except InputError as e:
             col.skipped.append((p.name, e.problem if Path(e.source).name == p.name else str(e)))
             continue

@@ -61,17 +61,22 @@ def to_rgb(im: Image.Image) -> Image.Image:
     return im.convert("RGB")
 
 
-def cutout_mask(im: Image.Image) -> NDArray[np.bool_] | None:
-    """(H, W) bool, the pixels whose alpha is at least ``CUTOUT_LEVEL`` of 255, upright as :func:`to_rgb`
-    turns the image; None when the image has no transparency or no pixel under that level (an opaque
+def cutout_rgba(im: Image.Image) -> Image.Image | None:
+    """The image as upright RGBA (EXIF orientation applied, as :func:`to_rgb` turns it) when it is a cut-out:
+    it has transparency and some pixel's alpha is under ``CUTOUT_LEVEL`` of 255; None otherwise (an opaque
     image with an alpha channel cuts nothing out)."""
     if not _has_alpha(im):
         return None
-    im = ImageOps.exif_transpose(im) or im
-    a = np.asarray(im.convert("RGBA"))[..., 3]
-    if a.size == 0 or int(a.min()) >= CUTOUT_LEVEL:
-        return None
-    return np.asarray(a >= CUTOUT_LEVEL)
+    rgba = (ImageOps.exif_transpose(im) or im).convert("RGBA")
+    a = np.asarray(rgba)[..., 3]
+    return rgba if a.size and int(a.min()) < CUTOUT_LEVEL else None
+
+
+def cutout_mask(im: Image.Image) -> NDArray[np.bool_] | None:
+    """(H, W) bool, the pixels of a cut-out (:func:`cutout_rgba`) whose alpha is at least ``CUTOUT_LEVEL``;
+    None when the image is none."""
+    rgba = cutout_rgba(im)
+    return None if rgba is None else np.asarray(np.asarray(rgba)[..., 3] >= CUTOUT_LEVEL)
 
 
 def read_rgb(path: Path, min_side: int = MIN_SIDE) -> NDArray[np.uint8]:

@@ -209,18 +209,27 @@ class TestCutoutMasksStage:
 
     def test_collection_takes_cutouts_but_a_mask_folder_wins(self, tmp_path: Path) -> None:
         from miner_core.features.collection import load_collection
-        from miner_core.features.masks import make_masker
 
         imgs, d = _cutout_folder(tmp_path)
-        col = load_collection(imgs, masker=make_masker("grabcut"))
-        assert col.mask_sources == {"alpha": 1, "grabcut": 1} and col.masks is not None
-        assert np.array_equal(col.masks[0], d)
+        box = np.zeros((64, 96), bool)
+        box[10:20, 10:20] = True
+
+        class Box:
+            name = "box"
+
+            def __call__(self, image: np.ndarray, file: str) -> np.ndarray:
+                return box
+
+        col = load_collection(imgs, masker=Box())
+        assert col.names == ["a.png", "b.png"] and col.masks is not None
+        assert np.array_equal(col.masks[0], d) and np.array_equal(col.masks[1], box)  # alpha, then the method's
+        off = load_collection(imgs, masker=Box(), cutouts=False)
+        assert off.masks is not None and all(np.array_equal(m, box) for m in off.masks)
         given = tmp_path / "given"
         given.mkdir()
-        box = np.zeros((64, 96), np.uint8)
-        box[10:20, 10:20] = 255
+        corner = np.zeros((64, 96), np.uint8)
+        corner[40:60, 70:90] = 255
         for n in ("a", "b"):
-            Image.fromarray(box).save(given / f"{n}.png")
+            Image.fromarray(corner).save(given / f"{n}.png")
         col = load_collection(imgs, mask_dir=given)
-        assert col.mask_sources == {"provided": 2} and col.masks is not None
-        assert np.array_equal(col.masks[0], box > 0)
+        assert col.masks is not None and all(np.array_equal(m, corner > 0) for m in col.masks)
