@@ -83,11 +83,16 @@ def read_rgb(path: Path, min_side: int = MIN_SIDE) -> NDArray[np.uint8]:
     """Read an image file as (H, W, 3) uint8 RGB, upright (:func:`to_rgb`: EXIF orientation, any mode or bit
     depth); raises InputError naming the file when it cannot be decoded or its shorter side is under
     ``min_side`` pixels."""
-    return read_image(path, min_side)[0]
+    return _read(path, min_side, cutout=False)[0]
 
 
 def read_image(path: Path, min_side: int = MIN_SIDE) -> tuple[NDArray[np.uint8], NDArray[np.bool_] | None]:
     """:func:`read_rgb`'s pixels and the image's :func:`cutout_mask` (None when it cuts nothing out)."""
+    return _read(path, min_side, cutout=True)
+
+
+def _read(path: Path, min_side: int, cutout: bool) -> tuple[NDArray[np.uint8], NDArray[np.bool_] | None]:
+    """Decode ``path`` (:func:`read_rgb`), and its cut-out's mask only when ``cutout``."""
     path = Path(path)
     if not path.is_file() or path.stat().st_size == 0:
         raise InputError(path, "missing, empty or not a decodable image")
@@ -96,7 +101,7 @@ def read_image(path: Path, min_side: int = MIN_SIDE) -> tuple[NDArray[np.uint8],
             opened.seek(0)  # the first frame of an animation
             opened.load()
             rgb = np.asarray(to_rgb(opened), dtype=np.uint8)
-            cut = cutout_mask(opened)
+            cut = cutout_mask(opened) if cutout else None
     except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as e:
         raise InputError(path, f"not a decodable image ({type(e).__name__}: {e})") from None
     if min(rgb.shape[:2]) < min_side:
