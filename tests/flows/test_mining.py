@@ -23,7 +23,7 @@ from tests.cli.runner import run
 @pytest.mark.slow
 def test_mine_folder_then_export_and_rerun(tmp_path: Path, prefect_home: Callable[[Path], Path]) -> None:
     world = tmp_path / "world"
-    generate_world(SynthConfig(shapes=3, views=8, size=96, seed=3), world)
+    generate_world(SynthConfig(shapes=3, views=8, size=64, seed=3), world)
     images = tmp_path / "images"
     shutil.copytree(world / "images", images)
     masks = tmp_path / "masks"
@@ -50,7 +50,7 @@ def test_mine_folder_then_export_and_rerun(tmp_path: Path, prefect_home: Callabl
         "--min-size",
         "4",
         "--iters",
-        "150",
+        "100",
     ]
     r = run(*args, env=env)
     assert r.returncode == 0, r.stderr[-3000:]

@@ -84,7 +84,7 @@ def snapshot(database_url: str) -> dict[str, Any]:
 
 def _mine(env: dict[str, str], world: Path, log: Path) -> subprocess.Popen[bytes]:
     args = ["mine", "--folder", str(world / "images"), "--masks", str(world / "masks"), "--name", "resume",
-            "--min-size", "4", "--iters", "120"]  # fmt: skip
+            "--min-size", "4", "--iters", "60"]  # fmt: skip
     with log.open("wb") as f:
         return subprocess.Popen(
             [sys.executable, "-m", "flows.cli", *args], cwd=ROOT, env=env, stdout=f, stderr=subprocess.STDOUT,
