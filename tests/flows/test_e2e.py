@@ -77,7 +77,7 @@ def test_mine_on_postgres_s3_and_dask(
     from sqlalchemy.engine import make_url
 
     world = tmp_path / "world"
-    generate_world(SynthConfig(shapes=3, views=8, size=96, seed=3), world)
+    generate_world(SynthConfig(shapes=3, views=8, size=64, seed=3), world)
     s3_endpoint.client().create_bucket(Bucket="e2e")
     # the catalogue URL carries a password (the server's trust auth ignores it): it must reach the workers
     # through their environment and be stored nowhere a catalogue reader or the Prefect API can see
