@@ -27,28 +27,15 @@ from typing import Any
 
 import numpy as np
 import torch
+from cutout_masks import mask_ious  # the sibling profile: run from this folder's scripts
 
 from miner_core.bench.common import machine_info, write_profile
 from miner_core.bench.ladder import LADDER_SEEDS, filter_figures, ladder_world, mined_rungs
-from miner_core.io.images import list_images, read_mask
-from miner_core.metrics.cameras import silhouette_iou
 
 SIZES = (96, 128)
 BACKBONE = "dinov2_vits14_focus"
 NAME = "computed-masks-heldout"
 WORLD_MASKS = Path("benchmarks/profiles/mirror-filter-heldout.json")
-
-
-def mask_ious(scene: Any, masks_dir: Path) -> list[float]:
-    """IoU of each object image's computed mask (``masks_dir``; a missing one counts as empty) with the truth."""
-    out = []
-    for p in list_images(scene.root / "images"):
-        truth = read_mask(scene.root / "masks" / f"{p.stem}.png")
-        if not truth.any():
-            continue
-        got = masks_dir / f"{p.stem}.png"
-        out.append(silhouette_iou(read_mask(got) if got.is_file() else np.zeros_like(truth), truth))
-    return out
 
 
 def world_rows(seed: int) -> dict[str, Any]:

@@ -37,6 +37,7 @@ from PIL import Image
 from miner_core.bench.common import machine_info, write_profile
 from miner_core.bench.ladder import ladder_world
 from miner_core.io.images import list_images, read_mask
+from miner_core.metrics.cameras import silhouette_iou
 from miner_core.synthetic.scene import Scene, load_scene
 
 SEED, SIZE = 701, 96
@@ -53,6 +54,19 @@ def cutout_world(scene: Scene, dest: Path) -> Scene:
         Image.fromarray(np.dstack([rgb, alpha]), "RGBA").save(dest / im["file"])
     (dest / "truth.json").write_text(json.dumps(truth, indent=1))
     return load_scene(dest)
+
+
+def mask_ious(scene: Scene, masks_dir: Path) -> list[float]:
+    """IoU with the world's mask of each object image's mask in ``masks_dir`` (a missing one counts as empty);
+    junk images, whose true mask is empty, have no object to compare with and are left out."""
+    out = []
+    for p in list_images(scene.root / "images"):
+        truth = read_mask(scene.root / "masks" / f"{p.stem}.png")
+        if not truth.any():
+            continue
+        got = masks_dir / f"{p.stem}.png"
+        out.append(silhouette_iou(read_mask(got) if got.is_file() else np.zeros_like(truth), truth))
+    return out
 
 
 def mine(scene: Scene, name: str, tmp: Path, cutouts: bool) -> dict[str, Any]:
@@ -72,15 +86,7 @@ def mine(scene: Scene, name: str, tmp: Path, cutouts: bool) -> dict[str, Any]:
 
     with open_catalogue(st.database_url)() as s:
         stages = dict(s.scalars(select(Run).where(Run.name == f"cutout-{name}")).one().stages)
-    masks_dir = st.data_dir / "runs" / f"cutout-{name}" / "masks"
-    ious = []
-    for p in list_images(scene.root / "images"):
-        truth = read_mask(scene.root / "masks" / f"{p.stem}.png")
-        if not truth.any():
-            continue  # junk: no object to compare with
-        got = masks_dir / f"{p.stem}.png"
-        m = read_mask(got) if got.is_file() else np.zeros_like(truth)
-        ious.append(float((m & truth).sum() / max((m | truth).sum(), 1)))
+    ious = mask_ious(scene, st.data_dir / "runs" / f"cutout-{name}" / "masks")
     f1s = [r["f1"] for r in per.values()]
     return {"run": name, "seconds": round(seconds, 1), "masks_stage": stages.get("masks", {}),
             "mask_iou_median": round(float(np.median(ious)), 4),
