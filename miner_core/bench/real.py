@@ -42,6 +42,7 @@ from miner_core.bench.common import peak_rss_mib
 from miner_core.errors import InputError
 from miner_core.geometry.cameras import Camera
 from miner_core.io.meshes import load_mesh
+from miner_core.metrics.cameras import silhouette_iou
 from miner_core.recon.report import ClusterReport
 
 if TYPE_CHECKING:
@@ -119,7 +120,7 @@ def mask_ious(
         for img, gt_path in zip(images, truth, strict=True):
             gt = read_mask(gt_path)
             pred = np.asarray(masker(read_rgb(img), img.name), bool)
-            ious.append(_iou(pred, gt))
+            ious.append(silhouette_iou(pred, gt))
         rows.append(
             {
                 "method": name,
@@ -296,7 +297,7 @@ def mined_folder(d: Path, hull: trimesh.Trimesh, truth: dict[str, Camera], tmp: 
                          "reprojection_loss": rc.cluster.reprojection_loss,
                          "mirror_asymmetry": rc.cluster.mirror_asymmetry})  # fmt: skip
     picture = mined_picture(run, d / "images", list(truth), Path("benchmarks") / "real-mined.png")
-    ious = [_iou(read_mask(run / "masks" / f"{s}.png"), read_mask(d / "masks" / f"{s}.png"))
+    ious = [silhouette_iou(read_mask(run / "masks" / f"{s}.png"), read_mask(d / "masks" / f"{s}.png"))
             for s in truth if (run / "masks" / f"{s}.png").is_file()]  # fmt: skip
     with open_catalogue(st.database_url)() as s:
         group = s.scalars(select(Run).where(Run.name == "real-dino")).one().stages.get("group", {})
@@ -334,11 +335,6 @@ def mined_picture(run: Path, images: Path, stems: list[str], path: Path, height:
     rest = [tile(f, "no cluster", None, None) for f in stems if f not in seen]
     rows += [rest[k : k + 12] for k in range(0, len(rest), 12)]
     return save_grid(rows or [[np.zeros((height, height, 3), np.uint8)]], path)
-
-
-def _iou(a: NDArray[np.bool_], b: NDArray[np.bool_]) -> float:
-    union = int((a | b).sum())
-    return float((a & b).sum() / union) if union else 1.0
 
 
 def _real_summary(out: dict[str, Any], hull_self: float) -> dict[str, Any]:
