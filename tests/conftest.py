@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import os
 import shutil
+import socket
 import subprocess
 import sys
+import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -143,5 +146,70 @@ def prefect_home(tmp_path_factory: pytest.TempPathFactory, worker_id: str) -> Ca
         home.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(template, home / "prefect.db")
         return home
+
+    return make
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@contextlib.contextmanager
+def prefect_server(home: Path, log: Path) -> Iterator[str]:
+    """``prefect server start`` on a free loopback port (its SQLite database under ``home``; the UI and the
+    telemetry off), yielding its API URL once ``/health`` answers; stopped on exit."""
+    import httpx
+
+    port = free_port()
+    env = {**os.environ, "PREFECT_HOME": str(home), "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
+           "PREFECT_SERVER_UI_ENABLED": "false"}  # fmt: skip
+    env.pop("PREFECT_API_URL", None)
+    prefect = str(Path(sys.executable).with_name("prefect"))
+    with log.open("wb") as out:
+        p = subprocess.Popen([prefect, "server", "start", "--host", "127.0.0.1", "--port", str(port)], env=env,
+                             stdout=out, stderr=subprocess.STDOUT)  # fmt: skip
+        url = f"http://127.0.0.1:{port}/api"
+        try:
+            deadline = time.monotonic() + 120
+            while True:
+                assert p.poll() is None, log.read_text()
+                try:
+                    if httpx.get(f"{url}/health", timeout=2).status_code == 200:
+                        break
+                except httpx.HTTPError:
+                    pass
+                assert time.monotonic() < deadline, "prefect server did not start:\n" + log.read_text()
+                time.sleep(0.5)
+            yield url
+        finally:
+            p.terminate()
+            p.wait(timeout=30)
+
+
+@pytest.fixture(scope="session")
+def prefect_api(tmp_path_factory: pytest.TempPathFactory, prefect_home: Callable[[Path], Path]) -> Iterator[str]:
+    """One Prefect server for this worker's mining runs, as a deployment's runs have one. Without it each
+    ``shapeminer mine`` starts Prefect's ephemeral server: on these 2 cores about 7 s to import it in the
+    command and 8 more to start it, about 14 s of each run (a run of a 12-image world: 47 s, 33 s against the
+    server). tests/flows/test_resume.py keeps the ephemeral server (its crash takes the server down with the
+    run, as a user's ``kill -9`` does), and tests/flows/test_e2e.py has a server of its own (it reads every
+    task run the server saw)."""
+    base = tmp_path_factory.mktemp("prefect-api")
+    with prefect_server(prefect_home(base / "home"), base / "server.log") as url:
+        yield url
+
+
+@pytest.fixture(scope="session")
+def prefect_env(prefect_api: str) -> Callable[[Path], dict[str, str]]:
+    """The Prefect part of a mining run's environment: the worker's server (:func:`prefect_api`) and a
+    ``PREFECT_HOME`` of the run's own, created, where Prefect keeps the run's results and cache records
+    (a rerun with the same home resumes from them; no other test sees them)."""
+
+    def make(home: Path) -> dict[str, str]:
+        home.mkdir(parents=True, exist_ok=True)
+        return {"PREFECT_HOME": str(home), "PREFECT_API_URL": prefect_api}
 
     return make

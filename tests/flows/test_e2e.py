@@ -7,8 +7,6 @@ catalogue URL carries a password, which must be stored nowhere (catalogue, Prefe
 from __future__ import annotations
 
 import json
-import os
-import socket
 import subprocess
 import sys
 import time
@@ -26,44 +24,17 @@ from miner_core.store.s3 import S3Store
 from miner_core.synthetic.scene import load_scene
 from miner_core.synthetic.world import SynthConfig, generate_world
 from tests.cli.runner import run
-from tests.conftest import S3Endpoint
+from tests.conftest import S3Endpoint, prefect_server
 
 BIN = Path(sys.executable).parent
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @pytest.fixture()
-def prefect_server(tmp_path: Path, prefect_home: Callable[[Path], Path]) -> Iterator[str]:
-    """``prefect server start`` on loopback (its own SQLite database under a temporary PREFECT_HOME)."""
-    home = prefect_home(tmp_path / "prefect-server")
-    port = _free_port()
-    env = {**os.environ, "PREFECT_HOME": str(home), "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
-           "PREFECT_SERVER_UI_ENABLED": "false"}  # fmt: skip
-    log = (tmp_path / "prefect-server.log").open("wb")
-    p = subprocess.Popen([str(BIN / "prefect"), "server", "start", "--host", "127.0.0.1", "--port", str(port)],
-                         env=env, stdout=log, stderr=subprocess.STDOUT)  # fmt: skip
-    url = f"http://127.0.0.1:{port}/api"
-    try:
-        deadline = time.monotonic() + 120
-        while True:
-            assert p.poll() is None, (tmp_path / "prefect-server.log").read_text()
-            try:
-                if httpx.get(f"{url}/health", timeout=2).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            assert time.monotonic() < deadline, "prefect server did not start"
-            time.sleep(0.5)
+def own_prefect_server(tmp_path: Path, prefect_home: Callable[[Path], Path]) -> Iterator[str]:
+    """A Prefect server of this test alone (it reads back every task run the server saw, and searches its
+    database for the password), not the worker's shared one."""
+    with prefect_server(prefect_home(tmp_path / "prefect-server"), tmp_path / "prefect-server.log") as url:
         yield url
-    finally:
-        p.terminate()
-        p.wait(timeout=30)
-        log.close()
 
 
 @pytest.mark.e2e
@@ -71,7 +42,7 @@ def prefect_server(tmp_path: Path, prefect_home: Callable[[Path], Path]) -> Iter
 @pytest.mark.postgres
 @pytest.mark.s3
 def test_mine_on_postgres_s3_and_dask(
-    tmp_path: Path, postgres_url: str, s3_endpoint: S3Endpoint, prefect_server: str, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, postgres_url: str, s3_endpoint: S3Endpoint, own_prefect_server: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     from distributed import Client, LocalCluster
     from sqlalchemy.engine import make_url
@@ -84,7 +55,7 @@ def test_mine_on_postgres_s3_and_dask(
     password = "pw-e2e-" + "7f3a9c1d5b"
     db_url = make_url(postgres_url).set(password=password).render_as_string(hide_password=False)
     env = {
-        "PREFECT_API_URL": prefect_server,
+        "PREFECT_API_URL": own_prefect_server,
         "PREFECT_HOME": str(tmp_path / "prefect-client"),
         "SHAPEMINER_DATA_DIR": str(tmp_path / "data"),
         "SHAPEMINER_DATABASE_URL": db_url,
@@ -131,7 +102,7 @@ def test_mine_on_postgres_s3_and_dask(
     assert len(recon) == summary["clusters"] and {t["worker"] for t in recon} == {gpu_addr}, stream
 
     # the Prefect server saw the flow and its reconstruction tasks, tagged for the gpu concurrency limit
-    runs = httpx.post(f"{prefect_server}/task_runs/filter", json={"task_runs": {"tags": {"all_": ["gpu"]}}}).json()
+    runs = httpx.post(f"{own_prefect_server}/task_runs/filter", json={"task_runs": {"tags": {"all_": ["gpu"]}}}).json()
     assert len(runs) == summary["clusters"] and {t["state_type"] for t in runs} == {"COMPLETED"}
 
     # the catalogue against the ground truth, and every object a row names present in S3
@@ -162,7 +133,7 @@ def test_mine_on_postgres_s3_and_dask(
     # the worker logs, the Prefect client's results or the Prefect server's database (its logs included)
     with factory() as s:
         assert password not in json.dumps(s.scalars(select(Run).where(Run.name == "e2e")).one().settings)
-    seen = [httpx.post(f"{prefect_server}/{kind}/filter", json={}).text for kind in ("flow_runs", "task_runs")]
+    seen = [httpx.post(f"{own_prefect_server}/{kind}/filter", json={}).text for kind in ("flow_runs", "task_runs")]
     assert all(password not in text for text in seen) and "e2e" in seen[0]
     leaked = [p for p in tmp_path.rglob("*") if p.is_file() and password.encode() in p.read_bytes()]
     assert not leaked, leaked

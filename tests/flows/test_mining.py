@@ -21,7 +21,7 @@ from tests.cli.runner import run
 
 
 @pytest.mark.slow
-def test_mine_folder_then_export_and_rerun(tmp_path: Path, prefect_home: Callable[[Path], Path]) -> None:
+def test_mine_folder_then_export_and_rerun(tmp_path: Path, prefect_env: Callable[[Path], dict[str, str]]) -> None:
     world = tmp_path / "world"
     generate_world(SynthConfig(shapes=3, views=8, size=64, seed=3), world)
     images = tmp_path / "images"
@@ -33,7 +33,7 @@ def test_mine_folder_then_export_and_rerun(tmp_path: Path, prefect_home: Callabl
     (images / "notes.txt").write_text("not an image")
     db, store_url = f"sqlite:///{tmp_path}/catalogue.db", f"file://{tmp_path}/store"
     env = {
-        "PREFECT_HOME": str(prefect_home(tmp_path / "prefect")),
+        **prefect_env(tmp_path / "prefect"),
         "SHAPEMINER_DATA_DIR": str(tmp_path / "data"),
         "SHAPEMINER_DATABASE_URL": db,
         "SHAPEMINER_STORE_URL": store_url,
@@ -151,13 +151,15 @@ def test_the_flows_refuse_an_unsafe_run_name_before_anything_runs(
     assert not (tmp_path / "data").exists()
 
 
-def test_unwritable_store_fails_before_any_compute(tmp_path: Path, prefect_home: Callable[[Path], Path]) -> None:
+def test_unwritable_store_fails_before_any_compute(
+    tmp_path: Path, prefect_env: Callable[[Path], dict[str, str]]
+) -> None:
     world = tmp_path / "world"
     generate_world(SynthConfig(shapes=1, views=3, size=48, seed=1), world)
     blocker = tmp_path / "not-a-folder"
     blocker.write_text("a file where the store folder should be")
     env = {
-        "PREFECT_HOME": str(prefect_home(tmp_path / "prefect")),
+        **prefect_env(tmp_path / "prefect"),
         "SHAPEMINER_DATA_DIR": str(tmp_path / "data"),
         "SHAPEMINER_DATABASE_URL": f"sqlite:///{tmp_path}/catalogue.db",
         "SHAPEMINER_STORE_URL": f"file://{blocker}/store",

@@ -46,7 +46,7 @@ def photo_host(tmp_path: Path) -> Iterator[tuple[str, Path]]:
 
 @pytest.mark.slow
 def test_a_prompt_mined_from_a_caption_parquet_files_shapes(
-    photo_host: tuple[str, Path], tmp_path: Path, prefect_home: Callable[[Path], Path]
+    photo_host: tuple[str, Path], tmp_path: Path, prefect_env: Callable[[Path], dict[str, str]]
 ) -> None:
     base, world = photo_host
     files = sorted(p.name for p in (world / "images").iterdir())
@@ -60,7 +60,7 @@ def test_a_prompt_mined_from_a_caption_parquet_files_shapes(
     pq.write_table(pa.Table.from_pylist(rows), parquet)
     db = f"sqlite:///{tmp_path}/catalogue.db"
     env = {
-        "PREFECT_HOME": str(prefect_home(tmp_path / "prefect")),
+        **prefect_env(tmp_path / "prefect"),
         "SHAPEMINER_DATA_DIR": str(tmp_path / "data"),
         "SHAPEMINER_DATABASE_URL": db,
         "SHAPEMINER_STORE_URL": f"file://{tmp_path}/store",

@@ -109,7 +109,7 @@ def _finished(log: str, task: str, state: str) -> int:
 @pytest.mark.slow
 def test_kill_9_then_rerun_resumes_from_the_cache(tmp_path: Path, prefect_home: Callable[[Path], Path]) -> None:
     world = tmp_path / "world"
-    generate_world(SynthConfig(shapes=4, views=6, size=64, seed=3), world)
+    generate_world(SynthConfig(shapes=2, views=6, size=64, seed=3), world)  # two clusters: one cached, one redone
     env = _env(tmp_path / "crash", prefect_home)
     # one reconstruction at a time, as on a one-GPU worker: the tag limit the deployments document
     r = subprocess.run([str(Path(sys.executable).with_name("prefect")), "concurrency-limit", "create", "gpu", "1"],

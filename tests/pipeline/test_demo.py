@@ -20,9 +20,8 @@ from tests.cli.runner import run
 
 
 @pytest.mark.slow
-def test_demo_small(tmp_path: Path, prefect_home: Callable[[Path], Path]) -> None:
-    prefect_home(tmp_path / "prefect")
-    env = {"PREFECT_HOME": str(tmp_path / "prefect"), "SHAPEMINER_DATA_DIR": str(tmp_path / "data"),
+def test_demo_small(tmp_path: Path, prefect_env: Callable[[Path], dict[str, str]]) -> None:
+    env = {**prefect_env(tmp_path / "prefect"), "SHAPEMINER_DATA_DIR": str(tmp_path / "data"),
            "SHAPEMINER_BACKBONE": "dino_vits8", "SHAPEMINER_WEIGHTS_DIR": str(tmp_path / "no-weights"),
            "SHAPEMINER_DATABASE_URL": f"sqlite:///{tmp_path}/catalogue.db",
            "SHAPEMINER_STORE_URL": f"file://{tmp_path}/store"}  # fmt: skip

@@ -50,9 +50,9 @@ class Mined:
         return Settings(**{**base, **kw})
 
 
-def _env(tmp: Path, db: str, store: str, tag: str, prefect_home: Callable[[Path], Path]) -> dict[str, str]:
+def _env(tmp: Path, db: str, store: str, tag: str, prefect_env: Callable[[Path], dict[str, str]]) -> dict[str, str]:
     return {
-        "PREFECT_HOME": str(prefect_home(tmp / f"prefect-{tag}")),
+        **prefect_env(tmp / f"prefect-{tag}"),
         # one data folder per backend: the two runs are mined at once under the same run name, and a shared
         # runs/<run>/clusters/<id>/ would be relinked by one while the other reads it
         "SHAPEMINER_DATA_DIR": str(tmp / f"data-{tag}"),
@@ -65,9 +65,7 @@ def _env(tmp: Path, db: str, store: str, tag: str, prefect_home: Callable[[Path]
 def _mine(world: Path, env: dict[str, str]) -> subprocess.Popen[str]:
     args = [sys.executable, "-m", "flows.cli", "mine", "--folder", str(world / "images"), "--masks",
             str(world / "masks"), "--name", RUN, "--min-size", "4", "--iters", "100"]  # fmt: skip
-    e = {**os.environ, **env}
-    e.pop("SHAPEMINER_DEBUG", None)
-    e.pop("PREFECT_API_URL", None)
+    e = {k: v for k, v in os.environ.items() if k not in ("SHAPEMINER_DEBUG", "PREFECT_API_URL")} | env
     return subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=e)
 
 
@@ -107,7 +105,7 @@ def _mine_all(request: pytest.FixtureRequest, backends: list[str]) -> None:
     procs = {}
     for b in missing:
         db = f"sqlite:///{tmp}/catalogue.db" if b == "sqlite" else request.getfixturevalue("service_pg_url")
-        env = _env(tmp, db, store, b, request.getfixturevalue("prefect_home"))
+        env = _env(tmp, db, store, b, request.getfixturevalue("prefect_env"))
         procs[b] = (_mine(world, env), db, env)
     for b, (proc, db, env) in procs.items():
         _MINED[b] = Mined(b, db, store, world, tmp, env, _summary(proc, b))

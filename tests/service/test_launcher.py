@@ -114,7 +114,7 @@ def test_background_run_without_prefect_server(mined_sqlite: Mined, tmp_path: Pa
     st = Settings(database_url=f"sqlite:///{tmp_path}/c.db", store_url=f"file://{tmp_path}/store", api_token=TOKEN,
                   data_dir=tmp_path / "data", run_launcher="subprocess", backbone="silhouette",
                   run_roots=f"{w},{tmp_path}")  # fmt: skip
-    env = {k: v for k, v in mined_sqlite.env.items() if k == "PREFECT_HOME"}
+    env = {k: v for k, v in mined_sqlite.env.items() if k.startswith("PREFECT_")}  # the worker's server
     app = create_app(st, environ={**__import__("os").environ, **env, "SHAPEMINER_BACKBONE": "silhouette"})
     c = TestClient(app, raise_server_exceptions=False)
     body = {"folder": str(w / "images"), "masks": str(w / "masks"), "name": "api-run", "min_size": 4, "iters": 30}
