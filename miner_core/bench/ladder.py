@@ -356,15 +356,19 @@ GOOD_F1 = 0.5
 
 
 def filter_figures(
-    clusters: list[dict[str, Any]], oracle: dict[tuple[Any, Any], float], max_asymmetry: float | None
+    clusters: list[dict[str, Any]],
+    oracle: dict[tuple[Any, Any], float],
+    max_asymmetry: float | None,
+    max_loss: float | None = None,
 ) -> dict[str, Any]:
     """The acceptance rule (:func:`~miner_core.pipeline.mining.rejection_reason` at the settings' defaults,
-    the symmetry check at ``max_asymmetry``: None the default, infinity off) over the mined ``clusters`` with
-    a shape and a majority instance (the check holds those whose ``camera_source`` is ``copart``, as
-    :func:`~miner_core.pipeline.mining.held_asymmetry`; rows without one, from before it was recorded, are
-    taken as co-part): how many it accepts, its precision and recall as a detector of good
-    shapes (F1 >= :data:`GOOD_F1`), the mean F1 of the accepted shapes and its ratio to the mean oracle-hull
-    F1 of their instances (``oracle``: ``(seed, instance)`` -> F1)."""
+    the symmetry check at ``max_asymmetry`` and the loss limit at ``max_loss``: None the default, infinity off)
+    over the mined ``clusters`` with a shape and a majority instance (the check holds those whose
+    ``camera_source`` is ``copart``, as :func:`~miner_core.pipeline.mining.held_asymmetry`; rows without one,
+    from before it was recorded, are taken as co-part): how many it accepts, its precision, recall and F0.5
+    as a detector of good shapes (F1 >= :data:`GOOD_F1`), the mean F1 of the accepted shapes and its ratio to
+    the mean oracle-hull F1 of their instances (``oracle``: ``(seed, instance)`` -> F1; None when an accepted
+    shape's instance has none)."""
     from miner_core.evaluation.run_scoring import detector_scores
     from miner_core.pipeline.mining import held_asymmetry, rejection_reason
     from miner_core.settings import Settings
@@ -372,19 +376,21 @@ def filter_figures(
     d = {k: float(Settings.model_fields[k].default) for k in
          ("accept_max_loss", "accept_max_disagreeing", "accept_max_asymmetry")}  # fmt: skip
     limit = d["accept_max_asymmetry"] if max_asymmetry is None else max_asymmetry
+    loss_limit = d["accept_max_loss"] if max_loss is None else max_loss
     scored = [c for c in clusters if c.get("f1") is not None and c.get("loss") is not None
               and c.get("instance") is not None]  # fmt: skip
-    acc = np.array([rejection_reason(c["loss"], c.get("views_disagreeing"), d["accept_max_loss"],
-                                     d["accept_max_disagreeing"],
+    acc = np.array([rejection_reason(c["loss"], c.get("views_disagreeing"), loss_limit, d["accept_max_disagreeing"],
                                      held_asymmetry(c.get("mirror_asymmetry"), c.get("camera_source", "copart")),
                                      limit) is None
                     for c in scored], dtype=bool)  # fmt: skip
     f1 = np.array([c["f1"] for c in scored], dtype=float)
-    p, r, _ = detector_scores(acc, f1 >= GOOD_F1, 0.5)
-    hull = [oracle[(c["seed"], c["instance"])] for c, a in zip(scored, acc, strict=True) if a]
-    return {"max_asymmetry": limit, "shapes": len(scored), "accepted": int(acc.sum()), "precision": p, "recall": r,
-            "mean_f1_accepted": _stat(np.mean, list(f1[acc])),
-            "accepted_ratio_to_oracle": float(np.mean(f1[acc]) / np.mean(hull)) if hull else None}  # fmt: skip
+    p, r, f = detector_scores(acc, f1 >= GOOD_F1, 0.5)
+    hull = [oracle.get((c["seed"], c["instance"])) for c, a in zip(scored, acc, strict=True) if a]
+    known = [h for h in hull if h is not None]
+    ratio = float(np.mean(f1[acc]) / np.mean(known)) if known and len(known) == len(hull) else None
+    return {"max_asymmetry": limit, "max_loss": loss_limit, "shapes": len(scored), "accepted": int(acc.sum()),
+            "precision": p, "recall": r, "f05": f, "mean_f1_accepted": _stat(np.mean, list(f1[acc])),
+            "accepted_ratio_to_oracle": ratio}  # fmt: skip
 
 
 def _world_rows(scene: Scene, seed: int, resolved: dict[str, Any], tmp: Path) -> tuple[list[Rung], list[Rung]]:

@@ -121,6 +121,16 @@ def test_the_filter_figures_count_the_accepted_shapes_by_hand() -> None:
     tracks = ladder.filter_figures(clusters, oracle, None)
     assert tracks["accepted"] == 3 and tracks["precision"] == pytest.approx(2 / 3)
     assert tracks["recall"] == pytest.approx(2 / 3)
+    assert tracks["f05"] == pytest.approx(1.25 * (2 / 3) * (2 / 3) / (0.25 * (2 / 3) + 2 / 3))
+    # a loss limit above 0.5 lets the good high-loss shape in; one below 0.03 rejects everything
+    loose = ladder.filter_figures(clusters, oracle, None, max_loss=0.6)
+    assert (loose["accepted"], loose["max_loss"]) == (4, 0.6) and loose["recall"] == pytest.approx(1.0)
+    tight = ladder.filter_figures(clusters, oracle, float("inf"), max_loss=0.02)
+    assert tight["accepted"] == 0 and tight["precision"] == 1.0 and tight["recall"] == 0.0
+    assert tight["f05"] == 0.0 and tight["accepted_ratio_to_oracle"] is None
+    # an accepted shape whose instance has no oracle hull: no ratio, the other figures as before
+    partial = ladder.filter_figures(clusters, {k: v for k, v in oracle.items() if k != (1, 0)}, None)
+    assert partial["accepted_ratio_to_oracle"] is None and partial["precision"] == tracks["precision"]
 
 
 def test_the_suite_summarises_each_image_size_apart(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
