@@ -77,17 +77,23 @@ def summarise(clusters: list[dict[str, Any]], oracle: dict[str, dict[str, float]
         keyed = [{**c, "seed": (c["seed"], c["px"])} for c in part]
         orc = {(c["seed"], c["instance"]): oracle[str(c["seed"][0])][f"{c['seed'][1]} {c['instance']}"]
                for c in keyed if c.get("instance") is not None}  # fmt: skip
-        best: dict[Any, float] = {}
-        for c in keyed:
-            if c.get("instance") is not None and c.get("f1") is not None:
-                key = (c["seed"], c["instance"])
-                best[key] = max(best.get(key, 0.0), c["f1"])
-        ratio = float(np.mean([best[k] / orc[k] for k in best])) if best else None
-        out[name] = {"instances_with_shape": len(best), "instances": 6 * len(LADDER_SEEDS) * (1 if px else len(SIZES)),
-                     "mean_best_f1": round(float(np.mean(list(best.values()))), 4) if best else None,
-                     "best_ratio_to_oracle": round(ratio, 4) if ratio is not None else None,
+        out[name] = {**best_shapes(keyed, orc), "instances": 6 * len(LADDER_SEEDS) * (1 if px else len(SIZES)),
                      "filter": filter_figures(keyed, orc, None)}  # fmt: skip
     return out
+
+
+def best_shapes(keyed: list[dict[str, Any]], orc: dict[Any, float]) -> dict[str, Any]:
+    """Each instance's best shape among the mined ``keyed`` clusters (``seed`` keys ``orc`` with the instance):
+    how many instances have one, their mean F1, and the mean of each one's ratio to its oracle hull's F1."""
+    best: dict[Any, float] = {}
+    for c in keyed:
+        if c.get("instance") is not None and c.get("f1") is not None:
+            key = (c["seed"], c["instance"])
+            best[key] = max(best.get(key, 0.0), c["f1"])
+    ratio = float(np.mean([best[k] / orc[k] for k in best])) if best else None
+    return {"instances_with_shape": len(best),
+            "mean_best_f1": round(float(np.mean(list(best.values()))), 4) if best else None,
+            "best_ratio_to_oracle": round(ratio, 4) if ratio is not None else None}  # fmt: skip
 
 
 def write(res: dict[str, Any]) -> None:
