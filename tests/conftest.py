@@ -192,11 +192,12 @@ def prefect_server(home: Path, log: Path) -> Iterator[str]:
 @pytest.fixture(scope="session")
 def prefect_api(tmp_path_factory: pytest.TempPathFactory, prefect_home: Callable[[Path], Path]) -> Iterator[str]:
     """One Prefect server for this worker's mining runs, as a deployment's runs have one. Without it each
-    ``shapeminer mine`` starts Prefect's ephemeral server: on these 2 cores about 7 s to import it in the
-    command and 8 more to start it, about 14 s of each run (a run of a 12-image world: 47 s, 33 s against the
-    server). tests/flows/test_resume.py keeps the ephemeral server (its crash takes the server down with the
-    run, as a user's ``kill -9`` does), and tests/flows/test_e2e.py has a server of its own (it reads every
-    task run the server saw)."""
+    ``shapeminer mine`` starts Prefect's ephemeral server (the command imports it, 7 s on these 2 cores, and
+    waits 12-14 s for it to come up): about 14 s of each run (a 12-image world: 47 s a run, 32-35 s against a
+    running server). tests/flows/test_resume.py keeps the ephemeral server (its crash takes the server down
+    with the run, as a user's ``kill -9`` does), tests/service/test_launcher.py's background run too (the
+    service on a machine without a Prefect server), and tests/flows/test_e2e.py has a server of its own (it
+    reads every task run the server saw)."""
     base = tmp_path_factory.mktemp("prefect-api")
     with prefect_server(prefect_home(base / "home"), base / "server.log") as url:
         yield url

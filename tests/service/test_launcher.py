@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -105,7 +106,9 @@ def test_launchers_by_name() -> None:
 
 
 @pytest.mark.slow
-def test_background_run_without_prefect_server(mined_sqlite: Mined, tmp_path: Path) -> None:
+def test_background_run_without_prefect_server(
+    mined_sqlite: Mined, tmp_path: Path, prefect_home: Callable[[Path], Path]
+) -> None:
     """A real ``flows.cli mine`` in the background: 202 at once, the run row ``queued`` (then running), then
     ``succeeded`` with its shapes listed; a run that fails is marked ``failed``."""
     from miner_core.service.app import create_app
@@ -114,7 +117,8 @@ def test_background_run_without_prefect_server(mined_sqlite: Mined, tmp_path: Pa
     st = Settings(database_url=f"sqlite:///{tmp_path}/c.db", store_url=f"file://{tmp_path}/store", api_token=TOKEN,
                   data_dir=tmp_path / "data", run_launcher="subprocess", backbone="silhouette",
                   run_roots=f"{w},{tmp_path}")  # fmt: skip
-    env = {k: v for k, v in mined_sqlite.env.items() if k.startswith("PREFECT_")}  # the worker's server
+    # no Prefect server: each run brings the ephemeral one (its database migrated, as after a first run)
+    env = {"PREFECT_HOME": str(prefect_home(tmp_path / "prefect"))}
     app = create_app(st, environ={**__import__("os").environ, **env, "SHAPEMINER_BACKBONE": "silhouette"})
     c = TestClient(app, raise_server_exceptions=False)
     body = {"folder": str(w / "images"), "masks": str(w / "masks"), "name": "api-run", "min_size": 4, "iters": 30}
