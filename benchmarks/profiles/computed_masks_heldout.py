@@ -27,7 +27,8 @@ from typing import Any
 
 import numpy as np
 import torch
-from cutout_masks import mask_ious  # the sibling profile: run from this folder's scripts
+from cutout_masks import mask_ious  # the sibling profiles: run from this folder's scripts
+from mirror_filter_heldout import keyed_by_size
 
 from miner_core.bench.common import machine_info, write_profile
 from miner_core.bench.ladder import LADDER_SEEDS, filter_figures, ladder_world, mined_rungs
@@ -74,9 +75,7 @@ def summarise(clusters: list[dict[str, Any]], oracle: dict[str, dict[str, float]
     out = {}
     for name, px in [*((f"{p} px", p) for p in SIZES), ("all", None)]:
         part = [c for c in clusters if px is None or c["px"] == px]
-        keyed = [{**c, "seed": (c["seed"], c["px"])} for c in part]
-        orc = {(c["seed"], c["instance"]): oracle[str(c["seed"][0])][f"{c['seed'][1]} {c['instance']}"]
-               for c in keyed if c.get("instance") is not None}  # fmt: skip
+        keyed, orc = keyed_by_size(part, oracle)
         out[name] = {**best_shapes(keyed, orc), "instances": 6 * len(LADDER_SEEDS) * (1 if px else len(SIZES)),
                      "filter": filter_figures(keyed, orc, None)}  # fmt: skip
     return out

@@ -35,7 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from computed_masks_heldout import best_shapes  # the sibling profiles: run from this folder's scripts
-from mirror_filter_heldout import SIZES, world_rows
+from mirror_filter_heldout import SIZES, keyed_by_size, world_rows
 
 from miner_core.bench.common import machine_info, write_profile
 from miner_core.bench.ladder import filter_figures
@@ -71,21 +71,13 @@ def choose(rows: list[dict[str, Any]], oracle: dict[tuple[Any, Any], float]) -> 
             "pairs": len(losses) * len(asym)}  # fmt: skip
 
 
-def _keyed(clusters: list[dict[str, Any]], oracle: dict[str, dict[str, float]]) -> tuple[list[Any], dict[Any, float]]:
-    """The profiles' clusters keyed (seed, px) with their instances' oracle hull F1, as filter_figures takes them."""
-    keyed = [{**c, "seed": (c["seed"], c["px"])} for c in clusters]
-    orc = {(c["seed"], c["instance"]): oracle[str(c["seed"][0])][f"{c['seed'][1]} {c['instance']}"]
-           for c in keyed if c.get("instance") is not None}  # fmt: skip
-    return keyed, orc
-
-
 def heldout() -> dict[str, tuple[list[Any], dict[Any, float]]]:
     """The held-out shapes, as the committed figures of the same code recorded them."""
     out = {}
     for name, stem in (("501/502, world masks", "mirror-filter-heldout"),
                        ("501/502, computed masks", "computed-masks-heldout")):  # fmt: skip
         d = json.loads((PROFILES / f"{stem}.json").read_text())
-        out[name] = _keyed(d["clusters"], d["oracle"])
+        out[name] = keyed_by_size(d["clusters"], d["oracle"])
     t = json.loads(Path("benchmarks/threshold.json").read_text())["instances"]
     # one instance per mined shape (the threshold bench scores each against its majority instance; no oracle)
     out["201-203, world masks"] = ([{**r, "loss": r["reprojection_loss"], "instance": r["cluster"]} for r in t], {})
@@ -105,7 +97,7 @@ def _spearman(rows: list[dict[str, Any]]) -> dict[str, float]:
 
 
 def summarise(rows: list[dict[str, Any]], oracle: dict[str, dict[str, float]]) -> dict[str, Any]:
-    fresh, orc = _keyed(rows, oracle)
+    fresh, orc = keyed_by_size(rows, oracle)
     pick = choose(fresh, orc)
     default = {k: float(Settings.model_fields[k].default) for k in ("accept_max_loss", "accept_max_asymmetry")}
     rules = {"defaults (loss + symmetry)": (default["accept_max_loss"], default["accept_max_asymmetry"]),

@@ -65,15 +65,23 @@ def world_rows(seed: int) -> dict[str, Any]:
     return {"clusters": clusters, "oracle": oracle}
 
 
+def keyed_by_size(
+    clusters: list[dict[str, Any]], oracle: dict[str, dict[str, float]]
+) -> tuple[list[dict[str, Any]], dict[Any, float]]:
+    """The profiles' clusters with ``seed`` made (seed, px), and the oracle hull F1 of each one's instance at
+    its size under the key (seed, px), instance: as :func:`~miner_core.bench.ladder.filter_figures` takes them."""
+    keyed = [{**c, "seed": (c["seed"], c["px"])} for c in clusters]
+    orc = {(c["seed"], c["instance"]): oracle[str(c["seed"][0])][f"{c['seed'][1]} {c['instance']}"]
+           for c in keyed if c.get("instance") is not None}  # fmt: skip
+    return keyed, orc
+
+
 def summarise(clusters: list[dict[str, Any]], oracle: dict[str, dict[str, float]]) -> dict[str, Any]:
     out = {}
     parts = [(f"{s} at {p} px", s, p) for s in LADDER_SEEDS for p in SIZES] + [("all", None, None)]
     for name, seed, px in parts:
         part = [c for c in clusters if (seed is None or c["seed"] == seed) and (px is None or c["px"] == px)]
-        # the oracle of (seed, instance) at the cluster's size: filter_figures keys it by (seed, instance)
-        keyed = [{**c, "seed": (c["seed"], c["px"])} for c in part]
-        orc = {(c["seed"], c["instance"]): oracle[str(c["seed"][0])][f"{c['seed'][1]} {c['instance']}"]
-               for c in keyed if c.get("instance") is not None}  # fmt: skip
+        keyed, orc = keyed_by_size(part, oracle)
         out[name] = {"loss": filter_figures(keyed, orc, float("inf")),
                      "loss+symmetry": filter_figures(keyed, orc, None)}
     return out
