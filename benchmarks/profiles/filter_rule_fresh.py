@@ -86,14 +86,16 @@ def heldout() -> dict[str, tuple[list[Any], dict[Any, float]]]:
 
 def _spearman(rows: list[dict[str, Any]]) -> dict[str, float]:
     """Spearman's rank correlation of the shapes' F1 with their loss and with their asymmetry (a useful
-    filter signal is clearly negative: the lower, the better the shape)."""
+    filter signal is clearly negative: the lower, the better the shape), and with their cluster's purity (the
+    truth, which no filter sees: how much over-merging sets the F1)."""
     from scipy.stats import spearmanr
 
     r = [c for c in rows if c.get("f1") is not None and c.get("instance") is not None]
     f1 = [c["f1"] for c in r]
     asym = [c for c in r if c.get("mirror_asymmetry") is not None]
     by_asym = spearmanr([c["mirror_asymmetry"] for c in asym], [c["f1"] for c in asym])[0]
-    return {"loss": float(spearmanr([c["loss"] for c in r], f1)[0]), "asymmetry": float(by_asym)}
+    return {"loss": float(spearmanr([c["loss"] for c in r], f1)[0]), "asymmetry": float(by_asym),
+            "purity": float(spearmanr([c["purity"] for c in r], f1)[0])}  # fmt: skip
 
 
 def summarise(rows: list[dict[str, Any]], oracle: dict[str, dict[str, float]]) -> dict[str, Any]:
@@ -143,8 +145,10 @@ def body(res: dict[str, Any]) -> list[str]:
         lines[0] += (" It accepts every shape, so it is no filter: the defaults stay (the docstring's amended "
                      "rule).")  # fmt: skip
     ranks = ["", "Spearman's rank correlation of the shapes' F1 with each signal (a filter needs it clearly below 0):",
-             "", "| shapes of | with the loss | with the asymmetry |", "| --- | --- | --- |",
-             *(f"| {n} | {v['loss']:+.2f} | {v['asymmetry']:+.2f} |" for n, v in s["spearman"].items())]  # fmt: skip
+             "", "| shapes of | with the loss | with the asymmetry | with the cluster's purity (truth) |",
+             "| --- | --- | --- | --- |",
+             *(f"| {n} | {v['loss']:+.2f} | {v['asymmetry']:+.2f} | {v['purity']:+.2f} |"
+               for n, v in s["spearman"].items())]  # fmt: skip
     for key, v in s["table"].items():
         rule, name = key.split(" | ")
         limits = s["rules"][rule]
