@@ -28,13 +28,11 @@ from typing import Any
 import numpy as np
 import torch
 from cutout_masks import mask_ious  # the sibling profiles: run from this folder's scripts
-from mirror_filter_heldout import keyed_by_size
+from mirror_filter_heldout import BACKBONE, SIZES, keyed_by_size  # the same worlds, mined the same way
 
 from miner_core.bench.common import machine_info, write_profile
 from miner_core.bench.ladder import LADDER_SEEDS, filter_figures, ladder_world, mined_rungs
 
-SIZES = (96, 128)
-BACKBONE = "dinov2_vits14_focus"
 NAME = "computed-masks-heldout"
 WORLD_MASKS = Path("benchmarks/profiles/mirror-filter-heldout.json")
 
