@@ -1,0 +1,117 @@
+"""Do the synthetic worlds hold points of the object that a matcher finds? (issue 16: "a source of many
+correspondences", the next step named at stop 36)
+
+On two fresh ladder-kind worlds (seeds 901 and 902, which nothing else uses; 96 and 128 px;
+:func:`miner_core.bench.ladder.ladder_world`), for each instance's true cluster with the world's masks, two
+point sources that the co-part keypoints could be replaced by:
+
+* **SIFT point tracks** (:func:`miner_core.features.point_tracks.point_tracks`, the pipeline's own first try,
+  defaults; and with ``max_upscale=6``, detection on the crop scaled up to the 640 px the defaults were chosen
+  at), which can only work where the instance keeps one texture over its views (``per-instance``; the
+  ``per-image`` instances draw a new texture for each view);
+* **dense DINOv2 patch matches** (mutual nearest neighbours, affine epipolar RANSAC, chained:
+  ``dense_matches.py`` beside this file, its defaults and layer 9), which match by meaning and so could work
+  on either texture mode.
+
+Each track seen in 3 or more views is triangulated from the TRUE cameras and reprojected
+(:func:`miner_core.bench.real.track_residuals`): a point of the object leaves about a pixel. Reported per
+cluster: tracks, views per track, the median of the tracks' median residuals, the share of tracks within
+3 px, and the views that see at least 16 tracks (the pipeline's ``POINT_TRACK_MIN_SUPPORT`` to place a view).
+For scale: the co-part keypoints leave 4-11 px on worlds 501 and 502 (``keypoint-consistency.md``), the
+corrupted oracle keypoints of rung 3 2.3-2.5 px. Nothing is chosen here.
+Writes ``benchmarks/profiles/point-sources-synth.md`` (its "What it shows" was written by hand after the run) and
+``.json``.
+Run: ``PYTHONPATH=. .venv/bin/python benchmarks/profiles/point_sources_synth.py`` (12 minutes on 2 cores beside the ladder).
+"""
+
+import json
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from dense_matches import MatchConfig, dense_tracks
+
+from miner_core.bench.common import machine_info
+from miner_core.bench.ladder import ladder_world
+from miner_core.bench.real import track_residuals
+from miner_core.features.backbones import resolve_backbone
+from miner_core.features.point_tracks import PointTrackConfig, point_tracks
+from miner_core.io.images import read_mask, read_rgb
+from miner_core.recon.cluster_reconstruction import POINT_TRACK_MIN_SUPPORT
+from miner_core.settings import get_settings
+
+torch.set_num_threads(2)
+SEEDS, SIZES = (901, 902), (96, 128)
+OUT = Path(__file__).parent
+
+
+def track_figures(pts: np.ndarray, cams: list[Any]) -> dict[str, Any]:
+    """Tracks (F, P, 2) against the true cameras."""
+    vis = np.isfinite(pts[..., 0])
+    med = np.array([r["median_px"] for r in track_residuals(pts, cams)]) if pts.shape[1] else np.zeros(0)
+    return {"tracks": int(pts.shape[1]), "views_per_track": float(vis.sum(0).mean()) if pts.shape[1] else 0.0,
+            "residual_px": float(np.median(med)) if len(med) else None,
+            "within_3px": float(np.mean(med < 3)) if len(med) else None,
+            "views_placeable": int((vis.sum(1) >= POINT_TRACK_MIN_SUPPORT).sum()), "views": int(len(cams))}  # fmt: skip
+
+
+def world_rows(seed: int, size: int, backbone: Any) -> list[dict[str, Any]]:
+    scene = ladder_world(Path(tempfile.mkdtemp()) / "w", seed, size)
+    rows = []
+    for inst in scene.truth.instances:
+        ims = scene.images_of(inst.id)
+        imgs, masks = [read_rgb(scene.path(i.file)) for i in ims], [read_mask(scene.path(i.mask)) for i in ims]
+        cams = [scene.camera(i) for i in ims]
+        sources = {
+            "sift": lambda: point_tracks(imgs, masks).points,
+            "sift x6": lambda: point_tracks(imgs, masks, cfg=PointTrackConfig(max_upscale=6.0)).points,
+            "dinov2 dense": lambda: dense_tracks(imgs, backbone, masks, MatchConfig()),
+            "dinov2 dense, layer 9": lambda: dense_tracks(imgs, backbone, masks, MatchConfig(layer=9)),
+        }
+        for name, fn in sources.items():
+            row = {"seed": seed, "px": size, "instance": inst.id, "family": inst.family,
+                   "texture": inst.texture_mode, "source": name, **track_figures(fn(), cams)}  # fmt: skip
+            print(row, flush=True)
+            rows.append(row)
+    return rows
+
+
+def _med(xs: list[Any]) -> str:
+    xs = [x for x in xs if x is not None]
+    return f"{np.median(xs):.2f}" if xs else "-"
+
+
+def summary(rows: list[dict[str, Any]]) -> list[str]:
+    lines = ["| source | texture | px | clusters | tracks (median) | views per track | residual under the true cameras "
+             "(median px) | tracks within 3 px | views placeable (of 10) |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+    for src in dict.fromkeys(r["source"] for r in rows):
+        for tex in ("per-instance", "per-image"):
+            for px in SIZES:
+                g = [r for r in rows if r["source"] == src and r["texture"] == tex and r["px"] == px]
+                if g:
+                    lines.append(f"| {src} | {tex} | {px} | {len(g)} | {_med([r['tracks'] for r in g])} | "
+                                 f"{_med([r['views_per_track'] for r in g])} | {_med([r['residual_px'] for r in g])} | "
+                                 f"{_med([r['within_3px'] for r in g])} | {_med([r['views_placeable'] for r in g])} |")  # fmt: skip
+    return lines
+
+
+def main() -> None:
+    t0 = time.time()
+    rb = resolve_backbone("dinov2_vits14_focus", None, get_settings().weights_dir, "cpu", strict=True)
+    rows = [r for s in SEEDS for px in SIZES for r in world_rows(s, px, rb.backbone)]
+    wall = time.time() - t0
+    (OUT / "point-sources-synth.json").write_text(json.dumps({"machine": machine_info(), "wall_seconds": wall,
+                                                             "rows": rows}, indent=1))  # fmt: skip
+    head = [f"# Point sources on the synthetic worlds (issue 16), seeds {SEEDS}, the true clusters", "",
+            f"{time.strftime('%Y-%m-%d')}, {machine_info()['cpu']} ({machine_info()['cpus']} CPUs), "
+            f"{wall / 60:.0f} minutes; `point_sources_synth.py` (its docstring has the method). Medians over clusters.",
+            ""]  # fmt: skip
+    (OUT / "point-sources-synth.md").write_text("\n".join(head + summary(rows)) + "\n")
+
+
+if __name__ == "__main__":
+    main()
