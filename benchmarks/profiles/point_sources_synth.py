@@ -21,7 +21,8 @@ For scale: the co-part keypoints leave 4-11 px on worlds 501 and 502 (``keypoint
 corrupted oracle keypoints of rung 3 2.3-2.5 px. Nothing is chosen here.
 Writes ``benchmarks/profiles/point-sources-synth.md`` (its "What it shows" was written by hand after the run) and
 ``.json``.
-Run: ``PYTHONPATH=. .venv/bin/python benchmarks/profiles/point_sources_synth.py`` (12 minutes on 2 cores beside the ladder).
+Run: ``PYTHONPATH=. .venv/bin/python benchmarks/profiles/point_sources_synth.py`` (12 minutes on 2 cores beside the
+ladder).
 """
 
 import json
@@ -55,7 +56,18 @@ def track_figures(pts: np.ndarray, cams: list[Any]) -> dict[str, Any]:
     return {"tracks": int(pts.shape[1]), "views_per_track": float(vis.sum(0).mean()) if pts.shape[1] else 0.0,
             "residual_px": float(np.median(med)) if len(med) else None,
             "within_3px": float(np.mean(med < 3)) if len(med) else None,
-            "views_placeable": int((vis.sum(1) >= POINT_TRACK_MIN_SUPPORT).sum()), "views": int(len(cams))}  # fmt: skip
+            "views_placeable": int((vis.sum(1) >= POINT_TRACK_MIN_SUPPORT).sum()), "views": len(cams)}  # fmt: skip
+
+
+SOURCES = ("sift", "sift x6", "dinov2 dense", "dinov2 dense, layer 9")
+
+
+def tracks_of(source: str, imgs: list[Any], masks: list[Any], backbone: Any) -> np.ndarray:
+    """(F, P, 2) tracks of one of :data:`SOURCES`."""
+    if source.startswith("sift"):
+        cfg = PointTrackConfig(max_upscale=6.0) if source == "sift x6" else PointTrackConfig()
+        return point_tracks(imgs, masks, cfg=cfg).points
+    return dense_tracks(imgs, backbone, masks, MatchConfig(layer=9) if source.endswith("9") else MatchConfig())
 
 
 def world_rows(seed: int, size: int, backbone: Any) -> list[dict[str, Any]]:
@@ -65,15 +77,10 @@ def world_rows(seed: int, size: int, backbone: Any) -> list[dict[str, Any]]:
         ims = scene.images_of(inst.id)
         imgs, masks = [read_rgb(scene.path(i.file)) for i in ims], [read_mask(scene.path(i.mask)) for i in ims]
         cams = [scene.camera(i) for i in ims]
-        sources = {
-            "sift": lambda: point_tracks(imgs, masks).points,
-            "sift x6": lambda: point_tracks(imgs, masks, cfg=PointTrackConfig(max_upscale=6.0)).points,
-            "dinov2 dense": lambda: dense_tracks(imgs, backbone, masks, MatchConfig()),
-            "dinov2 dense, layer 9": lambda: dense_tracks(imgs, backbone, masks, MatchConfig(layer=9)),
-        }
-        for name, fn in sources.items():
+        for name in SOURCES:
+            pts = tracks_of(name, imgs, masks, backbone)
             row = {"seed": seed, "px": size, "instance": inst.id, "family": inst.family,
-                   "texture": inst.texture_mode, "source": name, **track_figures(fn(), cams)}  # fmt: skip
+                   "texture": inst.texture_mode, "source": name, **track_figures(pts, cams)}  # fmt: skip
             print(row, flush=True)
             rows.append(row)
     return rows
@@ -93,9 +100,9 @@ def summary(rows: list[dict[str, Any]]) -> list[str]:
             for px in SIZES:
                 g = [r for r in rows if r["source"] == src and r["texture"] == tex and r["px"] == px]
                 if g:
-                    lines.append(f"| {src} | {tex} | {px} | {len(g)} | {_med([r['tracks'] for r in g])} | "
-                                 f"{_med([r['views_per_track'] for r in g])} | {_med([r['residual_px'] for r in g])} | "
-                                 f"{_med([r['within_3px'] for r in g])} | {_med([r['views_placeable'] for r in g])} |")  # fmt: skip
+                    cols = ("tracks", "views_per_track", "residual_px", "within_3px", "views_placeable")
+                    meds = " | ".join(_med([r[c] for r in g]) for c in cols)
+                    lines.append(f"| {src} | {tex} | {px} | {len(g)} | {meds} |")
     return lines
 
 
