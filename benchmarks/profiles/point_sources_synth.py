@@ -71,6 +71,7 @@ def tracks_of(source: str, imgs: list[Any], masks: list[Any], backbone: Any) -> 
 
 
 def world_rows(seed: int, size: int, backbone: Any) -> list[dict[str, Any]]:
+    """One row per instance of world ``seed`` at ``size`` px and per source of :data:`SOURCES`."""
     scene = ladder_world(Path(tempfile.mkdtemp()) / "w", seed, size)
     rows = []
     for inst in scene.truth.instances:
@@ -110,11 +111,11 @@ def main() -> None:
     t0 = time.time()
     rb = resolve_backbone("dinov2_vits14_focus", None, get_settings().weights_dir, "cpu", strict=True)
     rows = [r for s in SEEDS for px in SIZES for r in world_rows(s, px, rb.backbone)]
-    wall = time.time() - t0
-    (OUT / "point-sources-synth.json").write_text(json.dumps({"machine": machine_info(), "wall_seconds": wall,
+    wall, machine = time.time() - t0, machine_info()
+    (OUT / "point-sources-synth.json").write_text(json.dumps({"machine": machine, "wall_seconds": wall,
                                                              "rows": rows}, indent=1))  # fmt: skip
     head = [f"# Point sources on the synthetic worlds (issue 16), seeds {SEEDS}, the true clusters", "",
-            f"{time.strftime('%Y-%m-%d')}, {machine_info()['cpu']} ({machine_info()['cpus']} CPUs), "
+            f"{time.strftime('%Y-%m-%d')}, {machine['cpu']} ({machine['cpus']} CPUs), "
             f"{wall / 60:.0f} minutes; `point_sources_synth.py` (its docstring has the method). Medians over clusters.",
             ""]  # fmt: skip
     (OUT / "point-sources-synth.md").write_text("\n".join(head + summary(rows)) + "\n")
