@@ -19,13 +19,14 @@ cluster: tracks, views per track, the median of the tracks' median residuals, th
 3 px, and the views that see at least 16 tracks (the pipeline's ``POINT_TRACK_MIN_SUPPORT`` to place a view).
 For scale: the co-part keypoints leave 4-11 px on worlds 501 and 502 (``keypoint-consistency.md``), the
 corrupted oracle keypoints of rung 3 2.3-2.5 px. Nothing is chosen here.
-Writes ``benchmarks/profiles/point-sources-synth.md`` (its "What it shows" was written by hand after the run) and
-``.json``.
-Run: ``PYTHONPATH=. .venv/bin/python benchmarks/profiles/point_sources_synth.py`` (12 minutes on 2 cores beside the
-ladder).
+Writes ``benchmarks/profiles/point-sources-synth.md`` (its findings, :data:`FINDINGS`, were written after the run)
+and ``.json``; ``--summary-only`` rewrites the Markdown from the committed JSON.
+Run from the repository root: ``PYTHONPATH=. .venv/bin/python benchmarks/profiles/point_sources_synth.py`` (12 minutes
+on 2 cores beside the ladder).
 """
 
 import json
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -35,7 +36,7 @@ import numpy as np
 import torch
 from dense_matches import MatchConfig, dense_tracks
 
-from miner_core.bench.common import machine_info
+from miner_core.bench.common import machine_info, write_profile
 from miner_core.bench.ladder import ladder_world
 from miner_core.bench.real import track_residuals
 from miner_core.features.backbones import resolve_backbone
@@ -107,18 +108,36 @@ def summary(rows: list[dict[str, Any]]) -> list[str]:
     return lines
 
 
+FINDINGS = [
+    "What the run of 2026-12-22 showed (written after it):",
+    "",
+    "- **Neither source gives points of the object.** Under the true cameras SIFT's tracks miss by 7-23 px (median",
+    "  per group; an object spans a median 68 px at 96 px and 91 px at 128), the dense DINOv2 matches by 4.6-9.0 px,",
+    "  no closer than the co-part keypoints they would replace (4.2-11.4 px on worlds 501 and 502,",
+    "  `keypoint-consistency.md`). Only 0-26 % of the tracks are within 3 px.",
+    "- **SIFT does not find the textures' points even where the texture is one over the views** (`per-instance`):",
+    "  the procedural patterns (stripes, checks, waves over the object's coordinates) repeat, the light moves with",
+    "  the camera, and 96-128 px renders give 3-22 tracks per cluster. No view sees the 16 tracks the pipeline needs",
+    "  to place it, so `keypoint_source=auto` falls back to the co-part keypoints on every cluster, as the demo's",
+    "  reports say. Scaling the crops up 6x for detection gives more tracks, not better ones.",
+    "- **The tracks are short**: 3.1-3.7 views of 10 for every source, the visibility pattern with which even exact",
+    "  tracks factorized 55-62 degrees off on the middlebury dino (`dense-matches.md`).",
+    '- So "a source of many correspondences" (stop 36\'s next step) is not in these renders for the matchers here; a',
+    "  camera source for them would have to be learned or come from a cue other than matching.",
+]
+
+
 def main() -> None:
-    t0 = time.time()
-    rb = resolve_backbone("dinov2_vits14_focus", None, get_settings().weights_dir, "cpu", strict=True)
-    rows = [r for s in SEEDS for px in SIZES for r in world_rows(s, px, rb.backbone)]
-    wall, machine = time.time() - t0, machine_info()
-    (OUT / "point-sources-synth.json").write_text(json.dumps({"machine": machine, "wall_seconds": wall,
-                                                             "rows": rows}, indent=1))  # fmt: skip
-    head = [f"# Point sources on the synthetic worlds (issue 16), seeds {SEEDS}, the true clusters", "",
-            f"{time.strftime('%Y-%m-%d')}, {machine['cpu']} ({machine['cpus']} CPUs), "
-            f"{wall / 60:.0f} minutes; `point_sources_synth.py` (its docstring has the method). Medians over clusters.",
-            ""]  # fmt: skip
-    (OUT / "point-sources-synth.md").write_text("\n".join(head + summary(rows)) + "\n")
+    if "--summary-only" in sys.argv:  # the tables again from the committed JSON
+        res = json.loads((OUT / "point-sources-synth.json").read_text())
+    else:
+        t0 = time.time()
+        rb = resolve_backbone("dinov2_vits14_focus", None, get_settings().weights_dir, "cpu", strict=True)
+        rows = [r for s in SEEDS for px in SIZES for r in world_rows(s, px, rb.backbone)]
+        res = {"machine": machine_info(), "seconds": round(time.time() - t0), "rows": rows}
+    title = f"Point sources on the synthetic worlds (issue 16), seeds {SEEDS}, the true clusters"
+    write_profile("point-sources-synth", res, title, "method in its docstring; medians over clusters",
+                  [*summary(res["rows"]), "", *FINDINGS])  # fmt: skip
 
 
 if __name__ == "__main__":
