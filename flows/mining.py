@@ -39,6 +39,8 @@ if TYPE_CHECKING:
 CACHE = INPUTS + TASK_SOURCE
 # tasks at once on this machine's thread pool: one reconstruction per core (miner_core.recon.resources)
 LOCAL_WORKERS = recon_plan(available_cores(), available_cores()).workers
+GPU_TAG = "gpu"
+"""The reconstruct task's tag, for a Prefect concurrency limit on GPU workers (docs/settings.md)."""
 
 
 class AcquisitionFailed(ShapeMinerError):
@@ -164,7 +166,7 @@ def group_task(
     return g.to_json()
 
 
-@task(tags=["gpu"], cache_policy=(INPUTS - "torch_threads") + TASK_SOURCE, persist_result=True)
+@task(tags=[GPU_TAG], cache_policy=(INPUTS - "torch_threads") + TASK_SOURCE, persist_result=True)
 def reconstruct_task(
     run_dir: str,
     cluster_id: int,
@@ -281,6 +283,7 @@ def _body(images_dir: str, masks: str | None, name: str, source_kind: str, promp
 
     run_dir = str(run_dir_of(settings["data_dir"], name))
     preflight_task(settings)
+    release_orphaned_slots()
     # the cache key of every compute task: the folders' contents and the method code behind the tasks
     print_ = f"{folder_fingerprint(Path(images_dir), Path(masks) if masks else None)}:{code_fingerprint()}"
     n_images = _count_images(images_dir)
@@ -312,6 +315,36 @@ def _body(images_dir: str, masks: str | None, name: str, source_kind: str, promp
     track.end("file", done=len(grouping["clusters"]))
     get_run_logger().info("run %s: %s", name, summary)
     return dict(summary)
+
+
+def release_orphaned_slots(tags: tuple[str, ...] = (GPU_TAG,)) -> dict[str, int]:
+    """On this process's own (ephemeral) Prefect API, free the slots that the ``tags``' concurrency limits
+    count: ``{tag: slots freed}``. That server keeps its slot leases in memory and runs no service that
+    expires them, so a run killed while a reconstruction held a slot (``kill -9``, a lost machine) leaves the
+    slot counted in ``PREFECT_HOME``'s database with no lease behind it, and every later run's
+    reconstructions would wait for it forever. Called at a flow's start, before any tagged task, when no task
+    of this run holds one. Against a Prefect server (``PREFECT_API_URL``) nothing is touched: the server
+    expires a dead run's leases itself."""
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.actions import GlobalConcurrencyLimitUpdate
+    from prefect.exceptions import ObjectNotFound
+    from prefect.settings import get_current_settings
+
+    if get_current_settings().api.url:
+        return {}
+    freed: dict[str, int] = {}
+    with get_client(sync_client=True) as client:
+        for tag in tags:
+            try:
+                held = client.read_global_concurrency_limit_by_name(f"tag:{tag}").active_slots
+            except ObjectNotFound:
+                continue
+            if held:
+                client.update_global_concurrency_limit(f"tag:{tag}", GlobalConcurrencyLimitUpdate(active_slots=0))
+                freed[tag] = held
+    if freed:
+        get_run_logger().warning("freed the concurrency slots a killed run left held: %s", freed)
+    return freed
 
 
 def _on_dask() -> bool:

@@ -1,8 +1,9 @@
 """Resume after a crash: ``kill -9`` a running ``shapeminer mine`` once some reconstruction has finished:
 the catalogue shows the run ``crashed`` once its heartbeat has been silent for the timeout; rerun it with
 the same ``--name``: it completes (``succeeded``, second attempt), the finished tasks come from Prefect's
-cache (logged ``Cached``) while the interrupted ones are recomputed, and the catalogue equals that of a
-clean run, whose recorded duration is its command's wall time."""
+cache (logged ``Cached``) while the interrupted ones are recomputed, the GPU slot the killed run held is
+freed rather than waited for, and the catalogue equals that of a clean run, whose recorded duration is its
+command's wall time."""
 
 from __future__ import annotations
 
@@ -146,9 +147,15 @@ def test_kill_9_then_rerun_resumes_from_the_cache(tmp_path: Path, prefect_home: 
     assert run["status"] == "crashed" and run["failure"]["stage"] == "reconstruct", run
     assert crashed_after <= TIMEOUT_S + 3.5  # the timeout, plus a beat interval and the sweep interval
 
+    # the kill may come while a reconstruction holds the gpu slot, whose lease died with the ephemeral server:
+    # leave it so for certain (the database still counts it), and the rerun must free it rather than wait
+    r = subprocess.run([str(Path(sys.executable).with_name("prefect")), "global-concurrency-limit", "update", "tag:gpu",
+                        "--active-slots", "1"], env=env, capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr
     p = _mine(env, world, tmp_path / "resume.log")
     assert p.wait(timeout=600) == 0, (tmp_path / "resume.log").read_text()[-3000:]
     log = (tmp_path / "resume.log").read_text()
+    assert "freed the concurrency slots a killed run left held: {'gpu': 1}" in log, log
     assert _finished(log, "masks_task", "Cached") == 1 and _finished(log, "group_task", "Cached") == 1, log
     cached = _finished(log, "reconstruct_task", "Cached")
     recomputed = _finished(log, "reconstruct_task", "Completed()")
