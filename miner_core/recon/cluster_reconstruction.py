@@ -55,10 +55,27 @@ from miner_core.geometry.upright import cheapest_twin, upright_twins
 from miner_core.io.images import IMAGE_EXTENSIONS, image_size, list_images, read_image, read_mask
 from miner_core.io.meshes import save_mesh
 from miner_core.recon.agreement import ViewAgreement, view_agreement
+from miner_core.recon.common_frame import (
+    Fit,
+    camera_to_common,
+    camera_to_photo,
+    common_size,
+    fit_image,
+    fit_pixels,
+    points_to_common,
+)
 from miner_core.recon.mesh import FieldMesh, extract_mesh
 from miner_core.recon.optimize import ReconConfig, ReconResult, reconstruct
 from miner_core.recon.pose_search import pose_search_report, search_poses
-from miner_core.recon.report import ClusterReport, ClusterScore, ImageScore, InitReport, LeftOut, Timings
+from miner_core.recon.report import (
+    ClusterReport,
+    ClusterScore,
+    FittedImage,
+    ImageScore,
+    InitReport,
+    LeftOut,
+    Timings,
+)
 from miner_core.recon.score import ReprojectionError, reprojection_error
 from miner_core.recon.symmetry import MirrorSymmetry, cameras_up, mirror_asymmetry
 
@@ -81,7 +98,8 @@ class ClusterOutputs:
 @dataclass
 class ClusterInputs:
     """The cluster as read: image names (file stems), masks (H, W) at the images' common size ``width`` x
-    ``height`` (pixels), and what the cameras start from.
+    ``height`` (pixels; photos of other sizes fitted into it, :mod:`miner_core.recon.common_frame`), and
+    what the cameras start from. Cameras and keypoints are in that common frame.
 
     Attributes:
         source: ``cameras`` (a cameras file), ``keypoints`` (a keypoints file), ``copart`` (the co-part
@@ -94,7 +112,9 @@ class ClusterInputs:
             reconstructed points to place the view).
         copart: what the co-part or the point-track stage reports (for ``copart``: segments, kept segments,
             backbone; for ``points``: tracks, verified pairs, the order the views were placed).
-        registered: for ``points``, the incremental factorization of the kept images (their own pixels).
+        registered: for ``points``, the incremental factorization of the kept images (the common frame).
+        fits: per image, how its photo was fitted into the common frame (None: it has the frame's size);
+            empty when every photo has it.
     """
 
     source: Literal["cameras", "keypoints", "copart", "points"]
@@ -108,13 +128,14 @@ class ClusterInputs:
     left_out: list[LeftOut] = field(default_factory=list)
     copart: dict[str, Any] = field(default_factory=dict)
     registered: FactorizationResult | None = None
+    fits: list[Fit | None] = field(default_factory=list)
 
 
 @dataclass
 class WorkingFrame:
     """The pixel frame the reconstruction works in: the images' ``full_width`` x ``full_height`` scaled to
     ``width`` x ``height`` by ``to_work`` (3, 3) (:func:`~miner_core.geometry.frame.pixel_scale_matrix`), and
-    the masks resized to it."""
+    the masks resized to it; ``fits`` as :class:`ClusterInputs`' (the photos' own frames, for the output)."""
 
     width: int
     height: int
@@ -122,6 +143,7 @@ class WorkingFrame:
     full_height: int
     to_work: NDArray[np.float64]
     masks: list[NDArray[np.bool_]]
+    fits: list[Fit | None] = field(default_factory=list)
 
 
 @dataclass
@@ -195,27 +217,21 @@ def _matrix(entry: dict[str, Any], key: str, shape: tuple[int, ...], src: Path) 
     return arr
 
 
-def load_cluster(
-    folder: Path, masks_dir: Path, listing: dict[str, Any], src: Path
-) -> tuple[list[str], list[NDArray[np.bool_]], int, int]:
-    """Names (file stems), masks (H, W) and the common image size of the images a file lists. Without a mask
-    folder each image's own cut-out (its transparency, :func:`~miner_core.io.images.cutout_mask`) is its mask,
-    and an image without one is an error naming it."""
+def load_cluster(folder: Path, masks_dir: Path, listing: dict[str, Any], src: Path) -> Loaded:
+    """Names (file stems), masks (H, W), the common frame's size and each photo's fit into it
+    (:mod:`miner_core.recon.common_frame`) of the images a file lists. Without a mask folder each image's own
+    cut-out (its transparency, :func:`~miner_core.io.images.cutout_mask`) is its mask, and an image without
+    one is an error naming it."""
     if not folder.is_dir():
         raise InputError(folder, "not a folder")
     cutouts = not masks_dir.is_dir()
-    stems, masks = [], []
-    size: tuple[int, int] | None = None
+    stems, masks, sizes = [], [], []
     for entry in listing["images"]:
         if not isinstance(entry, dict) or "file" not in entry:
             raise InputError(src, 'every image entry needs a "file"')
         stem = Path(str(entry["file"])).stem
         img_path = _find(folder, stem, IMAGE_EXTENSIONS, "image")
         wh = image_size(img_path)
-        if size is None:
-            size = wh
-        elif wh != size:
-            raise InputError(img_path, f"is {wh[0]}x{wh[1]} but the cluster's images are {size[0]}x{size[1]}")
         if cutouts:
             cut = read_image(img_path)[1]
             if cut is None:
@@ -230,19 +246,34 @@ def load_cluster(
             )
         stems.append(stem)
         masks.append(m)
-    assert size is not None
-    return stems, masks, size[0], size[1]
+        sizes.append(wh)
+    frame = common_size(sizes)
+    fits = [None if wh == frame else fit_image(wh, m, frame) for wh, m in zip(sizes, masks, strict=True)]
+    masks = [m if f is None else fit_pixels(m, f, frame, mask=True) for m, f in zip(masks, fits, strict=True)]
+    return stems, masks, frame[0], frame[1], fits if any(fits) else []
 
 
-def copart_keypoints(
-    folder: Path, stems: list[str], masks: list[NDArray[np.bool_]], backbone: Any
-) -> tuple[NDArray[np.float64], dict[str, Any]]:
-    """(N, P, 2) keypoints of the cluster's images from the co-part stage (each image's pixel frame; a point
-    with any non-finite coordinate is NaN in both) and what to report of the stage."""
-    from miner_core.features.copart import keypoints_from_backbone
+def read_fitted_rgb(folder: Path, stems: list[str], fits: list[Fit | None], frame: tuple[int, int]) -> list[Any]:
+    """The (H, W, 3) uint8 RGB images of ``stems`` in ``folder``, each fitted into the common ``frame`` (W, H)
+    as ``fits`` say (empty: every photo has the frame's size)."""
     from miner_core.io.images import read_rgb
 
     imgs = [read_rgb(_find(folder, st, IMAGE_EXTENSIONS, "image")) for st in stems]
+    if not fits:
+        return imgs
+    return [im if f is None else fit_pixels(im, f, frame) for im, f in zip(imgs, fits, strict=True)]
+
+
+def copart_keypoints(
+    folder: Path, stems: list[str], masks: list[NDArray[np.bool_]], backbone: Any, fits: list[Fit | None] | None = None
+) -> tuple[NDArray[np.float64], dict[str, Any]]:
+    """(N, P, 2) keypoints of the cluster's images from the co-part stage (the common frame of ``masks``, into
+    which ``fits`` fit the photos of other sizes; a point with any non-finite coordinate is NaN in both) and
+    what to report of the stage."""
+    from miner_core.features.copart import keypoints_from_backbone
+
+    h, w = masks[0].shape
+    imgs = read_fitted_rgb(folder, stems, fits or [], (w, h))
     kp = keypoints_from_backbone(imgs, backbone, masks)
     pts = np.array(kp.points, dtype=np.float64)
     pts[~np.isfinite(pts).all(-1)] = np.nan
@@ -290,8 +321,9 @@ def parse_cameras(listing: dict[str, Any], src: Path, width: int, height: int) -
     ]
 
 
-Loaded = tuple[list[str], list[NDArray[np.bool_]], int, int]
-"""A folder's image names (file stems), masks and common image size (:func:`_folder_images`)."""
+Loaded = tuple[list[str], list[NDArray[np.bool_]], int, int, list[Fit | None]]
+"""Image names (file stems), masks, the common frame's width and height and each photo's fit into it
+(:func:`load_cluster`)."""
 
 
 def _folder_images(folder: Path, masks_dir: Path) -> Loaded:
@@ -307,8 +339,8 @@ def _copart_inputs(folder: Path, loaded: Loaded, backbone: Any) -> ClusterInputs
     keypoints among the points seen twice or more are left out, and those points are the cluster's."""
     if backbone is None:
         raise InputError("--backbone", "co-part keypoints need a backbone")
-    stems, masks, width, height = loaded
-    pts, info = copart_keypoints(folder, stems, masks, backbone)
+    stems, masks, width, height, fits = loaded
+    pts, info = copart_keypoints(folder, stems, masks, backbone, fits)
     seen = np.asarray(np.isfinite(pts).all(2), dtype=bool)
     good_pts = np.asarray(seen.sum(0) >= 2, dtype=bool)
     keep = [i for i in range(len(stems)) if seen[i, good_pts].sum() >= 3]
@@ -320,7 +352,7 @@ def _copart_inputs(folder: Path, loaded: Loaded, backbone: Any) -> ClusterInputs
         raise InputError(folder, f"only {len(keep)} images have 3 or more co-part keypoints; need 3")
     return ClusterInputs(
         "copart", folder, [stems[i] for i in keep], [masks[i] for i in keep], width, height,
-        keypoints=pts[keep][:, good_pts], left_out=left_out, copart=info,
+        keypoints=pts[keep][:, good_pts], left_out=left_out, copart=info, fits=[fits[i] for i in keep] if fits else [],
     )  # fmt: skip
 
 
@@ -336,12 +368,11 @@ def _points_inputs(folder: Path, loaded: Loaded) -> ClusterInputs:
     out with their support, and the tracks it reconstructs are the cluster's."""
     from miner_core.features.point_tracks import point_tracks
     from miner_core.geometry.incremental import incremental_factorization
-    from miner_core.io.images import read_rgb
 
-    stems, masks, width, height = loaded
+    stems, masks, width, height, fits = loaded
     if len(stems) < 3:
         raise InputError(folder, f"{len(stems)} images; point tracks need 3 or more")
-    imgs = [read_rgb(_find(folder, st, IMAGE_EXTENSIONS, "image")) for st in stems]
+    imgs = read_fitted_rgb(folder, stems, fits, (width, height))
     tracks = point_tracks(imgs, masks)
     need = POINT_TRACK_MIN_SUPPORT
     try:
@@ -359,7 +390,7 @@ def _points_inputs(folder: Path, loaded: Loaded) -> ClusterInputs:
     return ClusterInputs(
         "points", folder, [stems[i] for i in views], [masks[i] for i in views], width, height,
         keypoints=tracks.points[np.ix_(inc.views, inc.points)], left_out=left_out, copart=info,
-        registered=inc.factorization,
+        registered=inc.factorization, fits=[fits[i] for i in views] if fits else [],
     )  # fmt: skip
 
 
@@ -411,11 +442,15 @@ def read_cluster(
             return _auto_inputs(folder, loaded, backbone)
         return _copart_inputs(folder, loaded, backbone)
     listing = _read_json(src)
-    stems, masks, width, height = load_cluster(folder, masks_dir, listing, src)
-    if cameras_file is not None:
-        cams = parse_cameras(listing, src, width, height)
-        return ClusterInputs("cameras", src, stems, masks, width, height, cameras=cams)
-    return ClusterInputs("keypoints", src, stems, masks, width, height, keypoints=parse_keypoints(listing, src))
+    stems, masks, width, height, fits = load_cluster(folder, masks_dir, listing, src)
+    each = fits or [None] * len(stems)
+    if cameras_file is not None:  # given in each photo's own pixel frame
+        cams = [c if f is None else camera_to_common(c, f, (width, height))
+                for c, f in zip(parse_cameras(listing, src, width, height), each, strict=True)]  # fmt: skip
+        return ClusterInputs("cameras", src, stems, masks, width, height, cameras=cams, fits=fits)
+    kps = parse_keypoints(listing, src)
+    kps = np.stack([k if f is None else points_to_common(k, f) for k, f in zip(kps, each, strict=True)])
+    return ClusterInputs("keypoints", src, stems, masks, width, height, keypoints=kps, fits=fits)
 
 
 def working_frame(inputs: ClusterInputs, max_side: int | None) -> WorkingFrame:
@@ -429,7 +464,7 @@ def working_frame(inputs: ClusterInputs, max_side: int | None) -> WorkingFrame:
             for m in masks
         ]
     to_work = pixel_scale_matrix(width / inputs.width, height / inputs.height)
-    return WorkingFrame(width, height, inputs.width, inputs.height, to_work, masks)
+    return WorkingFrame(width, height, inputs.width, inputs.height, to_work, masks, inputs.fits)
 
 
 def start_from_cameras(cameras: list[Camera], frame: WorkingFrame) -> CameraStart:
@@ -525,7 +560,19 @@ def mesh_and_score(opt: Optimised, frame: WorkingFrame, centre: NDArray[np.float
         mesh.apply_translation(centre)
         out_cams = shift_cameras(res.cameras, -centre)
     out_cams = [rescale_camera(c, frame.full_width, frame.full_height) for c in out_cams]
+    if frame.fits:  # the photos of other sizes: their own pixel frames
+        out_cams = [c if f is None else camera_to_photo(c, f) for c, f in zip(out_cams, frame.fits, strict=True)]
     return ScoredShape(mesh, out_cams, fm, err, agree, symmetry)
+
+
+def fitted_images(inputs: ClusterInputs) -> dict[str, list[FittedImage]]:
+    """The report's ``fitted`` (the photos fitted into the common frame, with their size and crop), or nothing
+    when every photo had the frame's size."""
+    if not inputs.fits:
+        return {}
+    pairs = zip(inputs.stems, inputs.fits, strict=True)
+    fitted = [FittedImage(file=s, size=f.size, crop=f.crop) for s, f in pairs if f]
+    return {"fitted": fitted} if fitted else {}
 
 
 def write_outputs(out: Path, stems: list[str], shape: ScoredShape, report: ClusterReport) -> ClusterOutputs:
@@ -658,5 +705,6 @@ def reconstruct_cluster(
         image_size=(frame.full_width, frame.full_height),
         device=opt.result.device,
         settings=asdict(cfg),
+        **fitted_images(inputs),
     )
     return write_outputs(out, inputs.stems, shape, report)

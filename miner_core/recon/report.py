@@ -50,6 +50,16 @@ class LeftOut(_Model):
     reason: str
 
 
+class FittedImage(_Model):
+    """A photo whose size differs from the cluster's common frame, and how it was fitted into it
+    (:mod:`miner_core.recon.common_frame`): its own ``size`` (w, h) and the ``crop`` (x0, y0, width, height;
+    its pixels) resized to the frame. Its camera in ``cameras.json`` is in its own pixel frame."""
+
+    file: str
+    size: tuple[int, int]
+    crop: tuple[int, int, int, int]
+
+
 class InitReport(_Model):
     """Where the cameras started: given cameras (``source="cameras"``: only ``recentred_origin``), or
     keypoints from a file, the co-part stage or point tracks (the factorization's and the initialisation's
@@ -97,6 +107,7 @@ class ClusterReport(_Model):
     image_size: tuple[int, int]
     device: str
     settings: dict[str, Any]
+    fitted: list[FittedImage] = []
 
     @property
     def field_backend(self) -> str:

@@ -220,10 +220,10 @@ def test_keypoint_fallback_when_the_backbones_parts_cannot_factorize(
     class Blind:
         name = "blind"
 
-    def three_parts(folder: Path, stems: list[str], masks: list[np.ndarray], backbone: object) -> tuple:
+    def three_parts(folder: Path, stems: list[str], masks: list[np.ndarray], backbone: object, fits: object) -> tuple:
         if getattr(backbone, "name", None) != "blind":
-            return real(folder, stems, masks, backbone)
-        pts, info = real(folder, stems, masks, standin)
+            return real(folder, stems, masks, backbone, fits)
+        pts, info = real(folder, stems, masks, standin, fits)
         return pts[:, :3], {**info, "backbone": "blind"}
 
     monkeypatch.setattr(cr, "copart_keypoints", three_parts)
