@@ -49,7 +49,7 @@ from miner_core.catalogue.lifecycle import RunTracker, record_failure, running
 from miner_core.catalogue.models import Cluster, Image, Pose, Run, Shape, utcnow
 from miner_core.errors import InputError, ShapeMinerError
 from miner_core.features.masks import MASKERS, ResolvedMasker, compute_mask, resolve_masker
-from miner_core.io.images import list_images, read_image
+from miner_core.io.images import image_size, list_images, read_image
 from miner_core.io.meshes import encode_mesh, load_mesh
 from miner_core.pipeline import run_names
 from miner_core.recon.report import ClusterReport
@@ -244,8 +244,9 @@ def file_run(
 def image_records(
     images_dir: Path, grouping: dict[str, Any], store: Store, acquired: Report | None
 ) -> tuple[list[ImageRecord], dict[str, str]]:
-    """The catalogue rows of the run's images (each ok image put in the store under its content key; a
-    prompt run's image with its URL, caption, licence and attribution) and each file's sha256."""
+    """The catalogue rows of the run's images (each ok image put in the store under its content key, with its
+    width and height, the pixel frame of its pose; a prompt run's image with its URL, caption, licence and
+    attribution) and each file's sha256."""
     origin = {Path(r.path).name: r for r in acquired.items.values() if r.path} if acquired else {}
     sha: dict[str, str] = {}
     recs = []
@@ -257,10 +258,11 @@ def image_records(
         sha[im["file"]] = hashlib.sha256(data).hexdigest()
         status, reason = ("skipped", im["skipped"]) if im.get("skipped") else ("ok", None)
         key = store.put(data, "images", p.suffix.lower()) if status == "ok" else None
+        w, h = image_size(p) if status == "ok" else (None, None)  # the pixel frame of its pose
         got = origin.get(im["file"])
         recs.append(
             ImageRecord(source=got.url if got else str(p.resolve()), sha256=sha[im["file"]], store_key=key,
-                        status=status, reason=reason, caption=got.caption if got else None,
+                        width=w, height=h, status=status, reason=reason, caption=got.caption if got else None,
                         licence=got.licence if got else None, attribution=got.attribution if got else None)
         )  # fmt: skip
     return recs, sha
@@ -408,6 +410,10 @@ def export_manifest(database_url: str, store_url: str, run_name: str, out: Path)
                     "id": im.id,
                     "file": Path(im.source).name,
                     "source": im.source,
+                    "width": im.width,
+                    "height": im.height,
+                    "status": im.status,
+                    "reason": im.reason,
                     "cluster": label_of.get(im.cluster_id) if im.cluster_id is not None else None,
                     "pose": {"R": p.R, "t": p.t, "K": p.K} if p is not None else None,
                     "reprojection_error": p.reprojection_loss if p is not None else None,

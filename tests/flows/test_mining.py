@@ -8,6 +8,8 @@ import shutil
 from collections.abc import Callable
 from pathlib import Path
 
+import cv2
+import numpy as np
 import pytest
 from sqlalchemy import func, select
 
@@ -31,6 +33,11 @@ def test_mine_folder_then_export_and_rerun(tmp_path: Path, prefect_env: Callable
     (images / "broken.jpg").write_bytes(b"\xff\xd8\xff not really")  # a corrupt file: recorded, not fatal
     shutil.copy(masks / "img_0000.png", masks / "broken.png")
     (images / "notes.txt").write_text("not an image")
+    # a photo of another size (twice as large) in a cluster of 64 px ones: fitted into their frame, its pose
+    # in its own pixels
+    for path in (images / "img_0001.jpg", masks / "img_0001.png"):
+        small = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        cv2.imwrite(str(path), cv2.resize(small, (128, 128), interpolation=cv2.INTER_NEAREST))
     db, store_url = f"sqlite:///{tmp_path}/catalogue.db", f"file://{tmp_path}/store"
     env = {
         **prefect_env(tmp_path / "prefect"),
@@ -83,6 +90,12 @@ def test_mine_folder_then_export_and_rerun(tmp_path: Path, prefect_env: Callable
             assert Path(c["shape"]["mesh_path"]).is_file() and c["shape"]["mesh_uri"].startswith(store_url)
     posed = [im for im in m["images"] if im["pose"] is not None]
     assert posed and all(len(im["pose"]["R"]) == 3 for im in posed)
+    by_file = {im["file"]: im for im in m["images"]}
+    assert by_file["broken.jpg"]["status"] == "skipped" and "decodable" in by_file["broken.jpg"]["reason"]
+    assert (by_file["img_0001.jpg"]["width"], by_file["img_0001.jpg"]["height"]) == (128, 128)
+    K = np.array(by_file["img_0001.jpg"]["pose"]["K"])  # in its own pixels: the principal point near its centre
+    assert 40 < K[0, 2] < 88 and 40 < K[1, 2] < 88, K
+    assert all(im["status"] == "ok" and im["reason"] is None for im in posed)
 
     r = run(*args, env=env)  # same name: nothing new
     assert r.returncode == 0, r.stderr[-3000:]
