@@ -55,8 +55,6 @@ class Decoded:
 def decode(data: bytes, min_side: int = 64, max_pixels: int = 40_000_000, max_side: int | None = 1024) -> Decoded:
     """Decode ``data`` (see the module docstring); ``max_pixels`` is the bomb guard, checked from the header
     before any pixel is decoded; ``max_side`` (None: keep) downsizes the longer side."""
-    import imagehash
-
     fmt = sniff(data)
     try:
         with warnings.catch_warnings():
@@ -85,7 +83,7 @@ def decode(data: bytes, min_side: int = 64, max_pixels: int = 40_000_000, max_si
         new = (max(1, round(im.size[0] * s)), max(1, round(im.size[1] * s)))
         im = im.resize(new, Image.Resampling.LANCZOS)
         cut = cut.resize(new, Image.Resampling.LANCZOS) if cut is not None else None
-    return Decoded(np.asarray(im, dtype=np.uint8), fmt, (w, h), str(imagehash.phash(im)), unchanged,
+    return Decoded(np.asarray(im, dtype=np.uint8), fmt, (w, h), perceptual_hash(im), unchanged,
                    np.asarray(cut, dtype=np.uint8) if cut is not None else None)  # fmt: skip
 
 
@@ -101,6 +99,20 @@ def encode_png(rgba: NDArray[np.uint8]) -> bytes:
     buf = io.BytesIO()
     Image.fromarray(rgba, "RGBA").save(buf, format="PNG")
     return buf.getvalue()
+
+
+NEAR_DUPLICATE_BITS = 4
+"""Perceptual-hash bits within which two images are one photograph (resized, re-encoded, recoloured): the
+duplicate rule of the acquisition and of a mined folder. Measured 2026-12-22: a photo and its copy scaled to
+6000 x 4500 or converted to CMYK differ by 0 bits; the nearest distinct views by 8 (two of the dino's 24
+photographs) and 14-16 (the demo's and the ladder's synthetic worlds)."""
+
+
+def perceptual_hash(im: Image.Image) -> str:
+    """The 64-bit DCT perceptual hash (``imagehash.phash``) of ``im`` as hex."""
+    import imagehash
+
+    return str(imagehash.phash(im))
 
 
 def phash_distance(a: str, b: str) -> int:

@@ -35,7 +35,15 @@ from urllib.parse import urlsplit
 import httpx
 
 from miner_core import __version__
-from miner_core.acquire.decode import Decoded, Refused, decode, encode_jpeg, encode_png, phash_distance
+from miner_core.acquire.decode import (
+    NEAR_DUPLICATE_BITS,
+    Decoded,
+    Refused,
+    decode,
+    encode_jpeg,
+    encode_png,
+    phash_distance,
+)
 from miner_core.acquire.fetch import FetchConfig, fetch, guarded_client
 from miner_core.acquire.guard import HostGuard
 from miner_core.store.base import Store
@@ -86,7 +94,7 @@ class DownloadConfig:
     min_side: int = 64
     max_side: int | None = 1024
     max_pixels: int = 40_000_000
-    near_duplicate_bits: int = 4
+    near_duplicate_bits: int = NEAR_DUPLICATE_BITS
     keep_originals: bool = False
     contact: str = "shapeminer@example.org"
     fetch: FetchConfig = field(default_factory=FetchConfig)
