@@ -114,7 +114,7 @@ class ClusterInputs:
             backbone; for ``points``: tracks, verified pairs, the order the views were placed).
         registered: for ``points``, the incremental factorization of the kept images (the common frame).
         fits: per image, how its photo was fitted into the common frame (None: it has the frame's size);
-            empty when every photo has it.
+            empty for inputs built by hand: every photo has it.
     """
 
     source: Literal["cameras", "keypoints", "copart", "points"]
@@ -250,17 +250,17 @@ def load_cluster(folder: Path, masks_dir: Path, listing: dict[str, Any], src: Pa
     frame = common_size(sizes)
     fits = [None if wh == frame else fit_image(wh, m, frame) for wh, m in zip(sizes, masks, strict=True)]
     masks = [m if f is None else fit_pixels(m, f, frame, mask=True) for m, f in zip(masks, fits, strict=True)]
-    return stems, masks, frame[0], frame[1], fits if any(fits) else []
+    return stems, masks, frame[0], frame[1], fits
 
 
-def read_fitted_rgb(folder: Path, stems: list[str], fits: list[Fit | None], frame: tuple[int, int]) -> list[Any]:
+def read_fitted_rgb(
+    folder: Path, stems: list[str], fits: list[Fit | None], frame: tuple[int, int]
+) -> list[NDArray[np.uint8]]:
     """The (H, W, 3) uint8 RGB images of ``stems`` in ``folder``, each fitted into the common ``frame`` (W, H)
-    as ``fits`` say (empty: every photo has the frame's size)."""
+    as ``fits`` say."""
     from miner_core.io.images import read_rgb
 
     imgs = [read_rgb(_find(folder, st, IMAGE_EXTENSIONS, "image")) for st in stems]
-    if not fits:
-        return imgs
     return [im if f is None else fit_pixels(im, f, frame) for im, f in zip(imgs, fits, strict=True)]
 
 
@@ -273,7 +273,7 @@ def copart_keypoints(
     from miner_core.features.copart import keypoints_from_backbone
 
     h, w = masks[0].shape
-    imgs = read_fitted_rgb(folder, stems, fits or [], (w, h))
+    imgs = read_fitted_rgb(folder, stems, fits or [None] * len(stems), (w, h))
     kp = keypoints_from_backbone(imgs, backbone, masks)
     pts = np.array(kp.points, dtype=np.float64)
     pts[~np.isfinite(pts).all(-1)] = np.nan
@@ -352,7 +352,7 @@ def _copart_inputs(folder: Path, loaded: Loaded, backbone: Any) -> ClusterInputs
         raise InputError(folder, f"only {len(keep)} images have 3 or more co-part keypoints; need 3")
     return ClusterInputs(
         "copart", folder, [stems[i] for i in keep], [masks[i] for i in keep], width, height,
-        keypoints=pts[keep][:, good_pts], left_out=left_out, copart=info, fits=[fits[i] for i in keep] if fits else [],
+        keypoints=pts[keep][:, good_pts], left_out=left_out, copart=info, fits=[fits[i] for i in keep],
     )  # fmt: skip
 
 
@@ -390,7 +390,7 @@ def _points_inputs(folder: Path, loaded: Loaded) -> ClusterInputs:
     return ClusterInputs(
         "points", folder, [stems[i] for i in views], [masks[i] for i in views], width, height,
         keypoints=tracks.points[np.ix_(inc.views, inc.points)], left_out=left_out, copart=info,
-        registered=inc.factorization, fits=[fits[i] for i in views] if fits else [],
+        registered=inc.factorization, fits=[fits[i] for i in views],
     )  # fmt: skip
 
 
@@ -443,13 +443,12 @@ def read_cluster(
         return _copart_inputs(folder, loaded, backbone)
     listing = _read_json(src)
     stems, masks, width, height, fits = load_cluster(folder, masks_dir, listing, src)
-    each = fits or [None] * len(stems)
     if cameras_file is not None:  # given in each photo's own pixel frame
         cams = [c if f is None else camera_to_common(c, f, (width, height))
-                for c, f in zip(parse_cameras(listing, src, width, height), each, strict=True)]  # fmt: skip
+                for c, f in zip(parse_cameras(listing, src, width, height), fits, strict=True)]  # fmt: skip
         return ClusterInputs("cameras", src, stems, masks, width, height, cameras=cams, fits=fits)
     kps = parse_keypoints(listing, src)
-    kps = np.stack([k if f is None else points_to_common(k, f) for k, f in zip(kps, each, strict=True)])
+    kps = np.stack([k if f is None else points_to_common(k, f) for k, f in zip(kps, fits, strict=True)])
     return ClusterInputs("keypoints", src, stems, masks, width, height, keypoints=kps, fits=fits)
 
 
@@ -560,7 +559,7 @@ def mesh_and_score(opt: Optimised, frame: WorkingFrame, centre: NDArray[np.float
         mesh.apply_translation(centre)
         out_cams = shift_cameras(res.cameras, -centre)
     out_cams = [rescale_camera(c, frame.full_width, frame.full_height) for c in out_cams]
-    if frame.fits:  # the photos of other sizes: their own pixel frames
+    if any(frame.fits):  # the photos of other sizes: their own pixel frames
         out_cams = [c if f is None else camera_to_photo(c, f) for c, f in zip(out_cams, frame.fits, strict=True)]
     return ScoredShape(mesh, out_cams, fm, err, agree, symmetry)
 
@@ -568,9 +567,7 @@ def mesh_and_score(opt: Optimised, frame: WorkingFrame, centre: NDArray[np.float
 def fitted_images(inputs: ClusterInputs) -> dict[str, list[FittedImage]]:
     """The report's ``fitted`` (the photos fitted into the common frame, with their size and crop), or nothing
     when every photo had the frame's size."""
-    if not inputs.fits:
-        return {}
-    pairs = zip(inputs.stems, inputs.fits, strict=True)
+    pairs = zip(inputs.stems, inputs.fits or [None] * len(inputs.stems), strict=True)
     fitted = [FittedImage(file=s, size=f.size, crop=f.crop) for s, f in pairs if f]
     return {"fitted": fitted} if fitted else {}
 
