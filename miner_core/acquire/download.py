@@ -35,17 +35,10 @@ from urllib.parse import urlsplit
 import httpx
 
 from miner_core import __version__
-from miner_core.acquire.decode import (
-    NEAR_DUPLICATE_BITS,
-    Decoded,
-    Refused,
-    decode,
-    encode_jpeg,
-    encode_png,
-    phash_distance,
-)
+from miner_core.acquire.decode import Decoded, Refused, decode, encode_jpeg, encode_png
 from miner_core.acquire.fetch import FetchConfig, fetch, guarded_client
 from miner_core.acquire.guard import HostGuard
+from miner_core.io.phash import NEAR_DUPLICATE_BITS, phash_distance
 from miner_core.store.base import Store
 
 FINAL = ("ok", "duplicate", "skipped")

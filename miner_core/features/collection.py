@@ -2,7 +2,7 @@
 
 An image that cannot be decoded, whose provided mask is missing or of another size, or whose mask is
 refused (empty, near-full) is skipped with its reason; so is a near duplicate (the same photograph resized,
-re-encoded or recoloured: perceptual hashes within :data:`~miner_core.acquire.decode.NEAR_DUPLICATE_BITS`)
+re-encoded or recoloured: perceptual hashes within :data:`~miner_core.io.phash.NEAR_DUPLICATE_BITS`)
 of another image, of which the copy with the most pixels is kept (:func:`near_duplicates`): two copies would
 add a view of no baseline, whose point tracks fit any depth. The rest proceeds. Masks come from a folder
 (matched by file stem), else from each image's own cut-out (its transparency) or a mask method.
@@ -18,10 +18,10 @@ import numpy as np
 from numpy.typing import NDArray
 from PIL import Image
 
-from miner_core.acquire.decode import NEAR_DUPLICATE_BITS, perceptual_hash, phash_distance
 from miner_core.errors import InputError
 from miner_core.features.masks import Masker, ProvidedMasks, compute_mask
 from miner_core.io.images import list_images, read_image
+from miner_core.io.phash import NEAR_DUPLICATE_BITS, perceptual_hash, phash_distance
 
 
 @dataclass

@@ -118,7 +118,8 @@ class TestEmbedFolder:
         img_dir, mask_dir = write_folder(tmp_path)
         (img_dir / "broken.jpg").write_bytes(b"not a jpeg")
         cv2.imwrite(str(img_dir / "nomask.png"), np.zeros((160, 160, 3), np.uint8))
-        cv2.imwrite(str(img_dir / "small.png"), np.zeros((160, 160, 3), np.uint8))
+        noise = np.random.default_rng(99).integers(0, 256, (160, 160, 3), dtype=np.uint8)  # no copy of another
+        cv2.imwrite(str(img_dir / "small.png"), noise)
         cv2.imwrite(str(mask_dir / "small.png"), np.zeros((80, 80), np.uint8))
         emb = embed_folder(img_dir, SilhouetteBackbone(), 2, mask_dir)
         assert emb.names == ["im0.jpg", "im1.jpg", "im2.jpg"]
