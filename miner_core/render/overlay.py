@@ -3,7 +3,9 @@
 The mesh is rasterised with the image's estimated camera (OpenCV frame, world-to-camera
 ``x_cam = R @ x_world + t``, pixel ``K @ x_cam / z`` in the image's own pixel frame) on the CPU; the
 silhouette is tinted over the image and its outline drawn, so that a person sees at a glance where the
-reconstruction and the photo disagree.
+reconstruction and the photo disagree. :func:`overlay_png` (the service's picture) first shrinks a photo
+larger than :data:`OVERLAY_MAX_SIDE` on its longer side, its camera with it: a 6000 x 4500 photo took 21 s and
+6 MB of PNG at full size.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from numpy.typing import NDArray
 
 from miner_core.errors import InputError
 from miner_core.geometry.cameras import Camera
+from miner_core.geometry.frame import pixel_scale_matrix, working_size
 from miner_core.render.shading import silhouette
 
 
@@ -39,13 +42,29 @@ def overlay(
     return out8
 
 
+OVERLAY_MAX_SIDE = 1024
+"""The longer side, in pixels, of the pictures :func:`overlay_png` draws."""
+
+
 def overlay_png(
-    image_bytes: bytes, mesh: trimesh.Trimesh, R: Any, t: Any, K: Any, color: tuple[int, int, int] = (0, 200, 255)
+    image_bytes: bytes,
+    mesh: trimesh.Trimesh,
+    R: Any,
+    t: Any,
+    K: Any,
+    color: tuple[int, int, int] = (0, 200, 255),
+    max_side: int | None = OVERLAY_MAX_SIDE,
 ) -> bytes:
-    """PNG bytes of the image (decoded from ``image_bytes``) with :func:`overlay` (``color`` is RGB)."""
+    """PNG bytes of the image (decoded from ``image_bytes``) with :func:`overlay` (``color`` is RGB), at most
+    ``max_side`` pixels on its longer side (None: as it is; ``K`` is in the image's own pixels either way)."""
     arr = cv2.imdecode(np.frombuffer(image_bytes, np.uint8), cv2.IMREAD_COLOR)
     if arr is None:
         raise InputError("image", "not decodable")
+    h, w = arr.shape[:2]
+    nw, nh = working_size(w, h, max_side)
+    if (nw, nh) != (w, h):
+        arr = cv2.resize(arr, (nw, nh), interpolation=cv2.INTER_AREA)
+        K = pixel_scale_matrix(nw / w, nh / h) @ np.asarray(K, np.float64)
     out8 = overlay(np.asarray(arr, dtype=np.uint8), mesh, R, t, K, color[::-1])  # OpenCV's BGR
     ok, buf = cv2.imencode(".png", out8)
     if not ok:

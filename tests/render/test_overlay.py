@@ -11,7 +11,7 @@ from PIL import Image
 
 from miner_core.geometry.cameras import Camera, intrinsics, look_at
 from miner_core.pipeline.demo import reprojections
-from miner_core.render.overlay import overlay
+from miner_core.render.overlay import overlay, overlay_png
 from miner_core.render.shading import silhouette
 
 
@@ -31,6 +31,24 @@ def test_overlay_tints_exactly_the_silhouette_inside_its_outline() -> None:
     inner = _eroded(sil)
     np.testing.assert_array_equal(out[inner], np.round([65.0, 65 + 70, 65 + 89.25]).astype(np.uint8)[None].repeat(
         inner.sum(), 0))  # fmt: skip  # 0.65 * 100 + 0.35 * colour
+
+
+def test_a_large_photo_is_drawn_smaller_with_its_camera() -> None:
+    """A 2400 x 1800 photo comes back 1024 x 768 with the silhouette where the camera scaled by 1024 / 2400
+    puts it (:func:`~miner_core.geometry.frame.pixel_scale_matrix`), not where the photo's own camera would."""
+    import cv2
+
+    mesh = trimesh.creation.box(extents=(0.6, 0.5, 0.4))
+    R, t = look_at(np.array([0.0, 0.5, 2.5]), np.zeros(3))
+    big = Camera(R=R, t=t, K=intrinsics(2600.0, 2400, 1800), width=2400, height=1800)
+    ok, png = cv2.imencode(".png", np.full((1800, 2400, 3), 100, np.uint8))
+    out = cv2.imdecode(np.frombuffer(overlay_png(png.tobytes(), mesh, R, t, big.K), np.uint8), cv2.IMREAD_COLOR)
+    assert ok and out.shape == (768, 1024, 3)
+    s = 1024 / 2400
+    K = np.array([[s, 0, 0.5 * s - 0.5], [0, s, 0.5 * s - 0.5], [0, 0, 1]]) @ big.K
+    want = silhouette(np.asarray(mesh.vertices), np.asarray(mesh.faces), Camera(R=R, t=t, K=K, width=1024, height=768))
+    changed = np.any(out != 100, axis=2)
+    assert want.sum() > 5000 and (changed & want).sum() / (changed | want).sum() > 0.97
 
 
 def _dilated(m: np.ndarray) -> np.ndarray:
