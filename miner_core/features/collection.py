@@ -23,7 +23,7 @@ from PIL import Image
 from miner_core.errors import InputError
 from miner_core.features.masks import Masker, ProvidedMasks, compute_mask
 from miner_core.geometry.frame import working_size
-from miner_core.io.images import list_images, read_image
+from miner_core.io.images import list_images, read_image, resize_mask
 from miner_core.io.phash import NEAR_DUPLICATE_BITS, perceptual_hash, phash_distance
 
 FEATURES_MAX_SIDE = 1024
@@ -77,7 +77,7 @@ def shrunk(
     small = np.asarray(cv2.resize(img, size, interpolation=cv2.INTER_AREA), np.uint8)
     if mask is None:
         return small, None
-    return small, np.asarray(cv2.resize(mask.astype(np.float32), size, interpolation=cv2.INTER_AREA) >= 0.5)
+    return small, resize_mask(mask, size)
 
 
 def load_collection(

@@ -27,6 +27,14 @@ def read_mask(path: Path) -> NDArray[np.bool_]:
     return np.asarray(img > 127)
 
 
+def resize_mask(mask: NDArray[np.bool_], size: tuple[int, int]) -> NDArray[np.bool_]:
+    """The (H, W) bool ``mask`` resized to ``size`` (W, H): each new pixel is in the mask when at least half of
+    it was (area averaging when shrinking, bilinear when growing)."""
+    h, w = mask.shape
+    interp = cv2.INTER_AREA if size[0] * size[1] <= w * h else cv2.INTER_LINEAR
+    return np.asarray(cv2.resize(mask.astype(np.float32), size, interpolation=interp) >= 0.5)
+
+
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".webp", ".bmp", ".tif", ".tiff")
 
 

@@ -31,7 +31,6 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
-import cv2
 import numpy as np
 import trimesh
 from numpy.typing import NDArray
@@ -52,7 +51,7 @@ from miner_core.geometry.init import PerspectiveInit
 from miner_core.geometry.priors import check_camera_prior, check_keypoint_source
 from miner_core.geometry.start import initialise_cameras
 from miner_core.geometry.upright import cheapest_twin, upright_twins
-from miner_core.io.images import IMAGE_EXTENSIONS, image_size, list_images, read_image, read_mask
+from miner_core.io.images import IMAGE_EXTENSIONS, image_size, list_images, read_image, read_mask, resize_mask
 from miner_core.io.meshes import save_mesh
 from miner_core.recon.agreement import ViewAgreement, view_agreement
 from miner_core.recon.common_frame import (
@@ -458,10 +457,7 @@ def working_frame(inputs: ClusterInputs, max_side: int | None) -> WorkingFrame:
     width, height = working_size(inputs.width, inputs.height, max_side)
     masks = inputs.masks
     if (width, height) != (inputs.width, inputs.height):
-        masks = [
-            np.asarray(cv2.resize(m.astype(np.float32), (width, height), interpolation=cv2.INTER_AREA) >= 0.5)
-            for m in masks
-        ]
+        masks = [resize_mask(m, (width, height)) for m in masks]
     to_work = pixel_scale_matrix(width / inputs.width, height / inputs.height)
     return WorkingFrame(width, height, inputs.width, inputs.height, to_work, masks, inputs.fits)
 

@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 
 from miner_core.geometry.cameras import Camera
 from miner_core.geometry.frame import pixel_scale_matrix
+from miner_core.io.images import resize_mask
 
 
 @dataclass(frozen=True)
@@ -73,12 +74,11 @@ def fit_pixels(arr: NDArray, fit: Fit, frame: tuple[int, int], mask: bool = Fals
     """An (h, w[, C]) image of the photo (or its bool mask) in the (W, H) ``frame``: the crop resized, by area
     when shrinking, bilinear when growing; a mask by its area fraction at 0.5."""
     x0, y0, cw, ch = fit.crop
-    src = arr[y0 : y0 + ch, x0 : x0 + cw]
-    shrink = frame[0] * frame[1] <= cw * ch
-    interp = cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
+    src = np.ascontiguousarray(arr[y0 : y0 + ch, x0 : x0 + cw])
     if mask:
-        return np.asarray(cv2.resize(src.astype(np.float32), frame, interpolation=interp) >= 0.5)
-    return np.asarray(cv2.resize(np.ascontiguousarray(src), frame, interpolation=interp))
+        return resize_mask(src, frame)
+    interp = cv2.INTER_AREA if frame[0] * frame[1] <= cw * ch else cv2.INTER_LINEAR
+    return np.asarray(cv2.resize(src, frame, interpolation=interp))
 
 
 def points_to_common(points: NDArray[np.float64], fit: Fit) -> NDArray[np.float64]:

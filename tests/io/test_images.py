@@ -9,7 +9,7 @@ import pytest
 from PIL import Image
 
 from miner_core.errors import InputError
-from miner_core.io.images import cutout_mask, image_size, read_image, read_rgb
+from miner_core.io.images import cutout_mask, image_size, read_image, read_rgb, resize_mask
 
 
 def _gradient(w: int = 80, h: int = 48) -> np.ndarray:
@@ -233,3 +233,17 @@ class TestCutoutMasksStage:
             Image.fromarray(corner).save(given / f"{n}.png")
         col = load_collection(imgs, mask_dir=given)
         assert col.masks is not None and all(np.array_equal(m, corner > 0) for m in col.masks)
+
+
+def test_resize_mask_keeps_the_pixels_at_least_half_covered() -> None:
+    """Halving: a new pixel is in the mask when 2 or more of its 4 old pixels were (area averaging); doubling
+    a block keeps it the block twice as large (bilinear at 0.5: the edge falls half-way between pixels)."""
+    m = np.zeros((4, 6), bool)
+    m[0, 0] = True  # 1 of 4: out
+    m[0:2, 2] = True  # 2 of 4: in
+    m[2:4, 4:6] = True  # 4 of 4: in
+    np.testing.assert_array_equal(resize_mask(m, (3, 2)), [[False, True, False], [False, False, True]])
+    block = np.zeros((8, 8), bool)
+    block[2:6, 3:7] = True
+    big = resize_mask(block, (16, 16))
+    assert big.shape == (16, 16) and big.sum() == 64 and big[4:12, 6:14].all()
