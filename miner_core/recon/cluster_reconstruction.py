@@ -55,6 +55,7 @@ from miner_core.io.images import IMAGE_EXTENSIONS, image_size, list_images, read
 from miner_core.io.meshes import save_mesh
 from miner_core.recon.agreement import ViewAgreement, view_agreement
 from miner_core.recon.common_frame import (
+    COMMON_MAX_SIDE,
     Fit,
     camera_to_common,
     camera_to_photo,
@@ -216,11 +217,13 @@ def _matrix(entry: dict[str, Any], key: str, shape: tuple[int, ...], src: Path) 
     return arr
 
 
-def load_cluster(folder: Path, masks_dir: Path, listing: dict[str, Any], src: Path) -> Loaded:
-    """Names (file stems), masks (H, W), the common frame's size and each photo's fit into it
-    (:mod:`miner_core.recon.common_frame`) of the images a file lists. Without a mask folder each image's own
-    cut-out (its transparency, :func:`~miner_core.io.images.cutout_mask`) is its mask, and an image without
-    one is an error naming it."""
+def load_cluster(
+    folder: Path, masks_dir: Path, listing: dict[str, Any], src: Path, max_side: int | None = COMMON_MAX_SIDE
+) -> Loaded:
+    """Names (file stems), masks (H, W), the common frame's size (at most ``max_side`` on its longer side) and
+    each photo's fit into it (:mod:`miner_core.recon.common_frame`) of the images a file lists. Without a mask
+    folder each image's own cut-out (its transparency, :func:`~miner_core.io.images.cutout_mask`) is its mask,
+    and an image without one is an error naming it."""
     if not folder.is_dir():
         raise InputError(folder, "not a folder")
     cutouts = not masks_dir.is_dir()
@@ -246,7 +249,7 @@ def load_cluster(folder: Path, masks_dir: Path, listing: dict[str, Any], src: Pa
         stems.append(stem)
         masks.append(m)
         sizes.append(wh)
-    frame = common_size(sizes)
+    frame = common_size(sizes, max_side)
     fits = [None if wh == frame else fit_image(wh, m, frame) for wh, m in zip(sizes, masks, strict=True)]
     masks = [m if f is None else fit_pixels(m, f, frame, mask=True) for m, f in zip(masks, fits, strict=True)]
     return stems, masks, frame[0], frame[1], fits
@@ -325,12 +328,12 @@ Loaded = tuple[list[str], list[NDArray[np.bool_]], int, int, list[Fit | None]]
 (:func:`load_cluster`)."""
 
 
-def _folder_images(folder: Path, masks_dir: Path) -> Loaded:
+def _folder_images(folder: Path, masks_dir: Path, max_side: int | None) -> Loaded:
     """Every image of ``folder`` with its mask (:func:`load_cluster`); InputError when there is none."""
     listing = {"images": [{"file": p.name} for p in list_images(folder)]}
     if not listing["images"]:
         raise InputError(folder, "no images in this folder")
-    return load_cluster(folder, masks_dir, listing, folder)
+    return load_cluster(folder, masks_dir, listing, folder, max_side)
 
 
 def _copart_inputs(folder: Path, loaded: Loaded, backbone: Any) -> ClusterInputs:
@@ -425,23 +428,25 @@ def read_cluster(
     keypoints_file: Path | None = None,
     backbone: Any = None,
     keypoint_source: str = "copart",
+    frame_max_side: int | None = COMMON_MAX_SIDE,
 ) -> ClusterInputs:
     """The cluster's images, masks and camera source (the module docstring): the images a cameras or
     keypoints file lists, else every image of ``folder`` with co-part keypoints from ``backbone`` or,
-    with ``keypoint_source="points"``, point tracks (:data:`~miner_core.geometry.priors.KEYPOINT_SOURCES`)."""
+    with ``keypoint_source="points"``, point tracks (:data:`~miner_core.geometry.priors.KEYPOINT_SOURCES`);
+    in a common frame at most ``frame_max_side`` on its longer side (None: the photos' size)."""
     if cameras_file is not None and keypoints_file is not None:
         raise InputError("--cameras/--keypoints", "give at most one of them")
     check_keypoint_source(keypoint_source, "--tracks")
     src = cameras_file or keypoints_file
     if src is None:
-        loaded = _folder_images(folder, masks_dir)
+        loaded = _folder_images(folder, masks_dir, frame_max_side)
         if keypoint_source == "points":
             return _points_inputs(folder, loaded)
         if keypoint_source == "auto":
             return _auto_inputs(folder, loaded, backbone)
         return _copart_inputs(folder, loaded, backbone)
     listing = _read_json(src)
-    stems, masks, width, height, fits = load_cluster(folder, masks_dir, listing, src)
+    stems, masks, width, height, fits = load_cluster(folder, masks_dir, listing, src, frame_max_side)
     if cameras_file is not None:  # given in each photo's own pixel frame
         cams = [c if f is None else camera_to_common(c, f, (width, height))
                 for c, f in zip(parse_cameras(listing, src, width, height), fits, strict=True)]  # fmt: skip
@@ -614,8 +619,10 @@ def start_cluster(
     """Read the cluster and start its cameras: the inputs, the working frame, the start and the bundle
     adjustment's settings as they apply (point tracks that ``auto`` chose keep their cameras as they are)."""
     cfg, camera_prior, pose_search = opts.cfg, opts.camera_prior, opts.pose_search
+    # the common frame no smaller than the working size, which shrinks it further
+    frame_max = None if opts.max_side is None else max(COMMON_MAX_SIDE, opts.max_side)
     inputs = read_cluster(where.folder, where.masks_dir, where.cameras_file, where.keypoints_file, backbone,
-                          keypoint_source)  # fmt: skip
+                          keypoint_source, frame_max)  # fmt: skip
     frame = working_frame(inputs, opts.max_side)
     if keypoint_source == "auto" and inputs.source == "points":
         # the tracks' cameras as they are: measured on the dino, the silhouettes' refinement turns them 1.3 ->

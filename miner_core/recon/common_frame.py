@@ -3,7 +3,8 @@ images found on the web, rarely share one size, and the reconstruction works on 
 size (``W`` x ``H``).
 
 :func:`common_size` picks the frame: the size that the most images have; when no two images share one, the
-size of the image whose aspect ratio is the median. Every other image is *fitted* into it
+size of the image whose aspect ratio is the median; shrunk, aspect kept, to at most :data:`COMMON_MAX_SIDE`
+pixels on the longer side. Every other image is *fitted* into it
 (:func:`fit_image`): cropped to the frame's aspect ratio by the largest window that fits in the photo,
 centred on the mask's bounding box as far as the photo allows, then resized to ``W`` x ``H``. Cropping, not
 padding: a padded pixel would read as background and carve the object where the photo does not see it,
@@ -28,8 +29,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from miner_core.geometry.cameras import Camera
-from miner_core.geometry.frame import pixel_scale_matrix
+from miner_core.geometry.frame import pixel_scale_matrix, working_size
 from miner_core.io.images import resize_mask
+
+COMMON_MAX_SIDE = 1024
+"""The longer side, in pixels, of a cluster's common frame at most: the reconstruction works at 160 px, the
+point tracks at 640 and the co-part stage at 224, and a cluster of 24 photos of 4000 x 3000 px held 0.9 GB of
+pixels at full size."""
 
 
 @dataclass(frozen=True)
@@ -42,15 +48,14 @@ class Fit:
     to_common: NDArray[np.float64]
 
 
-def common_size(sizes: Sequence[tuple[int, int]]) -> tuple[int, int]:
-    """The frame's (w, h) for images of ``sizes`` (module docstring); the first such image's on a tie."""
-    counts = Counter(sizes)
-    size, n = counts.most_common(1)[0]
-    if n > 1 or len(sizes) == 1:
-        return size
-    aspects = [w / h for w, h in sizes]
-    median = sorted(aspects)[(len(aspects) - 1) // 2]
-    return sizes[aspects.index(median)]
+def common_size(sizes: Sequence[tuple[int, int]], max_side: int | None = COMMON_MAX_SIDE) -> tuple[int, int]:
+    """The frame's (w, h) for images of ``sizes`` (module docstring); the first such image's on a tie, at most
+    ``max_side`` on the longer side (None: as it is)."""
+    size, n = Counter(sizes).most_common(1)[0]
+    if n == 1 and len(sizes) > 1:
+        aspects = [w / h for w, h in sizes]
+        size = sizes[aspects.index(sorted(aspects)[(len(aspects) - 1) // 2])]
+    return working_size(size[0], size[1], max_side)
 
 
 def fit_image(size: tuple[int, int], mask: NDArray[np.bool_], frame: tuple[int, int]) -> Fit:

@@ -39,6 +39,9 @@ def test_common_size_is_the_most_shared_else_the_median_aspect() -> None:
     assert common_size([(640, 480)]) == (640, 480)
     # every size differs: the median aspect ratio (1.5 of 1.0, 1.5, 2.0), the first image with it
     assert common_size([(200, 200), (300, 200), (800, 400), (600, 400)]) == (300, 200)
+    # at most COMMON_MAX_SIDE (1024) on the longer side, the aspect kept; None: as it is
+    assert common_size([(4000, 3000), (4000, 3000), (320, 240)]) == (1024, 768)
+    assert common_size([(4000, 3000)], max_side=None) == (4000, 3000)
 
 
 def _camera(width: int, height: int) -> Camera:
@@ -167,3 +170,36 @@ def test_mixed_sizes_with_estimated_cameras(mixed_world: tuple[Path, Path, Path,
     stems = list(cams)
     fitted, others = [ious[stems[i]] for i in (1, 4)], [ious[stems[i]] for i in (0, 2, 3, 5)]
     assert min(fitted) > min(0.6, np.median(others) - 0.15), ious
+
+
+def test_large_photos_work_in_a_smaller_frame(mixed_world: tuple[Path, Path, Path, dict], tmp_path: Path) -> None:
+    """Every photo of the table scaled to 2048 x 2048: the cluster works in a 1024 frame (each photo fitted),
+    the mask as the original's scaled, and each written camera is the photo's own (2048 px) camera."""
+    w, _, same, _ = mixed_world
+    big = tmp_path / "big"
+    (big / "images").mkdir(parents=True)
+    (big / "masks").mkdir()
+    s = 2048 / 64
+    A = np.array([[s, 0, 0.5 * s - 0.5], [0, s, 0.5 * s - 0.5], [0, 0, 1]])
+    entries = []
+    for e in json.loads(same.read_text())["images"]:
+        stem = Path(e["file"]).stem
+        for sub, flag in (("images", cv2.INTER_LINEAR), ("masks", cv2.INTER_NEAREST)):
+            name = Path(e["file"]).name if sub == "images" else f"{stem}.png"
+            src, out = w / sub / name, big / sub / name
+            cv2.imwrite(
+                str(out), cv2.resize(cv2.imread(str(src), cv2.IMREAD_UNCHANGED), (2048, 2048), interpolation=flag)
+            )
+        entries.append({**e, "K": (A @ np.array(e["K"])).tolist()})
+    (big / "cameras.json").write_text(json.dumps({"images": entries}))
+    inputs = read_cluster(big / "images", big / "masks", cameras_file=big / "cameras.json")
+    assert (inputs.width, inputs.height) == (1024, 1024) and all(f is not None for f in inputs.fits)
+    small = read_cluster(w / "images", w / "masks", cameras_file=same)
+    for m, ms in zip(inputs.masks, small.masks, strict=True):
+        want = cv2.resize(ms.astype(np.uint8), (1024, 1024), interpolation=cv2.INTER_NEAREST).astype(bool)
+        assert (m ^ want).sum() <= 0.02 * want.sum()
+    cfg = ReconConfig(iters=100, optimize_rotation=False, optimize_translation=False, optimize_focal=False)
+    got = reconstruct_cluster(big / "images", tmp_path / "o", cfg, cameras_file=big / "cameras.json")
+    for e, want in zip(json.loads(got.cameras_json.read_text())["images"], entries, strict=True):
+        np.testing.assert_allclose(e["K"], want["K"], rtol=1e-6, atol=1e-4)  # float32, as above
+    assert got.report.image_size == (1024, 1024) and len(got.report.fitted) == 6
