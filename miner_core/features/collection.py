@@ -15,7 +15,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 from PIL import Image
@@ -23,7 +22,7 @@ from PIL import Image
 from miner_core.errors import InputError
 from miner_core.features.masks import Masker, ProvidedMasks, compute_mask
 from miner_core.geometry.frame import working_size
-from miner_core.io.images import list_images, read_image, resize_mask
+from miner_core.io.images import list_images, read_image, resize_image, resize_mask
 from miner_core.io.phash import NEAR_DUPLICATE_BITS, perceptual_hash, phash_distance
 
 FEATURES_MAX_SIDE = 1024
@@ -74,10 +73,7 @@ def shrunk(
     size = working_size(w, h, max_side)
     if size == (w, h):
         return img, mask
-    small = np.asarray(cv2.resize(img, size, interpolation=cv2.INTER_AREA), np.uint8)
-    if mask is None:
-        return small, None
-    return small, resize_mask(mask, size)
+    return resize_image(img, size), None if mask is None else resize_mask(mask, size)
 
 
 def load_collection(

@@ -27,12 +27,23 @@ def read_mask(path: Path) -> NDArray[np.bool_]:
     return np.asarray(img > 127)
 
 
+def _resized(arr: NDArray, size: tuple[int, int]) -> NDArray:
+    """``arr`` (H, W[, C]) resized to ``size`` (W, H): area averaging when shrinking, bilinear when growing."""
+    h, w = arr.shape[:2]
+    interp = cv2.INTER_AREA if size[0] * size[1] <= w * h else cv2.INTER_LINEAR
+    return np.asarray(cv2.resize(np.ascontiguousarray(arr), size, interpolation=interp))
+
+
+def resize_image(img: NDArray[np.uint8], size: tuple[int, int]) -> NDArray[np.uint8]:
+    """The (H, W, 3) uint8 image resized to ``size`` (W, H): area averaging when shrinking, bilinear when
+    growing."""
+    return np.asarray(_resized(img, size), np.uint8)
+
+
 def resize_mask(mask: NDArray[np.bool_], size: tuple[int, int]) -> NDArray[np.bool_]:
     """The (H, W) bool ``mask`` resized to ``size`` (W, H): each new pixel is in the mask when at least half of
     it was (area averaging when shrinking, bilinear when growing)."""
-    h, w = mask.shape
-    interp = cv2.INTER_AREA if size[0] * size[1] <= w * h else cv2.INTER_LINEAR
-    return np.asarray(cv2.resize(mask.astype(np.float32), size, interpolation=interp) >= 0.5)
+    return np.asarray(_resized(mask.astype(np.float32), size) >= 0.5)
 
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".webp", ".bmp", ".tif", ".tiff")

@@ -24,13 +24,12 @@ from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 from miner_core.geometry.cameras import Camera
 from miner_core.geometry.frame import pixel_scale_matrix, working_size
-from miner_core.io.images import resize_mask
+from miner_core.io.images import resize_image, resize_mask
 
 COMMON_MAX_SIDE = 1024
 """The longer side, in pixels, of a cluster's common frame at most: the reconstruction works at 160 px, the
@@ -79,11 +78,8 @@ def fit_pixels(arr: NDArray, fit: Fit, frame: tuple[int, int], mask: bool = Fals
     """An (h, w[, C]) image of the photo (or its bool mask) in the (W, H) ``frame``: the crop resized, by area
     when shrinking, bilinear when growing; a mask by its area fraction at 0.5."""
     x0, y0, cw, ch = fit.crop
-    src = np.ascontiguousarray(arr[y0 : y0 + ch, x0 : x0 + cw])
-    if mask:
-        return resize_mask(src, frame)
-    interp = cv2.INTER_AREA if frame[0] * frame[1] <= cw * ch else cv2.INTER_LINEAR
-    return np.asarray(cv2.resize(src, frame, interpolation=interp))
+    src = arr[y0 : y0 + ch, x0 : x0 + cw]
+    return resize_mask(src, frame) if mask else resize_image(src, frame)
 
 
 def points_to_common(points: NDArray[np.float64], fit: Fit) -> NDArray[np.float64]:

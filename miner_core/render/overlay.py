@@ -20,6 +20,7 @@ from numpy.typing import NDArray
 from miner_core.errors import InputError
 from miner_core.geometry.cameras import Camera
 from miner_core.geometry.frame import pixel_scale_matrix, working_size
+from miner_core.io.images import resize_image
 from miner_core.render.shading import silhouette
 
 
@@ -63,7 +64,7 @@ def overlay_png(
     h, w = arr.shape[:2]
     nw, nh = working_size(w, h, max_side)
     if (nw, nh) != (w, h):
-        arr = cv2.resize(arr, (nw, nh), interpolation=cv2.INTER_AREA)
+        arr = resize_image(np.asarray(arr, np.uint8), (nw, nh))
         K = pixel_scale_matrix(nw / w, nh / h) @ np.asarray(K, np.float64)
     out8 = overlay(np.asarray(arr, dtype=np.uint8), mesh, R, t, K, color[::-1])  # OpenCV's BGR
     ok, buf = cv2.imencode(".png", out8)
