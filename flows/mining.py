@@ -379,11 +379,32 @@ def gpu_resources(dask_address: str | None, resource: str = "GPU") -> dict[str, 
     return None
 
 
-@flow(name="mine-folder", task_runner=ThreadPoolTaskRunner(max_workers=LOCAL_WORKERS))
+FOLDER_RUN = "folder-run"
+"""The name of a folder run started without one."""
+
+
+def run_name_of(params: dict[str, Any]) -> str:
+    """The run a mining flow's parameters name: ``name``, else a prompt run's ``<prompt slug>-<UTC date>``,
+    else a folder run's default."""
+    if params.get("name"):
+        return str(params["name"])
+    return default_run_name(str(params["prompt"])) if params.get("prompt") else FOLDER_RUN
+
+
+def flow_run_name() -> str:
+    """The name Prefect gives a mining flow run: its run's (:func:`run_name_of`), so a scheduled run reads
+    ``chair-2026-12-23`` in the Prefect UI and the worker's log, as in the catalogue and on the ops page, not
+    ``debonair-gibbon``."""
+    from prefect.runtime import flow_run
+
+    return run_name_of(flow_run.parameters or {})
+
+
+@flow(name="mine-folder", flow_run_name=flow_run_name, task_runner=ThreadPoolTaskRunner(max_workers=LOCAL_WORKERS))
 def mine_folder(
     path: str,
     masks: str | None = None,
-    name: str = "folder-run",
+    name: str = FOLDER_RUN,
     min_size: int = 5,
     iters: int = 800,
     resources: dict[str, float] | None = None,
@@ -395,7 +416,7 @@ def mine_folder(
         return _body(path, masks, name, "folder", None, min_size, iters, settings, resources, track)
 
 
-@flow(name="mine-prompt", task_runner=ThreadPoolTaskRunner(max_workers=LOCAL_WORKERS))
+@flow(name="mine-prompt", flow_run_name=flow_run_name, task_runner=ThreadPoolTaskRunner(max_workers=LOCAL_WORKERS))
 def mine_prompt(prompt: str, source: str | None = None, num_images: int = 200, name: str | None = None,
                 min_size: int = 5, iters: int = 800,
                 resources: dict[str, float] | None = None) -> dict[str, Any]:  # fmt: skip

@@ -1,8 +1,9 @@
 """Shape Miner settings: one pydantic-settings model, environment prefix ``SHAPEMINER_``.
 
 Defaults are embedded so that a fresh checkout runs with no configuration: a SQLite catalogue and a
-local-folder object store under ``./shapeminer-data/``. Production points ``SHAPEMINER_DATABASE_URL`` at
-PostgreSQL and ``SHAPEMINER_STORE_URL`` at ``s3://bucket/prefix``.
+local-folder object store under ``./shapeminer-data/`` (under ``SHAPEMINER_DATA_DIR`` when that is set, so
+a service and a Prefect worker that share the data folder share the catalogue too). Production points
+``SHAPEMINER_DATABASE_URL`` at PostgreSQL and ``SHAPEMINER_STORE_URL`` at ``s3://bucket/prefix``.
 """
 
 from __future__ import annotations
@@ -215,6 +216,21 @@ class Settings(BaseSettings):
         description="The prompts (comma-separated) that schedules mine (deploy/prefect.yaml): the ops page and the "
         "metrics warn when one has not run in 26 h.",
     )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _catalogue_in_data_dir(cls, data: Any) -> Any:
+        """The embedded catalogue and store live in ``data_dir``: without their own setting they are
+        ``sqlite:///<data_dir>/catalogue.db`` and ``file://<data_dir>/store``. Otherwise a run filed by a
+        process in another working directory (a Prefect worker's ``set_working_directory`` step) would
+        land in another catalogue than the service's that queued it, though both name the same data
+        folder. The installed models stay where ``weights_dir`` says: they belong to the machine, not to
+        the data."""
+        if isinstance(data, dict) and data.get("data_dir") not in (None, ""):
+            d = Path(data["data_dir"])
+            data.setdefault("database_url", f"sqlite:///{d}/catalogue.db")
+            data.setdefault("store_url", f"file://{d}/store")
+        return data
 
     @model_validator(mode="after")
     def _check_heartbeat(self) -> Settings:

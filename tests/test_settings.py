@@ -24,6 +24,29 @@ def test_defaults_are_embedded(monkeypatch: pytest.MonkeyPatch) -> None:
     assert s.merge_registered is True  # tests/conftest.py turns it off for the suite's mining runs
 
 
+def test_catalogue_and_store_follow_the_data_dir(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """A data folder of its own carries the embedded catalogue and store with it (a service and a Prefect
+    worker in other working directories that name one data folder file into one catalogue); a catalogue
+    or store of their own still win, and the installed models stay put."""
+    for k in list(__import__("os").environ):
+        if k.startswith("SHAPEMINER_"):
+            monkeypatch.delenv(k)
+    monkeypatch.setenv("SHAPEMINER_DATA_DIR", str(tmp_path / "d"))
+    s = Settings()
+    assert s.database_url == f"sqlite:///{tmp_path}/d/catalogue.db"
+    assert s.store_url == f"file://{tmp_path}/d/store"
+    assert s.weights_dir == Path("shapeminer-data/weights")
+    from miner_core.catalogue.db import make_engine
+
+    assert make_engine(s.database_url).url.database == f"{tmp_path}/d/catalogue.db"
+    monkeypatch.setenv("shapeminer_database_url", "postgresql+psycopg://u@127.0.0.1/test")
+    s = Settings()
+    assert s.database_url == "postgresql+psycopg://u@127.0.0.1/test" and s.store_url == f"file://{tmp_path}/d/store"
+    monkeypatch.delenv("shapeminer_database_url")
+    assert Settings(data_dir=Path("rel"), store_url="s3://b/p").database_url == "sqlite:///rel/catalogue.db"
+    assert Settings(data_dir=Path("rel"), store_url="s3://b/p").store_url == "s3://b/p"
+
+
 def test_env_prefix(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("SHAPEMINER_DATABASE_URL", "postgresql+psycopg://u:pw@127.0.0.1/test")
     monkeypatch.setenv("SHAPEMINER_STORE_URL", "s3://bucket/prefix")

@@ -188,5 +188,10 @@ def run_checks(s: Settings) -> list[Check]:
 
 
 def settings_source(name: str) -> str:
-    """'env' when ``SHAPEMINER_<NAME>`` is set, else 'default'."""
-    return "env" if f"SHAPEMINER_{name.upper()}" in {k.upper() for k in os.environ} else "default"
+    """'env' when ``SHAPEMINER_<NAME>`` is set, else 'default', or 'data_dir' for the catalogue and the store
+    when ``SHAPEMINER_DATA_DIR`` is set and they follow it."""
+    named = {k.upper() for k in os.environ}
+    if f"SHAPEMINER_{name.upper()}" in named:
+        return "env"
+    derived = name in ("database_url", "store_url") and "SHAPEMINER_DATA_DIR" in named
+    return "data_dir" if derived else "default"

@@ -3,7 +3,8 @@
 * ``prefect`` -- through the run's Prefect deployment over Prefect's REST API (``PREFECT_API_URL``, with
   ``PREFECT_API_KEY`` as a bearer token when set): the deployment is looked up by name
   (``mine-folder/mine-folder``, ``mine-prompt/mine-prompt-<prompt>``; see ``deploy/prefect.yaml``), then
-  a flow run is created with the run's parameters. A worker of the deployment's pool runs it.
+  a flow run is created with the run's parameters and named after the run. A worker of the deployment's
+  pool runs it.
 * ``subprocess`` -- no Prefect server: ``python -m flows.cli mine ...`` in the background on this machine
   (the flow then runs on an ephemeral Prefect API). The run's row is created at once with status
   ``queued`` (``running`` once its flow starts); a watcher marks it ``failed`` when the process exits non-zero.
@@ -199,7 +200,7 @@ class PrefectLauncher:
             dep_id = r.json()["id"]
             r = self.client.post(
                 f"deployments/{dep_id}/create_flow_run",
-                json={"parameters": flow_parameters(req), "tags": [API_TAG]},
+                json={"name": req.name, "parameters": flow_parameters(req), "tags": [API_TAG]},
             )
             r.raise_for_status()
             fr = r.json()

@@ -7,10 +7,33 @@ from pathlib import Path
 
 import pytest
 
-from miner_core.cli.doctor import FAIL, OK, WARN, check_database, check_masks, check_store, check_weights, run_checks
+from miner_core.cli.doctor import (
+    FAIL,
+    OK,
+    WARN,
+    check_database,
+    check_masks,
+    check_store,
+    check_weights,
+    run_checks,
+    settings_source,
+)
 from miner_core.settings import Settings
 
 PG_URL = os.environ.get("SHAPEMINER_TEST_PG_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
+
+
+def test_settings_source_names_the_data_dir(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The catalogue and the store that follow ``SHAPEMINER_DATA_DIR`` say so; a value of their own is env."""
+    for k in list(os.environ):
+        if k.startswith("SHAPEMINER_"):
+            monkeypatch.delenv(k)
+    assert settings_source("database_url") == "default" and settings_source("weights_dir") == "default"
+    monkeypatch.setenv("SHAPEMINER_DATA_DIR", "/srv/shapeminer")
+    assert settings_source("database_url") == "data_dir" and settings_source("store_url") == "data_dir"
+    assert settings_source("weights_dir") == "default" and settings_source("data_dir") == "env"
+    monkeypatch.setenv("shapeminer_store_url", "s3://b/p")
+    assert settings_source("store_url") == "env"
 
 
 def test_sqlite_default_is_reachable(tmp_path: Path) -> None:

@@ -41,7 +41,8 @@ def fake_prefect(
         if req.method == "POST" and path == "/api/flow_runs/count":
             return httpx.Response(200, json=active)
         if req.method == "POST" and path.endswith("/create_flow_run"):
-            return httpx.Response(201, json={"id": "fr-123", "name": "clever-fox", "state": {"type": "SCHEDULED"}})
+            name = json.loads(req.content).get("name") or "clever-fox"  # Prefect's own name when none is given
+            return httpx.Response(201, json={"id": "fr-123", "name": name, "state": {"type": "SCHEDULED"}})
         return httpx.Response(404)
 
     return httpx.MockTransport(handler)
@@ -69,10 +70,11 @@ def test_prefect_deployment_gets_a_flow_run(tmp_path: Path) -> None:
     r = c.post("/api/runs", json=body, headers=AUTH)
     assert r.status_code == 202, r.text
     assert r.json() == {"name": "photos-1", "launcher": "prefect", "status": "scheduled", "flow_run_id": "fr-123",
-                        "flow_run_name": "clever-fox", "url": "/api/runs/photos-1"}  # fmt: skip
+                        "flow_run_name": "photos-1", "url": "/api/runs/photos-1"}  # fmt: skip
     get, post = seen[-2], seen[-1]
     assert get.url.path == "/api/deployments/name/mine-folder/mine-folder"
     assert post.url.path == "/api/deployments/dep-f/create_flow_run" and post.headers["authorization"] == "Bearer pk-1"
+    assert json.loads(post.content)["name"] == "photos-1"  # the flow run is named after the run in Prefect too
     params = json.loads(post.content)["parameters"]
     assert params == {"path": str(photos.resolve()), "masks": None, "name": "photos-1", "min_size": 5, "iters": 50}
     r = c.post("/api/runs", json={"prompt": "Chair"}, headers=AUTH)

@@ -1,0 +1,145 @@
+"""The shipped deployments on a real Prefect server: ``deploy/prefect.yaml`` deployed as its header says, its
+schedules as Prefect plans them, and a run asked of the service (``POST /api/runs``, the ``prefect``
+launcher) mined by a process worker of the ``cpu`` pool into the service's own catalogue.
+
+The worker runs in another working directory than the service (as on a machine of its own; the deployment's
+pull step moves each flow run to the checkout), and both are given the data folder alone, as a user of the
+embedded defaults gives it: the run the service queued must be the run the worker files.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from datetime import datetime, timedelta
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+from fastapi.testclient import TestClient
+
+from miner_core.settings import Settings
+from miner_core.synthetic.world import SynthConfig, generate_world
+from tests.conftest import prefect_server
+from tests.service.conftest import TOKEN
+
+ROOT = Path(__file__).resolve().parents[2]
+PREFECT = str(Path(sys.executable).with_name("prefect"))
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+
+
+def _prefect(*args: str, env: dict[str, str], cwd: Path = ROOT) -> str:
+    r = subprocess.run([PREFECT, "--no-prompt", *args], env=env, cwd=cwd, capture_output=True, text=True,
+                       timeout=180)  # fmt: skip
+    assert r.returncode == 0, f"prefect {' '.join(args)}:\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}"
+    return r.stdout
+
+
+@pytest.fixture()
+def deployed(tmp_path: Path, prefect_home: Callable[[Path], Path]) -> Iterator[tuple[str, dict[str, str]]]:
+    """A Prefect server with the work pools and every deployment of ``deploy/prefect.yaml`` (its pull step
+    pointed at this checkout instead of the image's ``/opt/shapeminer``): its API URL and the environment
+    of a client of it, without any catalogue, store or data folder of the test process."""
+    with prefect_server(prefect_home(tmp_path / "prefect-server"), tmp_path / "server.log") as api:
+        own = ("SHAPEMINER_DATABASE_URL", "SHAPEMINER_STORE_URL", "SHAPEMINER_DATA_DIR", "SHAPEMINER_DEBUG")
+        env = {k: v for k, v in os.environ.items() if k not in own}
+        env |= {"PREFECT_API_URL": api, "PREFECT_HOME": str(tmp_path / "prefect-client")}
+        for pool in ("cpu", "gpu"):
+            _prefect("work-pool", "create", pool, "--type", "process", env=env)
+        shipped = (ROOT / "deploy" / "prefect.yaml").read_text()
+        assert "directory: /opt/shapeminer\n" in shipped
+        (tmp_path / "prefect.yaml").write_text(shipped.replace("directory: /opt/shapeminer\n", f"directory: {ROOT}\n"))
+        _prefect("deploy", "--all", "--prefect-file", str(tmp_path / "prefect.yaml"), env=env)
+        yield api, env
+
+
+def _flow_runs(api: str, **filters: Any) -> list[dict[str, Any]]:
+    r = httpx.post(f"{api}/flow_runs/filter", json={"flow_runs": filters, "sort": "EXPECTED_START_TIME_ASC"})
+    r.raise_for_status()
+    return list(r.json())
+
+
+def _deployment(api: str, name: str) -> dict[str, Any]:
+    r = httpx.get(f"{api}/deployments/name/{name}")
+    r.raise_for_status()
+    return dict(r.json())
+
+
+def _check_schedules(api: str) -> None:
+    """The schedules as Prefect plans them: every night at 02:00 UTC for chairs, Sundays at 04:00 for
+    Godzilla, on the ``gpu`` pool, with the file's parameters."""
+    for name, hour, days in (("mine-prompt/mine-prompt-chair", 2, range(7)), ("mine-prompt/mine-prompt-godzilla", 4,
+                                                                               [6])):  # fmt: skip
+        dep = _deployment(api, name)
+        planned = _flow_runs(api, deployment_id={"any_": [dep["id"]]}, state={"type": {"any_": ["SCHEDULED"]}})
+        starts = [datetime.fromisoformat(r["expected_start_time"]) for r in planned]
+        assert len(starts) >= 2 and all(s.utcoffset() == timedelta(0) for s in starts), (name, starts)
+        assert all((s.hour, s.minute, s.weekday() in days) == (hour, 0, True) for s in starts), (name, starts)
+        gaps = {(b - a).days for a, b in itertools.pairwise(starts)}
+        assert gaps == ({1} if len(days) == 7 else {7}), (name, starts)
+        assert planned[0]["work_queue_name"] == "default" and dep["work_pool_name"] == "gpu"
+        assert planned[0]["parameters"]["prompt"] in ("chair", "godzilla figure")
+
+
+@pytest.mark.slow
+def test_schedules_and_a_deployed_run_filed_where_the_service_queued_it(
+    tmp_path: Path, deployed: tuple[str, dict[str, str]]
+) -> None:
+    from miner_core.service.app import create_app
+
+    api, env = deployed
+    _check_schedules(api)
+    world = tmp_path / "world"
+    generate_world(SynthConfig(shapes=2, views=8, size=64, seed=3), world)
+    data = tmp_path / "data"  # the one data folder the service and the worker are given, and nothing else
+    st = Settings(data_dir=data, api_token=TOKEN, run_launcher="prefect", run_roots=str(world),
+                  prompt_source="captions")  # fmt: skip
+    assert st.database_url == f"sqlite:///{data}/catalogue.db"
+    c = TestClient(create_app(st, environ=env), raise_server_exceptions=False)
+    body = {"folder": str(world / "images"), "masks": str(world / "masks"), "min_size": 4, "iters": 100}
+    worker_env = env | {"SHAPEMINER_DATA_DIR": str(data), "SHAPEMINER_BACKBONE": "silhouette",
+                        "PREFECT_HOME": str(tmp_path / "prefect-worker")}  # fmt: skip
+    elsewhere = tmp_path / "worker-cwd"
+    elsewhere.mkdir()
+    with (tmp_path / "worker.log").open("wb") as log:
+        worker = subprocess.Popen([PREFECT, "worker", "start", "--pool", "cpu", "--limit", "1"], env=worker_env,
+                                  cwd=elsewhere, stdout=log, stderr=subprocess.STDOUT)  # fmt: skip
+    try:
+        r = c.post("/api/runs", json=body | {"name": "nightly-1"}, headers=AUTH)
+        assert r.status_code == 202, r.text
+        assert r.json()["launcher"] == "prefect" and r.json()["flow_run_name"] == "nightly-1"
+        flow_run_id = r.json()["flow_run_id"]
+        deadline = time.monotonic() + 420
+        while (run := c.get("/api/runs/nightly-1").json())["status"] not in ("succeeded", "failed", "crashed"):
+            assert worker.poll() is None, (tmp_path / "worker.log").read_text()[-3000:]
+            assert time.monotonic() < deadline, (run, (tmp_path / "worker.log").read_text()[-3000:])
+            time.sleep(2)
+    finally:
+        worker.terminate()
+        worker.wait(timeout=60)
+    assert run["status"] == "succeeded", (run, (tmp_path / "worker.log").read_text()[-3000:])
+    assert run["flow_run_id"] == flow_run_id and run["counts"]["images"] == 16
+    assert [s["stage"] for s in run["stages"]] == ["masks", "group", "reconstruct", "file"]
+    listed = c.get("/api/shapes", params={"run": "nightly-1"}).json()
+    assert run["counts"]["shapes"] >= 1 and listed["total"] == run["counts"]["shapes"]
+    fr = httpx.get(f"{api}/flow_runs/{flow_run_id}").json()
+    assert fr["state"]["type"] == "COMPLETED" and fr["name"] == "nightly-1"  # named after the run in Prefect too
+    assert fr["parameters"]["path"] == str((world / "images").resolve()) and (data / "runs" / "nightly-1").is_dir()
+
+
+def test_flow_runs_are_named_after_their_run() -> None:
+    """A scheduled run (no ``name``) reads ``<prompt slug>-<UTC date>`` in Prefect, as the run it files."""
+    from datetime import UTC
+
+    from flows.mining import FOLDER_RUN, flow_run_name, mine_folder, mine_prompt, run_name_of
+
+    today = datetime.now(UTC).strftime("%Y-%m-%d")
+    assert run_name_of({"prompt": "Godzilla figure", "num_images": 300}) == f"godzilla-figure-{today}"
+    assert run_name_of({"prompt": "chair", "name": "chairs-a"}) == "chairs-a"
+    assert run_name_of({"path": "/photos"}) == FOLDER_RUN == mine_folder.parameters.properties["name"]["default"]
+    assert mine_folder.flow_run_name is flow_run_name and mine_prompt.flow_run_name is flow_run_name
