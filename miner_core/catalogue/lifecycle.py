@@ -76,13 +76,17 @@ def queue_run(
     flow_run_id: str | None = None,
 ) -> int:
     """Record run ``name`` as ``queued`` (launched, its flow not started): visible at once, never swept. A run
-    whose flow already started (``running``: it may start before the launcher writes this) is left running."""
+    whose flow already started (``running``: it may start before the launcher writes this) is left running.
+    ``flow_run_id`` replaces an earlier launch's, also with None (a command-line rerun of a run the API once
+    launched waits on no flow run, and an old one that is over must not fail it)."""
     run_id = ensure_run(factory, name, source_kind, prompt=prompt, source=source)
     with factory() as s, s.begin():
         run = _one(s, name)
-        run.flow_run_id = flow_run_id or run.flow_run_id
         if run.status != "running" or not run.attempts:  # new (created running, never started), or finished
             run.status, run.ended_at, run.started_at = "queued", None, utcnow()
+            run.flow_run_id = flow_run_id
+        else:
+            run.flow_run_id = flow_run_id or run.flow_run_id
     return run_id
 
 
@@ -270,6 +274,13 @@ def running(
             with contextlib.suppress(Exception):  # the block's own error is the one to raise
                 record_failure(factory, name, track.current or "start", f"{type(e).__name__}: {e}"[:2000])
             raise
+
+
+def queued_flow_runs(factory: sessionmaker[Session]) -> dict[str, str]:
+    """The ``queued`` runs that wait on a Prefect flow run: flow run id -> run name."""
+    with factory() as s:
+        rows = s.execute(select(Run.flow_run_id, Run.name).where(Run.status == "queued", Run.flow_run_id.is_not(None)))
+        return {str(fr): str(name) for fr, name in rows}
 
 
 def fail_unfinished(

@@ -17,7 +17,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from miner_core.acquire.health import SourceHealth
 from miner_core.catalogue.lifecycle import sweep_crashed
-from miner_core.service.launcher import Launcher
+from miner_core.service.launcher import Launcher, LaunchError
 from miner_core.service.metrics import Metrics
 from miner_core.settings import Settings
 from miner_core.store.base import Store
@@ -27,6 +27,7 @@ V = TypeVar("V")
 
 STATIC_DIR = Path(__file__).parent / "static"
 SWEEP_INTERVAL = 2.0  # seconds between crash sweeps of the runs (a read of runs sweeps first)
+RECONCILE_INTERVAL = 30.0  # seconds between looks at the launcher's queued runs (a Prefect API call each)
 SOURCE_HEALTH_TTL = 300.0  # seconds between probes of the prompt sources (a readiness probe must not hammer them)
 TEMPLATES_DIR = Path(__file__).parent / "templates"
 VIEWER_FILE = STATIC_DIR / "vendor" / "model-viewer.min.js"
@@ -114,6 +115,7 @@ class ServiceContext:
     # the configured prompt sources' answers, probed at most every SOURCE_HEALTH_TTL seconds (/readyz)
     sources: SourceHealth | None = None
     _last_sweep: float = -float("inf")
+    _last_reconcile: float = -float("inf")
     _sweep_lock: threading.Lock = field(default_factory=threading.Lock)
 
     def __post_init__(self) -> None:
@@ -122,15 +124,23 @@ class ServiceContext:
 
     def sweep(self) -> None:
         """Mark crashed the running runs whose heartbeat stopped (:func:`~.lifecycle.sweep_crashed`), at most
-        once every :data:`SWEEP_INTERVAL` seconds; called before runs are read (API, pages, /metrics). A sweep
-        that fails (the database away) is left to the read that follows, which reports it."""
+        once every :data:`SWEEP_INTERVAL` seconds, and failed the queued runs whose launch ended without
+        starting them (:meth:`Launcher.reconcile`), at most once every :data:`RECONCILE_INTERVAL`; called
+        before runs are read (API, pages, /metrics). A sweep that fails (the database away, Prefect not
+        answering) is left to the next one and to the read that follows, which reports the database."""
         now = time.monotonic()
         with self._sweep_lock:
             if now - self._last_sweep < SWEEP_INTERVAL:
                 return
             self._last_sweep = now
+            reconcile = now - self._last_reconcile >= RECONCILE_INTERVAL
+            if reconcile:
+                self._last_reconcile = now
         with contextlib.suppress(SQLAlchemyError):
             sweep_crashed(self.factory, self.settings.heartbeat_timeout_s)
+        if reconcile:
+            with contextlib.suppress(SQLAlchemyError, LaunchError):
+                self.launcher.reconcile()
 
     def flow_run_url(self, flow_run_id: str | None) -> str | None:
         """The Prefect UI's page of a flow run (``SHAPEMINER_PREFECT_UI_URL``, else from ``PREFECT_API_URL``)."""

@@ -4,7 +4,9 @@
   ``PREFECT_API_KEY`` as a bearer token when set): the deployment is looked up by name
   (``mine-folder/mine-folder``, ``mine-prompt/mine-prompt-<prompt>``; see ``deploy/prefect.yaml``), then
   a flow run is created with the run's parameters and named after the run. A worker of the deployment's
-  pool runs it.
+  pool runs it. A run still ``queued`` when its flow run is over (cancelled, crashed before its flow began,
+  or completed while filing into another catalogue) is recorded ``failed`` with why
+  (:meth:`PrefectLauncher.reconcile`, called by the service's sweep).
 * ``subprocess`` -- no Prefect server: ``python -m flows.cli mine ...`` in the background on this machine
   (the flow then runs on an ephemeral Prefect API). The run's row is created at once with status
   ``queued`` (``running`` once its flow starts); a watcher marks it ``failed`` when the process exits non-zero.
@@ -20,6 +22,7 @@ miner_core never imports Prefect: the first talks HTTP, the second starts a proc
 
 from __future__ import annotations
 
+import logging
 import os
 import subprocess
 import sys
@@ -32,11 +35,13 @@ from typing import Any, Protocol
 import httpx
 from sqlalchemy.orm import Session, sessionmaker
 
-from miner_core.catalogue.lifecycle import fail_unfinished, queue_run
+from miner_core.catalogue.lifecycle import fail_unfinished, queue_run, queued_flow_runs
 from miner_core.errors import InputError, ShapeMinerError
 from miner_core.pipeline.run_names import run_dir, slug
 from miner_core.registry import Registry
 from miner_core.settings import Settings
+
+log = logging.getLogger(__name__)
 
 
 class LaunchError(ShapeMinerError):
@@ -129,6 +134,10 @@ class Launcher(Protocol):
         """How many runs this launcher started are not finished yet (the API's concurrency cap)."""
         ...
 
+    def reconcile(self) -> list[str]:
+        """Record failed the ``queued`` runs whose launch ended without starting them; their names."""
+        ...
+
 
 @dataclass
 class LaunchContext:
@@ -143,6 +152,7 @@ class LaunchContext:
 LAUNCHERS: Registry[Callable[[LaunchContext], Launcher]] = Registry("run launcher")
 API_TAG = "shapeminer-api"  # the tag of every Prefect flow run this API creates
 ACTIVE_STATES = ("SCHEDULED", "PENDING", "RUNNING", "PAUSED", "CANCELLING")  # Prefect state types not final
+RECONCILE_BATCH = 200  # queued runs looked up in Prefect per reconciliation (the oldest wait longest anyway)
 
 
 def flow_parameters(req: RunRequest) -> dict[str, Any]:
@@ -183,6 +193,35 @@ class PrefectLauncher:
         except (httpx.HTTPError, ValueError, TypeError) as e:
             raise LaunchError(f"Prefect API unreachable or answered nonsense ({type(e).__name__})") from None
 
+    def reconcile(self) -> list[str]:
+        """Record ``failed`` each ``queued`` run whose Prefect flow run is over (or gone) although the run never
+        started in this catalogue, with why: a flow run cancelled or crashed before its flow began (a pull
+        step, the worker's infrastructure), one that failed before filing anything (its parameters), or one
+        that completed while filing into another catalogue (a worker with another ``SHAPEMINER_DATABASE_URL``,
+        or a relative ``SHAPEMINER_DATA_DIR`` in another working directory). Without it such a run would stay
+        ``queued`` on the ops page for ever. A flow run starts its run before it can end, so a run still
+        ``queued`` when Prefect holds its flow run final never will start. LaunchError when Prefect does not
+        answer; the names of the runs failed."""
+        queued = dict(list(queued_flow_runs(self.factory).items())[:RECONCILE_BATCH])
+        if not queued:
+            return []
+        body = {"flow_runs": {"id": {"any_": list(queued)}}, "limit": len(queued)}
+        try:
+            r = self.client.post("flow_runs/filter", json=body)
+            r.raise_for_status()
+            found = {str(fr["id"]): fr for fr in r.json()}
+        except httpx.HTTPStatusError as e:
+            raise LaunchError(f"Prefect API refused to list the flow runs ({e.response.status_code})") from None
+        except (httpx.HTTPError, KeyError, ValueError, TypeError) as e:
+            raise LaunchError(f"Prefect API unreachable or answered nonsense ({type(e).__name__})") from None
+        failed = []
+        for fr_id, name in queued.items():
+            reason = ended_unstarted(fr_id, found.get(fr_id))
+            if reason and fail_unfinished(self.factory, name, reason):
+                log.warning("run %s: %s", name, reason)
+                failed.append(name)
+        return failed
+
     def deployment_name(self, req: RunRequest) -> str:
         if req.deployment:
             return req.deployment
@@ -212,6 +251,25 @@ class PrefectLauncher:
         return LaunchResult(req.name, self.name, "scheduled", str(fr.get("id")), fr.get("name"))
 
 
+def ended_unstarted(flow_run_id: str, flow_run: dict[str, Any] | None) -> str | None:
+    """Why a queued run's Prefect flow run (as ``POST /flow_runs/filter`` lists it; None: not there) will never
+    start the run in this catalogue, or None while it still may."""
+    if flow_run is None:
+        return f"its Prefect flow run {flow_run_id} no longer exists (deleted before it started the run)"
+    state = flow_run.get("state") or {}
+    kind = str(state.get("type") or "")
+    if kind in ACTIVE_STATES or not kind:
+        return None
+    name = flow_run.get("name") or flow_run_id
+    if kind == "COMPLETED":
+        return (f"its Prefect flow run {name} completed without starting the run in this catalogue: the worker "
+                "files into another one (give it this service's SHAPEMINER_DATABASE_URL and SHAPEMINER_STORE_URL, "
+                "or the same absolute SHAPEMINER_DATA_DIR)")  # fmt: skip
+    message = str(state.get("message") or "").strip()
+    return f"its Prefect flow run {name} ended {kind} before the run started" + (f": {message}"[:1000] if message
+                                                                                   else "")  # fmt: skip
+
+
 class SubprocessLauncher:
     """Runs ``python -m flows.cli mine ...`` in the background on this machine (module docstring)."""
 
@@ -238,6 +296,10 @@ class SubprocessLauncher:
         several uvicorn workers each counts its own children."""
         with self.lock:
             return sum(1 for p in self.processes.values() if p.poll() is None)
+
+    def reconcile(self) -> list[str]:
+        """Nothing to do: a watcher thread records each process's end as it happens (:meth:`launch`)."""
+        return []
 
     def environment(self) -> dict[str, str]:
         """The child's environment: this process's, with the app's catalogue, store and data folder, and

@@ -18,6 +18,7 @@ from miner_core.catalogue.lifecycle import (
     finish_run,
     heartbeat,
     queue_run,
+    queued_flow_runs,
     record_failure,
     start_run,
     sweep_crashed,
@@ -129,6 +130,22 @@ def test_queue_does_not_demote_a_run_whose_flow_already_started(db_url: str) -> 
     queue_run(factory, "q", "prompt", prompt="chair", flow_run_id="abc")  # the launcher writes after the flow began
     r = _run(factory, "q")
     assert (r.status, r.flow_run_id) == ("running", "abc")
+
+
+def test_queued_flow_runs_are_the_current_launchs(db_url: str) -> None:  # noqa: F811
+    """A requeue replaces the flow run a run waits on, also by none (a command-line rerun of a run the API
+    once launched): an earlier launch's flow run, long over, is no longer the run's."""
+    factory = _factory(db_url)
+    queue_run(factory, "api", "folder", flow_run_id="fr-1")
+    queue_run(factory, "cli", "folder")
+    queue_run(factory, "again", "folder", flow_run_id="fr-2")
+    start_run(factory, "again", "folder", now=T0)
+    finish_run(factory, "again", now=T0 + timedelta(seconds=5))
+    assert queued_flow_runs(factory) == {"fr-1": "api"}
+    queue_run(factory, "again", "folder")  # rerun from the command line
+    assert _run(factory, "again").flow_run_id is None and queued_flow_runs(factory) == {"fr-1": "api"}
+    queue_run(factory, "again", "folder", flow_run_id="fr-3")
+    assert queued_flow_runs(factory) == {"fr-1": "api", "fr-3": "again"}
 
 
 def test_heartbeat_thread_beats_while_the_block_runs(tmp_path) -> None:  # type: ignore[no-untyped-def]

@@ -102,6 +102,11 @@ def test_schedules_and_a_deployed_run_filed_where_the_service_queued_it(
     assert st.database_url == f"sqlite:///{data}/catalogue.db"
     c = TestClient(create_app(st, environ=env), raise_server_exceptions=False)
     body = {"folder": str(world / "images"), "masks": str(world / "masks"), "min_size": 4, "iters": 100}
+    # a run an operator cancels in Prefect before any worker takes it: failed in the catalogue, with why
+    r = c.post("/api/runs", json=body | {"name": "cancelled-1"}, headers=AUTH)
+    assert r.status_code == 202, r.text
+    cancel = {"state": {"type": "CANCELLED", "message": "cancelled by an operator"}, "force": True}
+    httpx.post(f"{api}/flow_runs/{r.json()['flow_run_id']}/set_state", json=cancel).raise_for_status()
     worker_env = env | {"SHAPEMINER_DATA_DIR": str(data), "SHAPEMINER_BACKBONE": "silhouette",
                         "PREFECT_HOME": str(tmp_path / "prefect-worker")}  # fmt: skip
     elsewhere = tmp_path / "worker-cwd"
@@ -130,6 +135,11 @@ def test_schedules_and_a_deployed_run_filed_where_the_service_queued_it(
     fr = httpx.get(f"{api}/flow_runs/{flow_run_id}").json()
     assert fr["state"]["type"] == "COMPLETED" and fr["name"] == "nightly-1"  # named after the run in Prefect too
     assert fr["parameters"]["path"] == str((world / "images").resolve()) and (data / "runs" / "nightly-1").is_dir()
+    cancelled = c.get("/api/runs/cancelled-1").json()
+    assert cancelled["status"] == "failed", cancelled
+    assert cancelled["failure"]["reason"] == (
+        "its Prefect flow run cancelled-1 ended CANCELLED before the run started: cancelled by an operator"
+    )
 
 
 def test_flow_runs_are_named_after_their_run() -> None:

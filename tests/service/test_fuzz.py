@@ -11,23 +11,8 @@ import pytest
 import schemathesis
 from hypothesis import HealthCheck, given, settings
 
-from miner_core.service.launcher import LaunchResult, RunRequest
 from tests.service.conftest import TOKEN, Mined
-
-
-class RecordingLauncher:
-    name = "recorder"
-
-    def __init__(self) -> None:
-        self.requests: list[RunRequest] = []
-
-    def launch(self, req: RunRequest) -> LaunchResult:
-        self.requests.append(req)
-        return LaunchResult(req.name, self.name)
-
-    def in_progress(self) -> int:
-        return 0  # never at the cap: every valid request reaches the launcher
-
+from tests.service.test_security import RecordingLauncher
 
 OPERATIONS = ["GET /api/shapes", "GET /api/shapes/{shape_id}", "GET /api/shapes/{shape_id}/mesh.{fmt}",
               "GET /api/shapes/{shape_id}/thumbnail.png", "GET /api/shapes/{shape_id}/thumbnails/{frame}.png",
@@ -41,7 +26,8 @@ OPERATIONS = ["GET /api/shapes", "GET /api/shapes/{shape_id}", "GET /api/shapes/
 def api_schema(mined: Mined) -> Any:
     from miner_core.service.app import create_app
 
-    app = create_app(mined.settings(api_token=TOKEN), launcher=RecordingLauncher())
+    # never at the cap: every valid request reaches the launcher
+    app = create_app(mined.settings(api_token=TOKEN), launcher=RecordingLauncher(counting=False))
     return schemathesis.openapi.from_asgi("/openapi.json", app)
 
 

@@ -92,6 +92,66 @@ def test_prefect_deployment_gets_a_flow_run(tmp_path: Path) -> None:
     )
 
 
+def test_queued_runs_whose_flow_run_ended_unstarted_are_failed_with_why(tmp_path: Path) -> None:
+    """A queued run whose Prefect flow run is over although the run never started here (completed while
+    filing into another catalogue, crashed before its flow began, deleted) is recorded failed, with the
+    reason on GET /api/runs/{name}; one still waiting, and one that started, are left as they are."""
+    from miner_core.catalogue.lifecycle import start_run
+
+    states: dict[str, dict[str, str] | None] = {}
+    created = iter(range(1, 100))
+
+    def handler(req: httpx.Request) -> httpx.Response:
+        if req.url.path.startswith("/api/deployments/name/"):
+            return httpx.Response(200, json={"id": "dep-f", "name": "mine-folder"})
+        if req.url.path.endswith("/create_flow_run"):
+            fr = f"fr-{next(created)}"
+            return httpx.Response(201, json={"id": fr, "name": json.loads(req.content)["name"]})
+        if req.url.path == "/api/flow_runs/count":
+            return httpx.Response(200, json=0)
+        if req.url.path == "/api/flow_runs/filter":  # a flow run not given a state yet is scheduled
+            ids = json.loads(req.content)["flow_runs"]["id"]["any_"]
+            listed = {i: states.get(i, {"type": "SCHEDULED"}) for i in ids}
+            return httpx.Response(200, json=[{"id": i, "name": f"run-{i}", "state": st} for i, st in listed.items()
+                                             if st is not None])  # fmt: skip
+        return httpx.Response(404)
+
+    c = prefect_app(tmp_path, httpx.MockTransport(handler))
+    for n in range(1, 6):
+        r = c.post("/api/runs", json={"folder": str(tmp_path / "data" / "photos"), "name": f"r{n}"}, headers=AUTH)
+        assert r.status_code == 202 and r.json()["flow_run_id"] == f"fr-{n}"
+    states |= {"fr-1": {"type": "COMPLETED"}, "fr-2": {"type": "CRASHED", "message": "pull step: no such folder"},
+               "fr-3": {"type": "PENDING"}, "fr-4": None, "fr-5": {"type": "COMPLETED"}}  # fmt: skip
+    ctx = c.app.state.ctx  # type: ignore[attr-defined]
+    start_run(ctx.factory, "r5", "folder")  # its flow began (and files here): not this reconciliation's
+    runs = {n: c.get(f"/api/runs/r{n}").json() for n in range(1, 6)}  # the first read's sweep reconciles
+    assert {n: r["status"] for n, r in runs.items()} == {1: "failed", 2: "failed", 3: "queued", 4: "failed",
+                                                         5: "running"}  # fmt: skip
+    assert "completed without starting the run in this catalogue" in runs[1]["failure"]["reason"]
+    assert "SHAPEMINER_DATABASE_URL" in runs[1]["failure"]["reason"]
+    assert runs[2]["failure"]["reason"] == "its Prefect flow run run-fr-2 ended CRASHED before the run started: " \
+        "pull step: no such folder"
+    assert "fr-4 no longer exists" in runs[4]["failure"]["reason"]
+    assert ctx.launcher.reconcile() == []  # nothing queued is over now; r3 waits on
+
+
+def test_reconciliation_without_prefect_leaves_the_runs_readable(tmp_path: Path) -> None:
+    """Prefect away: the sweep's reconciliation fails quietly, the run stays queued and readable."""
+    from miner_core.catalogue.lifecycle import queue_run
+    from miner_core.service.launcher import LaunchError
+
+    def down(req: httpx.Request) -> httpx.Response:
+        raise httpx.ConnectError("refused", request=req)
+
+    c = prefect_app(tmp_path, httpx.MockTransport(down))
+    ctx = c.app.state.ctx  # type: ignore[attr-defined]
+    queue_run(ctx.factory, "waiting", "folder", flow_run_id="fr-9")
+    with pytest.raises(LaunchError, match="Prefect API unreachable"):
+        ctx.launcher.reconcile()
+    r = c.get("/api/runs/waiting")
+    assert r.status_code == 200 and r.json()["status"] == "queued"
+
+
 def test_prefect_down_or_refusing_is_503(tmp_path: Path) -> None:
     def down(req: httpx.Request) -> httpx.Response:
         raise httpx.ConnectError("refused", request=req)

@@ -49,21 +49,28 @@ AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
 
 class RecordingLauncher:
-    """Records what it is asked to start; ``active`` runs are in progress."""
+    """Records what it is asked to start; ``active`` runs are in progress, each launch one more unless not
+    ``counting`` (then the API's cap is never reached)."""
 
     name = "recorder"
 
-    def __init__(self, active: int = 0) -> None:
+    def __init__(self, active: int = 0, counting: bool = True) -> None:
         self.requests: list[RunRequest] = []
         self.active = active
+        self.counting = counting
+        self.reconciled = 0
 
     def launch(self, req: RunRequest) -> LaunchResult:
         self.requests.append(req)
-        self.active += 1
+        self.active += self.counting
         return LaunchResult(req.name, self.name)
 
     def in_progress(self) -> int:
         return self.active
+
+    def reconcile(self) -> list[str]:
+        self.reconciled += 1
+        return []
 
 
 def settings(tmp_path: Path, **kw: Any) -> Settings:
