@@ -29,8 +29,21 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     add_completion=False,
 )
-console = Console()
-err_console = Console(stderr=True)
+PIPED_WIDTH = 240
+"""Columns of a table written to a pipe or a file (a cron job's log, ``| grep``), unless ``COLUMNS`` says:
+rich's own 80 cut a run list's names and prompts to ``walk…`` and ``sour…``."""
+
+
+def make_console(stderr: bool = False) -> Console:
+    """A rich console: the terminal's width on a terminal, else ``COLUMNS`` or :data:`PIPED_WIDTH`."""
+    c = Console(stderr=stderr)
+    if not c.is_terminal and not os.environ.get("COLUMNS"):
+        c.width = PIPED_WIDTH
+    return c
+
+
+console = make_console()
+err_console = make_console(stderr=True)
 
 
 @contextmanager
