@@ -28,7 +28,7 @@ from prefect.cache_policies import INPUTS, TASK_SOURCE
 from prefect.task_runners import ThreadPoolTaskRunner
 
 from miner_core.errors import ShapeMinerError
-from miner_core.pipeline.run_names import default_run_name
+from miner_core.pipeline.run_names import check_run_name, default_run_name
 from miner_core.pipeline.run_names import run_dir as run_dir_of
 from miner_core.recon.resources import available_cores, recon_plan
 from miner_core.settings import Settings, get_settings
@@ -294,7 +294,8 @@ def _body(images_dir: str, masks: str | None, name: str, source_kind: str, promp
     track.begin("group", total=n_images)
     grouping = group_task(images_dir, m["masks"], settings, min_size, print_, name)
     grouping["fallbacks"] = [*m["fallbacks"], *grouping["fallbacks"]]
-    track.end("group", **group_counts(grouping))
+    counts = group_counts(grouping, min_size)
+    track.end("group", **counts)
     track.begin("reconstruct", total=len(grouping["clusters"]), unit="clusters")
     # On this machine's thread pool (LOCAL_WORKERS at once), each reconstruction gets cores // at-once torch
     # threads (miner_core.recon.resources); a Dask worker keeps its own. On a Dask cluster whose GPU workers
@@ -313,6 +314,9 @@ def _body(images_dir: str, masks: str | None, name: str, source_kind: str, promp
     track.begin("file", total=len(grouping["clusters"]), unit="clusters")
     summary = file_task(name, source_kind, images_dir, grouping, results, settings, prompt)
     track.end("file", done=len(grouping["clusters"]))
+    if "no_clusters" in counts:
+        summary = {**summary, "no_clusters": counts["no_clusters"]}
+        get_run_logger().warning("run %s: no cluster to reconstruct: %s", name, counts["no_clusters"])
     get_run_logger().info("run %s: %s", name, summary)
     return dict(summary)
 
@@ -411,6 +415,7 @@ def mine_folder(
 ) -> dict[str, Any]:
     """Mine the images of a folder (masks matched by stem when given, else computed). ``resources``: the
     Dask resources each reconstruction task needs (e.g. ``{"GPU": 1}``; see :func:`gpu_resources`)."""
+    check_run_name(name)  # before the catalogue is opened: an unsafe name is refused before anything runs
     settings = _settings_json()
     with _lifecycle(settings, name, "folder", None, path) as track:
         return _body(path, masks, name, "folder", None, min_size, iters, settings, resources, track)

@@ -168,7 +168,8 @@ def run_header(run: Run, now: datetime | None = None) -> dict[str, Any]:
 
 def stage_view(stages: dict[str, Any]) -> list[dict[str, Any]]:
     """``runs.stages`` as a list in pipeline order, each with ``rate`` (items done per second when the stage
-    ended and took time, else None); per-cluster timings left out (the run detail shows them)."""
+    ended and took time, else None) and ``note`` (the group stage's ``no_clusters``: why it found no cluster,
+    else None); per-cluster timings left out (the run detail shows them)."""
     out = []
     for name in STAGES:
         e = stages.get(name)
@@ -178,7 +179,7 @@ def stage_view(stages: dict[str, Any]) -> list[dict[str, Any]]:
         rate = e.get("done", 0) / sec if isinstance(sec, int | float) and sec > 0 and e.get("done") else None
         out.append({"stage": name, "done": e.get("done"), "total": e.get("total"), "unit": e.get("unit"),
                     "started_at": e.get("started_at"), "ended_at": e.get("ended_at"), "seconds": sec,
-                    "rate": rate})  # fmt: skip
+                    "rate": rate, "note": e.get("no_clusters")})  # fmt: skip
     return out
 
 

@@ -164,7 +164,7 @@ def cluster(
 ) -> None:
     """Group images by shape: embeddings -> agglomerative clustering with a distance-threshold sweep."""
     from miner_core.features.clusterers import DEFAULT_THRESHOLDS, ClusterConfig
-    from miner_core.features.grouping import group_folder
+    from miner_core.features.grouping import group_folder, no_cluster_reason
     from miner_core.features.rigid_groups import RigidGroupConfig
 
     st = load_settings()
@@ -202,3 +202,6 @@ def cluster(
         f"{len(data['clusters'])} clusters holding {n_in} of {len(data['images'])} images at threshold "
         f"{g.clustering.threshold:g} ({g.backbone}); {len(g.skipped)} skipped -> {json_out}"
     )
+    reason = no_cluster_reason(data, min_size)
+    if reason:
+        err_console.print(f"warning: {reason}", markup=False)

@@ -83,14 +83,16 @@ class ClusterConfig:
 
 @dataclass(frozen=True)
 class ThresholdStats:
-    """One threshold of the sweep: clusters formed, usable clusters, the images they hold, and the mean
-    silhouette coefficient of the cut (the selection criterion)."""
+    """One threshold of the sweep: clusters formed, usable clusters, the images they hold, the mean
+    silhouette coefficient of the cut (the selection criterion) and the images of its largest cluster,
+    usable or not (what a sweep with no usable cluster at all came closest with)."""
 
     threshold: float
     n_clusters: int
     n_usable: int
     n_clustered: int
     silhouette: float = 0.0
+    largest: int = 0
 
 
 @dataclass(frozen=True)
@@ -174,7 +176,8 @@ def _sweep(
         n_usable = int(lab.max() + 1)
         n_in = int((lab >= 0).sum())
         sil = _silhouette(X, raw, cfg.metric) if len(cuts) > 1 else 0.0
-        stats.append(ThresholdStats(t, len(np.unique(raw)), n_usable, n_in, round(sil, 4)))
+        _, sizes = np.unique(raw, return_counts=True)
+        stats.append(ThresholdStats(t, len(sizes), n_usable, n_in, round(sil, 4), int(sizes.max())))
         key = (sil if n_usable > 0 else -2.0, n_usable, -t)
         if best is None or key > best[0]:
             best = (key, t, lab)
@@ -284,7 +287,8 @@ def cluster_embeddings(X: NDArray[np.floating], cfg: ClusterConfig | None = None
     Xp = prepare(X, cfg)
     if len(Xp) == 1:
         lab = relabel(np.zeros(1, np.int64), cfg.min_size)
-        return ClusteringResult(lab, cfg.thresholds[0], [ThresholdStats(cfg.thresholds[0], 1, int(lab.max() + 1), 0)])
+        one = ThresholdStats(cfg.thresholds[0], 1, int(lab.max() + 1), int((lab >= 0).sum()), largest=1)
+        return ClusteringResult(lab, cfg.thresholds[0], [one])
     method = cfg.method if cfg.method != "auto" else ("full" if len(Xp) <= cfg.full_max else "knn")
     if method == "knn" and cfg.linkage == "ward":
         raise InputError("--linkage", "the knn path supports average, complete and single linkage")

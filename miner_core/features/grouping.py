@@ -62,6 +62,22 @@ class Grouping:
         }
 
 
+def no_cluster_reason(grouping: dict[str, Any], min_size: int) -> str | None:
+    """Why a grouping (:meth:`Grouping.to_json`) holds no cluster to reconstruct, in words a user acts on;
+    None when it holds one. The sweep's largest cluster at any threshold says how near it came."""
+    if grouping["clusters"]:
+        return None
+    used = sum(1 for im in grouping["images"] if not im.get("skipped"))
+    if used == 0:
+        return "no image could be used (every one was skipped; see the reasons of the images not used)"
+    best = max(grouping.get("sweep") or [{}], key=lambda st: st.get("largest", 0))
+    largest = int(best.get("largest", 0))
+    near = f": the largest group held {largest} of the {used} images used" if largest else ""
+    return (f"no group of at least {min_size} images that look alike at any distance threshold of the "
+            f"sweep{near}; lower the minimum cluster size (--min-size, min_size) or add more views of each "
+            "object")  # fmt: skip
+
+
 def collection_for(
     folder: Path,
     backbone: Backbone,

@@ -568,7 +568,8 @@ def _mine_stages(
                      seed=settings.seed, progress=grouping_progress,
                      register=RigidGroupConfig() if settings.merge_registered else None).to_json()  # fmt: skip
     g["fallbacks"] = [*fallbacks, *g["fallbacks"]]
-    track.end("group", **group_counts(g))
+    counts = group_counts(g, min_size)
+    track.end("group", **counts)
     rb = resolve_backbone(g["backbone"], None, settings.weights_dir, device, strict=settings.strict)
     results: dict[int, dict[str, Any]] = {}
     track.begin("reconstruct", total=len(g["clusters"]), unit="clusters")
@@ -584,7 +585,7 @@ def _mine_stages(
                        accept_max_disagreeing=settings.accept_max_disagreeing,
                        accept_max_asymmetry=settings.accept_max_asymmetry)  # fmt: skip
     track.end("file", done=len(g["clusters"]))
-    return summary
+    return {**summary, **({"no_clusters": counts["no_clusters"]} if "no_clusters" in counts else {})}
 
 
 def sources_counts(sources: dict[str, int]) -> dict[str, int]:
@@ -593,12 +594,21 @@ def sources_counts(sources: dict[str, int]) -> dict[str, int]:
     return {"from_alpha": sources.get("alpha", 0), "computed": sum(v for k, v in sources.items() if k != "alpha")}
 
 
-def group_counts(grouping: dict[str, Any]) -> dict[str, int]:
+def group_counts(grouping: dict[str, Any], min_size: int) -> dict[str, Any]:
     """The group stage's counts in ``runs.stages`` from a grouping's JSON: images used of all, the clusters
-    found and how many of them the rigid groups merged from two or more."""
+    found and how many of them the rigid groups merged from two or more, and, when it found none, why
+    (``no_clusters``, :func:`~miner_core.features.grouping.no_cluster_reason`): a run that files nothing
+    says so on its page and in its summary (and the flow logs it)."""
+    from miner_core.features.grouping import no_cluster_reason
+
     merged = (grouping.get("rigid_groups") or {}).get("merged", [])
-    return {"done": sum(1 for im in grouping["images"] if not im.get("skipped")), "total": len(grouping["images"]),
-            "clusters_found": len(grouping["clusters"]), "clusters_merged": len(merged)}  # fmt: skip
+    counts: dict[str, Any] = {"done": sum(1 for im in grouping["images"] if not im.get("skipped")),
+                              "total": len(grouping["images"]), "clusters_found": len(grouping["clusters"]),
+                              "clusters_merged": len(merged)}  # fmt: skip
+    reason = no_cluster_reason(grouping, min_size)
+    if reason:
+        counts["no_clusters"] = reason
+    return counts
 
 
 def cluster_timings(results: dict[int, dict[str, Any]]) -> dict[str, dict[str, Any]]:

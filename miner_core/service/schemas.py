@@ -170,6 +170,9 @@ class StageProgress(BaseModel):
     ended_at: str | None = Field(description="None while the stage runs.")
     seconds: float | None
     rate: float | None = Field(description="Items done per second of the stage, once it ended.")
+    note: str | None = Field(
+        None, description="Why the stage left nothing for the next one (group: no cluster to reconstruct)."
+    )
 
 
 class RunHeader(BaseModel):

@@ -57,6 +57,31 @@ class TestKnownStructure:
         assert list(res.labels[-2:]) == [-1, -1]
         stats = {s.threshold: s for s in res.sweep}
         assert stats[0.001].n_usable == 0 and stats[1.5].n_usable == 1 and stats[0.05].n_clustered == 18
+        assert (stats[0.05].largest, stats[1.5].largest) == (6, 20) and stats[0.001].largest < 6  # a group; all
+
+    def test_no_usable_cluster_says_how_near_it_came(self) -> None:
+        """A sweep with no cluster of ``min_size`` images: the grouping is empty, and its reason names the
+        largest cluster of any threshold (the three groups of 6 of the test above, with a minimum of 7 and
+        no threshold that merges them) and what to do."""
+        from miner_core.features.grouping import Grouping, no_cluster_reason
+
+        rng = np.random.default_rng(0)
+        X = np.concatenate([np.eye(8)[k] + 0.1 * rng.normal(size=(6, 8)) * np.eye(8)[k + 3] for k in range(3)])
+        res = cluster_embeddings(X, ClusterConfig(thresholds=(0.001, 0.05, 0.5), min_size=7, standardize=False))
+        g = Grouping([f"{i}.jpg" for i in range(18)], res, "silhouette", skipped=[("bad.jpg", "not decodable")])
+        data = g.to_json()
+        assert data["clusters"] == [] and res.n_clusters == 0
+        assert no_cluster_reason(data, 7) == (
+            "no group of at least 7 images that look alike at any distance threshold of the sweep: the largest "
+            "group held 6 of the 18 images used; lower the minimum cluster size (--min-size, min_size) or add "
+            "more views of each object"
+        )
+        found = cluster_embeddings(X, ClusterConfig(thresholds=(0.05,), min_size=6, standardize=False))
+        assert no_cluster_reason(Grouping(g.names, found, "silhouette").to_json(), 6) is None
+        nothing = {"clusters": [], "images": [{"file": "a.jpg", "cluster": None, "skipped": "not decodable"}]}
+        assert no_cluster_reason(nothing, 5) is not None and "no image could be used" in str(
+            no_cluster_reason(nothing, 5)
+        )
 
     def test_full_path_equals_scipy(self) -> None:
         mix = mixture_embeddings(120, 32, 6, noise=0.9, seed=1)

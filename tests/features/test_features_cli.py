@@ -141,3 +141,8 @@ def test_cluster_precomputed_embeddings(tmp_path: Path) -> None:
     assert clustering_scores(mix.labels.tolist(), pred).nmi == pytest.approx(1.0)
     why = "no masked images (precomputed embeddings or an unmasked folder)"
     assert data["rigid_groups"] == {"tried": False, "reason": why}
+    assert "warning" not in r.stderr
+    r = run("cluster", "--folder", str(tmp_path), "--embeddings", str(tmp_path / "e.npz"), "--json",
+            str(tmp_path / "none.json"), "--min-size", "61")  # fmt: skip
+    assert r.returncode == 0 and "0 clusters" in r.stdout, r.stderr
+    assert "warning: no group of at least 61 images" in " ".join(r.stderr.split()), r.stderr  # and what to do
