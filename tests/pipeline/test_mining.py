@@ -46,5 +46,7 @@ def test_a_run_with_no_cluster_says_why(tmp_path: Path) -> None:
     assert reason.startswith("no group of at least 9 images") and "of the 8 images used" in reason, reason
     d = run_detail(open_catalogue(st.database_url), "too-few")
     assert d["status"] == "succeeded" and [s["note"] for s in d["stages"] if s["stage"] == "group"] == [reason]
-    page = TestClient(create_app(st)).get("/runs/too-few")
-    assert page.status_code == 200 and "group: no group of at least 9 images" in page.text
+    c = TestClient(create_app(st))
+    for url in ("/runs/too-few", "/ops"):  # the run's page, and the ops page's recent runs
+        page = c.get(url)
+        assert page.status_code == 200 and "group: no group of at least 9 images" in page.text, url
