@@ -49,6 +49,15 @@ deployments:
     concurrency_limit: 1
     tags: [mining, prompt]
 
+  - name: mine-prompt
+    description: Mine any prompt on demand (POST /api/runs with a prompt that has no deployment of its own;
+      prompt, source and num_images come with the run).
+    entrypoint: flows/mining.py:mine_prompt
+    work_pool:
+      name: gpu
+      work_queue_name: default
+    tags: [mining, prompt]
+
   - name: mine-folder
     description: Mine a folder of photos (run on demand with path and name).
     entrypoint: flows/mining.py:mine_folder

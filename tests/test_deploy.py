@@ -31,7 +31,7 @@ def test_prefect_yaml_loads_and_points_at_real_flows() -> None:
     path = ROOT / "deploy" / "prefect.yaml"
     PrefectYamlModel.model_validate(yaml.safe_load(path.read_text()))  # strict: raises on a bad field
     configs, actions = _load_deploy_configs_and_actions(path, console=Console(quiet=True))
-    assert {c["name"] for c in configs} == {"mine-prompt-chair", "mine-prompt-godzilla", "mine-folder"}
+    assert {c["name"] for c in configs} == {"mine-prompt-chair", "mine-prompt-godzilla", "mine-prompt", "mine-folder"}
     assert actions["pull"]
     pools = set()
     for c in configs:

@@ -2,7 +2,8 @@
 
 * ``prefect`` -- through the run's Prefect deployment over Prefect's REST API (``PREFECT_API_URL``, with
   ``PREFECT_API_KEY`` as a bearer token when set): the deployment is looked up by name
-  (``mine-folder/mine-folder``, ``mine-prompt/mine-prompt-<prompt>``; see ``deploy/prefect.yaml``), then
+  (``mine-folder/mine-folder``, ``mine-prompt/mine-prompt-<prompt>``, else the on-demand
+  ``mine-prompt/mine-prompt``; see ``deploy/prefect.yaml``), then
   a flow run is created with the run's parameters and named after the run. A worker of the deployment's
   pool runs it. A run still ``queued`` when its flow run is over (cancelled, crashed before its flow began,
   or completed while filing into another catalogue) is recorded ``failed`` with why
@@ -152,6 +153,7 @@ class LaunchContext:
 LAUNCHERS: Registry[Callable[[LaunchContext], Launcher]] = Registry("run launcher")
 API_TAG = "shapeminer-api"  # the tag of every Prefect flow run this API creates
 ACTIVE_STATES = ("SCHEDULED", "PENDING", "RUNNING", "PAUSED", "CANCELLING")  # Prefect state types not final
+PROMPT_ON_DEMAND = "mine-prompt"  # the deployment of a prompt run with no deployment of its own
 RECONCILE_BATCH = 200  # queued runs looked up in Prefect per reconciliation (the oldest wait longest anyway)
 
 
@@ -222,21 +224,30 @@ class PrefectLauncher:
                 failed.append(name)
         return failed
 
-    def deployment_name(self, req: RunRequest) -> str:
+    def deployment_names(self, req: RunRequest) -> list[str]:
+        """The deployments to run ``req`` by, the first that exists: the one asked for; else a folder's
+        ``mine-folder``; else a prompt's own (``mine-prompt-<prompt>``, the scheduled ones of
+        ``deploy/prefect.yaml``, with their source quotas) and then the on-demand ``mine-prompt`` for any
+        other prompt."""
         if req.deployment:
-            return req.deployment
-        return (
-            "mine-folder/mine-folder" if req.folder is not None else f"mine-prompt/mine-prompt-{slug(req.prompt or '')}"
-        )
+            return [req.deployment]
+        if req.folder is not None:
+            return ["mine-folder/mine-folder"]
+        return [f"mine-prompt/mine-prompt-{slug(req.prompt or '')}", f"mine-prompt/{PROMPT_ON_DEMAND}"]
 
-    def launch(self, req: RunRequest) -> LaunchResult:
-        dep = self.deployment_name(req)
-        try:
+    def deployment_id(self, names: list[str]) -> str:
+        """The id of the first of ``names`` Prefect has; InputError naming them all when it has none."""
+        for dep in names:
             r = self.client.get(f"deployments/name/{dep}")
             if r.status_code == 404:
-                raise InputError("deployment", f"no Prefect deployment named {dep!r}")
+                continue
             r.raise_for_status()
-            dep_id = r.json()["id"]
+            return str(r.json()["id"])
+        raise InputError("deployment", "no Prefect deployment named " + " or ".join(repr(d) for d in names))
+
+    def launch(self, req: RunRequest) -> LaunchResult:
+        try:
+            dep_id = self.deployment_id(self.deployment_names(req))
             r = self.client.post(
                 f"deployments/{dep_id}/create_flow_run",
                 json={"name": req.name, "parameters": flow_parameters(req), "tags": [API_TAG]},

@@ -325,8 +325,8 @@ class _RunCommon(BaseModel):
     iters: Annotated[int, Field(ge=1, le=100_000, description="Bundle-adjustment steps per cluster.")] = 800
     deployment: Annotated[str, Field(pattern=r"^mine-(folder|prompt)/[a-z0-9][a-z0-9-]{0,99}$")] | None = Field(
         None,
-        description="Prefect deployment (flow/deployment); by default mine-folder/mine-folder, or "
-        "mine-prompt/mine-prompt-<prompt> for a prompt.",
+        description="Prefect deployment (flow/deployment); by default mine-folder/mine-folder, or for a prompt "
+        "mine-prompt/mine-prompt-<prompt> (a scheduled prompt's) and else mine-prompt/mine-prompt (on demand).",
     )
 
 

@@ -74,7 +74,8 @@ def test_list_show_export_and_runs(db_url: str, tmp_path: Path) -> None:  # noqa
     assert [s["reprojection_loss"] for s in listed("--accepted")] == [0.02, 0.05]
     assert [s["reprojection_loss"] for s in listed("--max-error", "0.04")] == [0.02]
     assert [s["run"] for s in listed("--run", "mugs")] == ["mugs"]
-    table = run("shapes", "list", env=env)  # to a pipe: as wide as the rows, not rich's 80 columns
+    piped = {**env, "COLUMNS": ""}  # as from cron: no COLUMNS (pytest-xdist's workers export COLUMNS=80)
+    table = run("shapes", "list", env=piped)  # to a pipe: as wide as the rows, not rich's 80 columns
     assert table.returncode == 0 and "office chair" in table.stdout, table.stdout
     narrow = run("shapes", "list", env={**env, "COLUMNS": "60"})  # an explicit width wins
     assert narrow.returncode == 0 and max(map(len, narrow.stdout.splitlines())) <= 60
@@ -100,7 +101,7 @@ def test_list_show_export_and_runs(db_url: str, tmp_path: Path) -> None:  # noqa
     assert r.returncode == 0, r.stderr
     runs = {x["name"]: x for x in json.loads(r.stdout)}
     assert runs["chairs"]["shapes"] == 2 and runs["chairs"]["images"] == 10 and runs["mugs"]["clusters"] == 1
-    table = run("runs", "list", env=env)
+    table = run("runs", "list", env=piped)
     rows = {ln.split("│")[1].strip(): ln for ln in table.stdout.splitlines() if ln.count("│") > 5}
     assert table.returncode == 0 and {"chairs", "mugs"} <= set(rows), table.stdout  # whole names, not "cha…"
     assert "…" not in table.stdout, table.stdout

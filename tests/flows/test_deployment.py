@@ -11,11 +11,13 @@ from __future__ import annotations
 
 import itertools
 import os
+import re
+import shlex
 import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterator
-from datetime import datetime, timedelta
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any
 
@@ -42,16 +44,19 @@ def _prefect(*args: str, env: dict[str, str], cwd: Path = ROOT) -> str:
 
 @pytest.fixture()
 def deployed(tmp_path: Path, prefect_home: Callable[[Path], Path]) -> Iterator[tuple[str, dict[str, str]]]:
-    """A Prefect server with the work pools and every deployment of ``deploy/prefect.yaml`` (its pull step
-    pointed at this checkout instead of the image's ``/opt/shapeminer``): its API URL and the environment
-    of a client of it, without any catalogue, store or data folder of the test process."""
+    """A Prefect server set up by the commands of ``deploy/prefect.yaml``'s header (the work pools, the ``gpu``
+    tag's limit) with every deployment of the file (its pull step pointed at this checkout instead of the
+    image's ``/opt/shapeminer``): its API URL and the environment of a client of it, without any catalogue,
+    store or data folder of the test process."""
     with prefect_server(prefect_home(tmp_path / "prefect-server"), tmp_path / "server.log") as api:
         own = ("SHAPEMINER_DATABASE_URL", "SHAPEMINER_STORE_URL", "SHAPEMINER_DATA_DIR", "SHAPEMINER_DEBUG")
         env = {k: v for k, v in os.environ.items() if k not in own}
         env |= {"PREFECT_API_URL": api, "PREFECT_HOME": str(tmp_path / "prefect-client")}
-        for pool in ("cpu", "gpu"):
-            _prefect("work-pool", "create", pool, "--type", "process", env=env)
         shipped = (ROOT / "deploy" / "prefect.yaml").read_text()
+        setup = [m.group(1) for m in re.finditer(r"^#[ \t]+prefect (.+?)(?:[ \t]+#.*)?$", shipped, flags=re.M)]
+        assert len(setup) == 3, setup  # the header's commands, run as written: the pools and the gpu limit
+        for command in setup:
+            _prefect(*shlex.split(command), env=env)
         assert "directory: /opt/shapeminer\n" in shipped
         (tmp_path / "prefect.yaml").write_text(shipped.replace("directory: /opt/shapeminer\n", f"directory: {ROOT}\n"))
         _prefect("deploy", "--all", "--prefect-file", str(tmp_path / "prefect.yaml"), env=env)
@@ -76,6 +81,9 @@ def _check_schedules(api: str) -> None:
     for name, hour, days in (("mine-prompt/mine-prompt-chair", 2, range(7)), ("mine-prompt/mine-prompt-godzilla", 4,
                                                                                [6])):  # fmt: skip
         dep = _deployment(api, name)
+        # Prefect's scheduler fills the next runs in within seconds of a deploy (a loop of its own, later
+        # under load); asked now, it plans the same runs from the same schedule, once
+        httpx.post(f"{api}/deployments/{dep['id']}/schedule", json={"min_runs": 3}).raise_for_status()
         planned = _flow_runs(api, deployment_id={"any_": [dep["id"]]}, state={"type": {"any_": ["SCHEDULED"]}})
         starts = [datetime.fromisoformat(r["expected_start_time"]) for r in planned]
         assert len(starts) >= 2 and all(s.utcoffset() == timedelta(0) for s in starts), (name, starts)
@@ -94,6 +102,8 @@ def test_schedules_and_a_deployed_run_filed_where_the_service_queued_it(
 
     api, env = deployed
     _check_schedules(api)
+    gpu = httpx.get(f"{api}/concurrency_limits/tag/gpu")
+    assert gpu.status_code == 200 and gpu.json()["concurrency_limit"] == 1  # one reconstruction per GPU
     world = tmp_path / "world"
     generate_world(SynthConfig(shapes=2, views=8, size=64, seed=3), world)
     data = tmp_path / "data"  # the one data folder the service and the worker are given, and nothing else
@@ -135,6 +145,13 @@ def test_schedules_and_a_deployed_run_filed_where_the_service_queued_it(
     fr = httpx.get(f"{api}/flow_runs/{flow_run_id}").json()
     assert fr["state"]["type"] == "COMPLETED" and fr["name"] == "nightly-1"  # named after the run in Prefect too
     assert fr["parameters"]["path"] == str((world / "images").resolve()) and (data / "runs" / "nightly-1").is_dir()
+    # a prompt with no deployment of its own goes to the on-demand one (the gpu pool: no worker here)
+    r = c.post("/api/runs", json={"prompt": "Desk lamp", "source": "captions", "num_images": 10}, headers=AUTH)
+    assert r.status_code == 202, r.text
+    fr = httpx.get(f"{api}/flow_runs/{r.json()['flow_run_id']}").json()
+    assert fr["deployment_id"] == _deployment(api, "mine-prompt/mine-prompt")["id"] and fr["work_queue_name"]
+    assert fr["name"] == r.json()["name"] == f"desk-lamp-{datetime.now(UTC):%Y-%m-%d}"
+    assert fr["parameters"]["source"] == "captions" and fr["state"]["type"] == "SCHEDULED"
     cancelled = c.get("/api/runs/cancelled-1").json()
     assert cancelled["status"] == "failed", cancelled
     assert cancelled["failure"]["reason"] == (
@@ -144,8 +161,6 @@ def test_schedules_and_a_deployed_run_filed_where_the_service_queued_it(
 
 def test_flow_runs_are_named_after_their_run() -> None:
     """A scheduled run (no ``name``) reads ``<prompt slug>-<UTC date>`` in Prefect, as the run it files."""
-    from datetime import UTC
-
     from flows.mining import FOLDER_RUN, flow_run_name, mine_folder, mine_prompt, run_name_of
 
     today = datetime.now(UTC).strftime("%Y-%m-%d")

@@ -87,9 +87,22 @@ def test_prefect_deployment_gets_a_flow_run(tmp_path: Path) -> None:
     )
     assert r.status_code == 202 and r.json()["name"] == f"etc-passwd-{today}"  # a default name is never a path
     r = c.post("/api/runs", json={"prompt": "godzilla"}, headers=AUTH)
-    assert (
-        r.status_code == 422 and "no Prefect deployment named 'mine-prompt/mine-prompt-godzilla'" in r.json()["detail"]
+    assert r.status_code == 422 and (
+        "no Prefect deployment named 'mine-prompt/mine-prompt-godzilla' or 'mine-prompt/mine-prompt'"
+        in r.json()["detail"]
     )
+    # a prompt with no deployment of its own runs on the on-demand one, its parameters from the request
+    deps["mine-prompt/mine-prompt"] = "dep-p"
+    r = c.post("/api/runs", json={"prompt": "Desk lamp", "source": "openverse", "num_images": 40}, headers=AUTH)
+    assert r.status_code == 202, r.text
+    looked = [q.url.path for q in seen[-3:-1]]
+    assert looked == ["/api/deployments/name/mine-prompt/mine-prompt-desk-lamp",
+                      "/api/deployments/name/mine-prompt/mine-prompt"]  # fmt: skip
+    assert seen[-1].url.path == "/api/deployments/dep-p/create_flow_run"
+    params = json.loads(seen[-1].content)["parameters"]
+    assert (params["prompt"], params["source"], params["num_images"]) == ("Desk lamp", "openverse", 40)
+    r = c.post("/api/runs", json={"prompt": "Chair"}, headers=AUTH)  # its own deployment still wins
+    assert r.status_code == 202 and seen[-1].url.path == "/api/deployments/dep-c/create_flow_run"
 
 
 def test_queued_runs_whose_flow_run_ended_unstarted_are_failed_with_why(tmp_path: Path) -> None:
@@ -129,8 +142,8 @@ def test_queued_runs_whose_flow_run_ended_unstarted_are_failed_with_why(tmp_path
                                                          5: "running"}  # fmt: skip
     assert "completed without starting the run in this catalogue" in runs[1]["failure"]["reason"]
     assert "SHAPEMINER_DATABASE_URL" in runs[1]["failure"]["reason"]
-    assert runs[2]["failure"]["reason"] == "its Prefect flow run run-fr-2 ended CRASHED before the run started: " \
-        "pull step: no such folder"
+    crashed = "its Prefect flow run run-fr-2 ended CRASHED before the run started: pull step: no such folder"
+    assert runs[2]["failure"]["reason"] == crashed
     assert "fr-4 no longer exists" in runs[4]["failure"]["reason"]
     assert ctx.launcher.reconcile() == []  # nothing queued is over now; r3 waits on
 
