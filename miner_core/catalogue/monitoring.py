@@ -11,6 +11,8 @@ catalogue at every scrape; nothing is counted in the service's memory):
   prompts are summed under ``other``; folder and URL-list runs are ``(folder)`` and ``(urls)``.
 * :func:`warnings` -- a scheduled prompt that has not started a run for :data:`MISSED_AFTER_H` hours (or never
   did), and a prompt whose latest acceptance ratio fell below :data:`DROP_FACTOR` times its baseline.
+* :func:`queued_warnings` -- a run queued for more than :data:`QUEUED_AFTER_H` hours whose flow has not
+  started (no worker polls its deployment's pool, or every one is busy).
 * :func:`prompt_trends` -- per prompt and UTC day over the window: runs, images, shapes, acceptance, median
   reprojection loss.
 * :func:`timing_samples` -- the stage seconds, per-cluster reconstruction seconds (by device) and run
@@ -38,6 +40,7 @@ HISTORY_RUNS = 14  # previous succeeded runs with shapes that make a prompt's ba
 MIN_HISTORY = 3  # fewer previous runs: no baseline, no drop warning
 DROP_FACTOR = 0.5  # latest acceptance ratio below this times the baseline: a drop
 MISSED_AFTER_H = 26.0  # a scheduled (daily) prompt with no run started for this long: missed
+QUEUED_AFTER_H = 1.0  # a run queued this long with its flow not started: no worker is taking it
 OTHER = "other"
 
 
@@ -145,8 +148,8 @@ def prompt_health(
 
 @dataclass(frozen=True)
 class OpsWarning:
-    """A condition an operator should look at: ``kind`` (missed | never_ran | acceptance_drop), the prompt
-    label and a sentence."""
+    """A condition an operator should look at: ``kind`` (missed | never_ran | acceptance_drop | queued_long),
+    the prompt label and a sentence."""
 
     kind: str
     prompt: str
@@ -170,6 +173,27 @@ def warnings(health: list[PromptHealth], now: datetime | None = None) -> list[Op
             out.append(OpsWarning("acceptance_drop", h.prompt,
                                 f"prompt {h.prompt!r}: acceptance {h.acceptance_ratio:.0%} in its latest run, against "
                                 f"{h.baseline:.0%} over its previous {h.history} runs"))  # fmt: skip
+    return out
+
+
+def queued_warnings(factory: sessionmaker[Session], now: datetime | None = None) -> list[OpsWarning]:
+    """A ``queued_long`` warning per run queued for more than :data:`QUEUED_AFTER_H` hours, oldest first. A
+    queued run's flow run that is over fails the run (the service's reconciliation); one that waits on is
+    still scheduled in Prefect, and only a worker on its pool starts it."""
+    t = now or utcnow()
+    with factory() as s:
+        rows = s.execute(select(Run.name, Run.source_kind, Run.prompt, Run.started_at)
+                         .where(Run.status == "queued").order_by(Run.started_at)).all()  # fmt: skip
+    out = []
+    for name, kind, prompt, queued_at in rows:
+        started = aware(queued_at)
+        if started is None:
+            continue
+        age_h = (t - started).total_seconds() / 3600
+        if age_h > QUEUED_AFTER_H:
+            msg = (f"run {name!r} has been queued for {age_h:.1f} h (since {started.isoformat()[:16]}Z) and "
+                   "its flow has not started: is a worker polling its deployment's work pool?")  # fmt: skip
+            out.append(OpsWarning("queued_long", run_label(kind, prompt), msg))
     return out
 
 

@@ -85,6 +85,31 @@ def test_prompt_health_and_warnings_against_a_hand_counted_world(db_url: str) ->
     assert ("missed", "chair") in {(w.kind, w.prompt) for w in monitoring.warnings(health2, now=later)}
 
 
+def test_a_run_queued_an_hour_without_a_worker_is_a_warning(db_url: str, tmp_path: Path) -> None:  # noqa: F811
+    """Queued 90 minutes ago and still waiting: a warning naming the run and what to check; queued 20 minutes
+    ago, or queued long ago but started since, none. The ops page lists it."""
+    from miner_core.catalogue.lifecycle import queue_run
+
+    factory = _factory(db_url)
+    for name, minutes in (("lamps-a", 90), ("lamps-b", 20), ("lamps-c", 300)):
+        queue_run(factory, name, "prompt", prompt="lamp", flow_run_id=f"fr-{name}")
+        with factory() as s, s.begin():
+            s.query(Run).filter_by(name=name).one().started_at = NOW - timedelta(minutes=minutes)
+    start_run(factory, "lamps-c", "prompt", prompt="lamp", now=NOW)
+    warned = monitoring.queued_warnings(factory, now=NOW)
+    assert [(w.kind, w.prompt) for w in warned] == [("queued_long", "lamp")]
+    assert warned[0].message.startswith("run 'lamps-a' has been queued for 1.5 h (since ")
+    assert "is a worker polling its deployment's work pool?" in warned[0].message
+    assert monitoring.queued_warnings(factory, now=NOW - timedelta(minutes=31)) == []  # 59 minutes then
+    from miner_core.service.app import create_app
+    from miner_core.settings import Settings
+
+    st = Settings(database_url=db_url, store_url=f"file://{tmp_path}/store", data_dir=tmp_path / "data",
+                  run_launcher="subprocess", prompt_source="captions")  # fmt: skip
+    page = TestClient(create_app(st, factory=factory)).get("/ops").text
+    assert 'class="warning queued_long"' in page and "run &#39;lamps-a&#39; has been queued for" in page
+
+
 def test_prompt_labels_are_bounded(db_url: str) -> None:  # noqa: F811
     factory = _factory(db_url)
     for k in range(monitoring.LABEL_LIMIT + 5):  # prompt p00 has the most runs, p24 the fewest
