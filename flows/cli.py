@@ -63,13 +63,13 @@ def mine(
     """Mine shapes through the Prefect flow (ephemeral Prefect API unless PREFECT_API_URL is set)."""
     if (folder is None) == (prompt is None):
         raise typer.BadParameter("give exactly one of --folder, --prompt", param_hint="--folder/--prompt")
-    from miner_core.pipeline.run_names import default_run_name, slug
+    from miner_core.pipeline.run_names import default_folder_run_name, default_run_name
     from miner_core.settings import get_settings
 
     if folder is not None and not folder.is_dir():
         raise ShapeMinerError(f"{folder}: not a folder")
     if folder is not None:
-        name = name or slug(folder.resolve().name) or "folder-run"
+        name = name or default_folder_run_name(folder)
     else:
         assert prompt is not None
         name = name or default_run_name(prompt)

@@ -28,7 +28,7 @@ from prefect.cache_policies import INPUTS, TASK_SOURCE
 from prefect.task_runners import ThreadPoolTaskRunner
 
 from miner_core.errors import ShapeMinerError
-from miner_core.pipeline.run_names import check_run_name, default_run_name
+from miner_core.pipeline.run_names import check_run_name, default_folder_run_name, default_run_name
 from miner_core.pipeline.run_names import run_dir as run_dir_of
 from miner_core.recon.resources import available_cores, recon_plan
 from miner_core.settings import Settings, get_settings
@@ -279,6 +279,7 @@ def _body(images_dir: str, masks: str | None, name: str, source_kind: str, promp
         folder_fingerprint,
         group_counts,
         sources_counts,
+        with_group_note,
     )
 
     run_dir = str(run_dir_of(settings["data_dir"], name))
@@ -314,11 +315,11 @@ def _body(images_dir: str, masks: str | None, name: str, source_kind: str, promp
     track.begin("file", total=len(grouping["clusters"]), unit="clusters")
     summary = file_task(name, source_kind, images_dir, grouping, results, settings, prompt)
     track.end("file", done=len(grouping["clusters"]))
-    if "no_clusters" in counts:
-        summary = {**summary, "no_clusters": counts["no_clusters"]}
-        get_run_logger().warning("run %s: no cluster to reconstruct: %s", name, counts["no_clusters"])
+    summary = with_group_note(summary, counts)
+    if "no_clusters" in summary:
+        get_run_logger().warning("run %s: no cluster to reconstruct: %s", name, summary["no_clusters"])
     get_run_logger().info("run %s: %s", name, summary)
-    return dict(summary)
+    return summary
 
 
 def release_orphaned_slots(tags: tuple[str, ...] = (GPU_TAG,)) -> dict[str, int]:
@@ -383,16 +384,14 @@ def gpu_resources(dask_address: str | None, resource: str = "GPU") -> dict[str, 
     return None
 
 
-FOLDER_RUN = "folder-run"
-"""The name of a folder run started without one."""
-
-
 def run_name_of(params: dict[str, Any]) -> str:
     """The run a mining flow's parameters name: ``name``, else a prompt run's ``<prompt slug>-<UTC date>``,
-    else a folder run's default."""
+    else a folder run's folder name (:func:`~miner_core.pipeline.run_names.default_folder_run_name`)."""
     if params.get("name"):
         return str(params["name"])
-    return default_run_name(str(params["prompt"])) if params.get("prompt") else FOLDER_RUN
+    if params.get("prompt"):
+        return default_run_name(str(params["prompt"]))
+    return default_folder_run_name(str(params.get("path") or ""))
 
 
 def flow_run_name() -> str:
@@ -408,14 +407,17 @@ def flow_run_name() -> str:
 def mine_folder(
     path: str,
     masks: str | None = None,
-    name: str = FOLDER_RUN,
+    name: str | None = None,
     min_size: int = 5,
     iters: int = 800,
     resources: dict[str, float] | None = None,
 ) -> dict[str, Any]:
-    """Mine the images of a folder (masks matched by stem when given, else computed). ``resources``: the
-    Dask resources each reconstruction task needs (e.g. ``{"GPU": 1}``; see :func:`gpu_resources`)."""
-    check_run_name(name)  # before the catalogue is opened: an unsafe name is refused before anything runs
+    """Mine the images of a folder (masks matched by stem when given, else computed). Without ``name`` the run
+    is named after the folder (``office-chairs``), as ``shapeminer mine --folder`` names it, so a run started
+    from the Prefect UI does not file into another folder's run. ``resources``: the Dask resources each
+    reconstruction task needs (e.g. ``{"GPU": 1}``; see :func:`gpu_resources`)."""
+    # before the catalogue is opened: an unsafe name is refused before anything runs
+    name = check_run_name(name or default_folder_run_name(path))
     settings = _settings_json()
     with _lifecycle(settings, name, "folder", None, path) as track:
         return _body(path, masks, name, "folder", None, min_size, iters, settings, resources, track)

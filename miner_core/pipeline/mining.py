@@ -585,7 +585,7 @@ def _mine_stages(
                        accept_max_disagreeing=settings.accept_max_disagreeing,
                        accept_max_asymmetry=settings.accept_max_asymmetry)  # fmt: skip
     track.end("file", done=len(g["clusters"]))
-    return {**summary, **({"no_clusters": counts["no_clusters"]} if "no_clusters" in counts else {})}
+    return with_group_note(summary, counts)
 
 
 def sources_counts(sources: dict[str, int]) -> dict[str, int]:
@@ -609,6 +609,11 @@ def group_counts(grouping: dict[str, Any], min_size: int) -> dict[str, Any]:
     if reason:
         counts["no_clusters"] = reason
     return counts
+
+
+def with_group_note(summary: dict[str, Any], counts: dict[str, Any]) -> dict[str, Any]:
+    """A run's summary with its group stage's ``no_clusters`` reason (:func:`group_counts`) when it has one."""
+    return {**summary, "no_clusters": counts["no_clusters"]} if "no_clusters" in counts else dict(summary)
 
 
 def cluster_timings(results: dict[int, dict[str, Any]]) -> dict[str, dict[str, Any]]:

@@ -28,6 +28,13 @@ def default_run_name(prompt: str) -> str:
     return f"{slug(prompt)[:150] or 'prompt'}-{datetime.now(UTC):%Y-%m-%d}"
 
 
+def default_folder_run_name(folder: str | Path) -> str:
+    """The name of a folder run started without one: the folder's own name as a slug (``/data/Office
+    Chairs`` -> ``office-chairs``), else ``folder-run``; a rerun of the same folder resumes it, and another
+    folder does not file into it."""
+    return slug(Path(folder).resolve().name)[:200] or "folder-run"
+
+
 def check_run_name(name: str) -> str:
     """``name`` when it is a safe run name (module docstring); :class:`InputError` naming it otherwise."""
     if not isinstance(name, str) or _RUN_NAME.fullmatch(name) is None or ".." in name:

@@ -97,9 +97,9 @@ def _svg_bars(bins: list[dict[str, Any]], width: int = 560, height: int = 180) -
 @router.get("/ops", response_class=HTMLResponse, tags=["pages"], responses={200: HTML})
 def ops_page(request: Request) -> HTMLResponse:
     """Operators' view: warnings (a scheduled prompt that did not run, an acceptance drop, a run queued an
-    hour with no worker taking it), the runs in
-    progress with their stage progress (refreshed in place by ``ops.js`` from ``/api/runs``), recent runs with
-    duration, acceptance and failures, per-prompt trends over days, source yields, the error distribution."""
+    hour with no worker taking it), the runs in progress with their stage progress (refreshed in place by
+    ``ops.js`` from ``/api/runs``), recent runs with duration, acceptance and failures, per-prompt trends over
+    days, source yields, the error distribution."""
     ctx = _ctx(request)
     ctx.sweep()
     rows = queries.list_runs(ctx.factory, limit=50)  # one query serves the run table and the source yields
@@ -119,8 +119,7 @@ def ops_page(request: Request) -> HTMLResponse:
     health = monitoring.prompt_health(ctx.factory, ctx.settings.scheduled_prompt_list())
     page = {"runs": runs, "active": active, "stats": stats, "chart": _svg_bars(total), "by_status": by_status,
             "yields": yields, "warnings": monitoring.warnings(health) + monitoring.queued_warnings(ctx.factory),
-            "health": health,
-            "trends": monitoring.prompt_trends(ctx.factory), "title": "Operations"}  # fmt: skip
+            "health": health, "trends": monitoring.prompt_trends(ctx.factory), "title": "Operations"}  # fmt: skip
     return templates.TemplateResponse(request, "ops.html", page)
 
 

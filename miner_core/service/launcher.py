@@ -153,6 +153,7 @@ class LaunchContext:
 LAUNCHERS: Registry[Callable[[LaunchContext], Launcher]] = Registry("run launcher")
 API_TAG = "shapeminer-api"  # the tag of every Prefect flow run this API creates
 ACTIVE_STATES = ("SCHEDULED", "PENDING", "RUNNING", "PAUSED", "CANCELLING")  # Prefect state types not final
+FINAL_STATES = ("COMPLETED", "FAILED", "CRASHED", "CANCELLED")  # Prefect's final state types
 PROMPT_ON_DEMAND = "mine-prompt"  # the deployment of a prompt run with no deployment of its own
 RECONCILE_BATCH = 200  # queued runs looked up in Prefect per reconciliation (the oldest wait longest anyway)
 
@@ -269,16 +270,15 @@ def ended_unstarted(flow_run_id: str, flow_run: dict[str, Any] | None) -> str | 
         return f"its Prefect flow run {flow_run_id} no longer exists (deleted before it started the run)"
     state = flow_run.get("state") or {}
     kind = str(state.get("type") or "")
-    if kind in ACTIVE_STATES or not kind:
+    if kind not in FINAL_STATES:
         return None
     name = flow_run.get("name") or flow_run_id
     if kind == "COMPLETED":
         return (f"its Prefect flow run {name} completed without starting the run in this catalogue: the worker "
                 "files into another one (give it this service's SHAPEMINER_DATABASE_URL and SHAPEMINER_STORE_URL, "
                 "or the same absolute SHAPEMINER_DATA_DIR)")  # fmt: skip
-    message = str(state.get("message") or "").strip()
-    return f"its Prefect flow run {name} ended {kind} before the run started" + (f": {message}"[:1000] if message
-                                                                                   else "")  # fmt: skip
+    message = str(state.get("message") or "").strip()[:1000]
+    return f"its Prefect flow run {name} ended {kind} before the run started" + (f": {message}" if message else "")
 
 
 class SubprocessLauncher:

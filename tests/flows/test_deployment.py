@@ -160,11 +160,13 @@ def test_schedules_and_a_deployed_run_filed_where_the_service_queued_it(
 
 
 def test_flow_runs_are_named_after_their_run() -> None:
-    """A scheduled run (no ``name``) reads ``<prompt slug>-<UTC date>`` in Prefect, as the run it files."""
-    from flows.mining import FOLDER_RUN, flow_run_name, mine_folder, mine_prompt, run_name_of
+    """A scheduled run (no ``name``) reads ``<prompt slug>-<UTC date>`` in Prefect, as the run it files; a
+    folder run started without a name (from the Prefect UI) is named after its folder."""
+    from flows.mining import flow_run_name, mine_folder, mine_prompt, run_name_of
 
     today = datetime.now(UTC).strftime("%Y-%m-%d")
     assert run_name_of({"prompt": "Godzilla figure", "num_images": 300}) == f"godzilla-figure-{today}"
     assert run_name_of({"prompt": "chair", "name": "chairs-a"}) == "chairs-a"
-    assert run_name_of({"path": "/photos"}) == FOLDER_RUN == mine_folder.parameters.properties["name"]["default"]
+    assert run_name_of({"path": "/data/Office Chairs/"}) == "office-chairs"  # as shapeminer mine names it
+    assert run_name_of({"path": "/"}) == "folder-run"
     assert mine_folder.flow_run_name is flow_run_name and mine_prompt.flow_run_name is flow_run_name
