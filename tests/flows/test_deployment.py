@@ -55,8 +55,11 @@ def deployed(tmp_path: Path, prefect_home: Callable[[Path], Path]) -> Iterator[t
         shipped = (ROOT / "deploy" / "prefect.yaml").read_text()
         setup = [m.group(1) for m in re.finditer(r"^#[ \t]+prefect (.+?)(?:[ \t]+#.*)?$", shipped, flags=re.M)]
         assert len(setup) == 3, setup  # the header's commands, run as written: the pools and the gpu limit
-        for command in setup:
-            _prefect(*shlex.split(command), env=env)
+        procs = [subprocess.Popen([PREFECT, "--no-prompt", *shlex.split(c)], env=env, cwd=ROOT, stdout=subprocess.PIPE,
+                                  stderr=subprocess.STDOUT, text=True) for c in setup]  # fmt: skip
+        for command, p in zip(setup, procs, strict=True):  # at once: each is a Prefect CLI start of seconds
+            out, _ = p.communicate(timeout=180)
+            assert p.returncode == 0, f"prefect {command}:\n{out[-3000:]}"
         assert "directory: /opt/shapeminer\n" in shipped
         (tmp_path / "prefect.yaml").write_text(shipped.replace("directory: /opt/shapeminer\n", f"directory: {ROOT}\n"))
         _prefect("deploy", "--all", "--prefect-file", str(tmp_path / "prefect.yaml"), env=env)
@@ -111,14 +114,15 @@ def test_schedules_and_a_deployed_run_filed_where_the_service_queued_it(
                   prompt_source="captions")  # fmt: skip
     assert st.database_url == f"sqlite:///{data}/catalogue.db"
     c = TestClient(create_app(st, environ=env), raise_server_exceptions=False)
-    body = {"folder": str(world / "images"), "masks": str(world / "masks"), "min_size": 4, "iters": 100}
+    body = {"folder": str(world / "images"), "masks": str(world / "masks"), "min_size": 4, "iters": 30}
     # a run an operator cancels in Prefect before any worker takes it: failed in the catalogue, with why
     r = c.post("/api/runs", json=body | {"name": "cancelled-1"}, headers=AUTH)
     assert r.status_code == 202, r.text
     cancel = {"state": {"type": "CANCELLED", "message": "cancelled by an operator"}, "force": True}
     httpx.post(f"{api}/flow_runs/{r.json()['flow_run_id']}/set_state", json=cancel).raise_for_status()
     worker_env = env | {"SHAPEMINER_DATA_DIR": str(data), "SHAPEMINER_BACKBONE": "silhouette",
-                        "PREFECT_HOME": str(tmp_path / "prefect-worker")}  # fmt: skip
+                        "PREFECT_HOME": str(tmp_path / "prefect-worker"),
+                        "PREFECT_WORKER_QUERY_SECONDS": "1"}  # polls every second, not every 10  # fmt: skip
     elsewhere = tmp_path / "worker-cwd"
     elsewhere.mkdir()
     with (tmp_path / "worker.log").open("wb") as log:
@@ -133,7 +137,7 @@ def test_schedules_and_a_deployed_run_filed_where_the_service_queued_it(
         while (run := c.get("/api/runs/nightly-1").json())["status"] not in ("succeeded", "failed", "crashed"):
             assert worker.poll() is None, (tmp_path / "worker.log").read_text()[-3000:]
             assert time.monotonic() < deadline, (run, (tmp_path / "worker.log").read_text()[-3000:])
-            time.sleep(2)
+            time.sleep(0.5)
     finally:
         worker.terminate()
         worker.wait(timeout=60)
