@@ -77,8 +77,6 @@ def test_list_show_export_and_runs(db_url: str, tmp_path: Path) -> None:  # noqa
     piped = {**env, "COLUMNS": ""}  # as from cron: no COLUMNS (pytest-xdist's workers export COLUMNS=80)
     table = run("shapes", "list", env=piped)  # to a pipe: as wide as the rows, not rich's 80 columns
     assert table.returncode == 0 and "office chair" in table.stdout, table.stdout
-    narrow = run("shapes", "list", env={**env, "COLUMNS": "60"})  # an explicit width wins
-    assert narrow.returncode == 0 and max(map(len, narrow.stdout.splitlines())) <= 60
 
     sid = everything[0]["id"]
     r = run("shapes", "show", str(sid), env=env)

@@ -66,6 +66,17 @@ def deployed(tmp_path: Path, prefect_home: Callable[[Path], Path]) -> Iterator[t
         yield api, env
 
 
+def _stop(worker: subprocess.Popen[bytes]) -> None:
+    """Stop a Prefect worker: SIGTERM, then SIGKILL when it has not exited within 20 s (a worker shutting
+    down once took more than a minute beside the rest of the suite, and lived on past its server)."""
+    worker.terminate()
+    try:
+        worker.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        worker.kill()
+        worker.wait(timeout=30)
+
+
 def _flow_runs(api: str, **filters: Any) -> list[dict[str, Any]]:
     r = httpx.post(f"{api}/flow_runs/filter", json={"flow_runs": filters, "sort": "EXPECTED_START_TIME_ASC"})
     r.raise_for_status()
@@ -139,8 +150,7 @@ def test_schedules_and_a_deployed_run_filed_where_the_service_queued_it(
             assert time.monotonic() < deadline, (run, (tmp_path / "worker.log").read_text()[-3000:])
             time.sleep(0.5)
     finally:
-        worker.terminate()
-        worker.wait(timeout=60)
+        _stop(worker)
     assert run["status"] == "succeeded", (run, (tmp_path / "worker.log").read_text()[-3000:])
     assert run["flow_run_id"] == flow_run_id and run["counts"]["images"] == 16
     assert [s["stage"] for s in run["stages"]] == ["masks", "group", "reconstruct", "file"]
