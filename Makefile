@@ -12,9 +12,13 @@ $(STAMP): pyproject.toml
 	# torch first, pinned: the CPU build (a looser request could pull a multi-GB CUDA build)
 	$(BIN)/pip install --quiet torch==2.13.0
 	# the rest with uv: the versions pip's resolver picks (compared), in seconds where pip takes a minute and a
-	# half; pip itself where uv cannot be installed or cannot reach the index
-	($(BIN)/pip install --quiet uv && $(BIN)/uv pip install --quiet --python $(BIN)/python -e '.[dev]') || \
+	# half; pip itself where uv cannot be installed or cannot reach the index. Compiled to bytecode as pip does
+	# (uv does not by default): where PYTHONDONTWRITEBYTECODE is set, as on the CI machines, every process would
+	# otherwise compile each module it imports (`shapeminer shapes list` 2.9 s -> 0.9 s, `import prefect` 2.6 -> 1.2)
+	($(BIN)/pip install --quiet uv && \
+	  $(BIN)/uv pip install --quiet --compile-bytecode --python $(BIN)/python -e '.[dev]') || \
 	  $(BIN)/pip install --quiet -e '.[dev]'
+	$(BIN)/python -m compileall -q miner_core flows >/dev/null
 	touch $(STAMP)
 
 install: $(STAMP) vendor models
