@@ -7,7 +7,9 @@
   a flow run is created with the run's parameters and named after the run. A worker of the deployment's
   pool runs it. A run still ``queued`` when its flow run is over (cancelled, crashed before its flow began,
   or completed while filing into another catalogue) is recorded ``failed`` with why
-  (:meth:`PrefectLauncher.reconcile`, called by the service's sweep).
+  (:meth:`PrefectLauncher.reconcile`, called by the service's sweep). An answer that says "busy, try
+  again" (429, 502, 503: a SQLite-backed server answers 503 while its scheduler holds the database) is
+  retried briefly, as Prefect's own client retries it (:meth:`PrefectLauncher.request`).
 * ``subprocess`` -- no Prefect server: ``python -m flows.cli mine ...`` in the background on this machine
   (the flow then runs on an ephemeral Prefect API). The run's row is created at once with status
   ``queued`` (``running`` once its flow starts); a watcher marks it ``failed`` when the process exits non-zero.
@@ -36,6 +38,7 @@ from typing import Any, Protocol
 import httpx
 from sqlalchemy.orm import Session, sessionmaker
 
+from miner_core.acquire.retry import Clock, Retrier, RetryGiveUp, RetryPolicy
 from miner_core.catalogue.lifecycle import fail_unfinished, queue_run, queued_flow_runs
 from miner_core.errors import InputError, ShapeMinerError
 from miner_core.pipeline.run_names import run_dir, slug
@@ -158,6 +161,12 @@ PROMPT_ON_DEMAND = "mine-prompt"  # the deployment of a prompt run with no deplo
 RECONCILE_BATCH = 200  # queued runs looked up in Prefect per reconciliation (the oldest wait longest anyway)
 
 
+PREFECT_RETRY = RetryPolicy(attempts=4, backoff=0.25, max_retry_after=5.0, deadline=5.0)
+"""How the launcher retries a busy Prefect API: waits of 0.25, 0.5 and 1 s (or its ``Retry-After``, up to 5 s),
+never past 5 s in all, so that ``POST /api/runs`` still answers within seconds when Prefect stays busy."""
+PREFECT_BUSY = (429, 502, 503)  # the answers Prefect's client retries too
+
+
 def flow_parameters(req: RunRequest) -> dict[str, Any]:
     """The parameters of ``mine-folder`` / ``mine-prompt`` (flows/mining.py) for ``req``."""
     if req.folder is not None:
@@ -180,6 +189,23 @@ class PrefectLauncher:
             headers["Authorization"] = f"Bearer {ctx.environ['PREFECT_API_KEY']}"
         self.client = httpx.Client(base_url=api + "/", headers=headers, timeout=10.0, transport=ctx.transport)
         self.factory = ctx.factory
+        self.clock: Clock | None = None  # the retries' clock (tests inject one that does not sleep)
+
+    def request(self, method: str, path: str, **kwargs: Any) -> httpx.Response:
+        """``method`` ``path`` on the Prefect API, sent again while the answer is one of :data:`PREFECT_BUSY`,
+        under :data:`PREFECT_RETRY`; the last answer once it gives up. Other answers and transport errors (Prefect
+        down) come back at once."""
+        retrier = Retrier(PREFECT_RETRY, self.clock)
+        for attempt in retrier.attempts:
+            r = self.client.request(method, path, **kwargs)
+            if r.status_code not in PREFECT_BUSY:
+                break
+            try:
+                retrier.wait(attempt, url=str(r.request.url), problem=f"HTTP {r.status_code}", status=r.status_code,
+                             retry_after_header=r.headers.get("Retry-After"))  # fmt: skip
+            except RetryGiveUp:
+                break
+        return r
 
     def in_progress(self) -> int:
         """Flow runs tagged ``shapeminer-api`` (those this API created, by any worker or earlier process of
@@ -188,7 +214,7 @@ class PrefectLauncher:
         queued but not yet picked up by a worker counts too. LaunchError when Prefect does not answer."""
         body = {"flow_runs": {"tags": {"all_": [API_TAG]}, "state": {"type": {"any_": list(ACTIVE_STATES)}}}}
         try:
-            r = self.client.post("flow_runs/count", json=body)
+            r = self.request("POST", "flow_runs/count", json=body)
             r.raise_for_status()
             return int(r.json())
         except httpx.HTTPStatusError as e:
@@ -210,7 +236,7 @@ class PrefectLauncher:
             return []
         body = {"flow_runs": {"id": {"any_": list(queued)}}, "limit": len(queued)}
         try:
-            r = self.client.post("flow_runs/filter", json=body)
+            r = self.request("POST", "flow_runs/filter", json=body)
             r.raise_for_status()
             found = {str(fr["id"]): fr for fr in r.json()}
         except httpx.HTTPStatusError as e:
@@ -239,7 +265,7 @@ class PrefectLauncher:
     def deployment_id(self, names: list[str]) -> str:
         """The id of the first of ``names`` Prefect has; InputError naming them all when it has none."""
         for dep in names:
-            r = self.client.get(f"deployments/name/{dep}")
+            r = self.request("GET", f"deployments/name/{dep}")
             if r.status_code == 404:
                 continue
             r.raise_for_status()
@@ -249,7 +275,8 @@ class PrefectLauncher:
     def launch(self, req: RunRequest) -> LaunchResult:
         try:
             dep_id = self.deployment_id(self.deployment_names(req))
-            r = self.client.post(
+            r = self.request(
+                "POST",
                 f"deployments/{dep_id}/create_flow_run",
                 json={"name": req.name, "parameters": flow_parameters(req), "tags": [API_TAG]},
             )

@@ -42,6 +42,18 @@ def _prefect(*args: str, env: dict[str, str], cwd: Path = ROOT) -> str:
     return r.stdout
 
 
+def _api(method: str, url: str, **kwargs: Any) -> httpx.Response:
+    """A request to the Prefect API, retried as Prefect's own client retries it: the server answers 503 while
+    its SQLite database is locked (its scheduler loop writing the runs a deploy planned, under load)."""
+    for _ in range(20):
+        r = httpx.request(method, url, timeout=30, **kwargs)
+        if r.status_code != 503:
+            break
+        time.sleep(0.5)
+    r.raise_for_status()
+    return r
+
+
 @pytest.fixture()
 def deployed(tmp_path: Path, prefect_home: Callable[[Path], Path]) -> Iterator[tuple[str, dict[str, str]]]:
     """A Prefect server set up by the commands of ``deploy/prefect.yaml``'s header (the work pools, the ``gpu``
@@ -78,14 +90,12 @@ def _stop(worker: subprocess.Popen[bytes]) -> None:
 
 
 def _flow_runs(api: str, **filters: Any) -> list[dict[str, Any]]:
-    r = httpx.post(f"{api}/flow_runs/filter", json={"flow_runs": filters, "sort": "EXPECTED_START_TIME_ASC"})
-    r.raise_for_status()
+    r = _api("POST", f"{api}/flow_runs/filter", json={"flow_runs": filters, "sort": "EXPECTED_START_TIME_ASC"})
     return list(r.json())
 
 
 def _deployment(api: str, name: str) -> dict[str, Any]:
-    r = httpx.get(f"{api}/deployments/name/{name}")
-    r.raise_for_status()
+    r = _api("GET", f"{api}/deployments/name/{name}")
     return dict(r.json())
 
 
@@ -97,7 +107,7 @@ def _check_schedules(api: str) -> None:
         dep = _deployment(api, name)
         # Prefect's scheduler fills the next runs in within seconds of a deploy (a loop of its own, later
         # under load); asked now, it plans the same runs from the same schedule, once
-        httpx.post(f"{api}/deployments/{dep['id']}/schedule", json={"min_runs": 3}).raise_for_status()
+        _api("POST", f"{api}/deployments/{dep['id']}/schedule", json={"min_runs": 3})
         planned = _flow_runs(api, deployment_id={"any_": [dep["id"]]}, state={"type": {"any_": ["SCHEDULED"]}})
         starts = [datetime.fromisoformat(r["expected_start_time"]) for r in planned]
         assert len(starts) >= 2 and all(s.utcoffset() == timedelta(0) for s in starts), (name, starts)
@@ -116,7 +126,7 @@ def test_schedules_and_a_deployed_run_filed_where_the_service_queued_it(
 
     api, env = deployed
     _check_schedules(api)
-    gpu = httpx.get(f"{api}/concurrency_limits/tag/gpu")
+    gpu = _api("GET", f"{api}/concurrency_limits/tag/gpu")
     assert gpu.status_code == 200 and gpu.json()["concurrency_limit"] == 1  # one reconstruction per GPU
     world = tmp_path / "world"
     generate_world(SynthConfig(shapes=2, views=8, size=64, seed=3), world)
@@ -130,7 +140,7 @@ def test_schedules_and_a_deployed_run_filed_where_the_service_queued_it(
     r = c.post("/api/runs", json=body | {"name": "cancelled-1"}, headers=AUTH)
     assert r.status_code == 202, r.text
     cancel = {"state": {"type": "CANCELLED", "message": "cancelled by an operator"}, "force": True}
-    httpx.post(f"{api}/flow_runs/{r.json()['flow_run_id']}/set_state", json=cancel).raise_for_status()
+    _api("POST", f"{api}/flow_runs/{r.json()['flow_run_id']}/set_state", json=cancel)
     worker_env = env | {"SHAPEMINER_DATA_DIR": str(data), "SHAPEMINER_BACKBONE": "silhouette",
                         "PREFECT_HOME": str(tmp_path / "prefect-worker"),
                         "PREFECT_WORKER_QUERY_SECONDS": "1"}  # polls every second, not every 10  # fmt: skip
@@ -156,13 +166,13 @@ def test_schedules_and_a_deployed_run_filed_where_the_service_queued_it(
     assert [s["stage"] for s in run["stages"]] == ["masks", "group", "reconstruct", "file"]
     listed = c.get("/api/shapes", params={"run": "nightly-1"}).json()
     assert run["counts"]["shapes"] >= 1 and listed["total"] == run["counts"]["shapes"]
-    fr = httpx.get(f"{api}/flow_runs/{flow_run_id}").json()
+    fr = _api("GET", f"{api}/flow_runs/{flow_run_id}").json()
     assert fr["state"]["type"] == "COMPLETED" and fr["name"] == "nightly-1"  # named after the run in Prefect too
     assert fr["parameters"]["path"] == str((world / "images").resolve()) and (data / "runs" / "nightly-1").is_dir()
     # a prompt with no deployment of its own goes to the on-demand one (the gpu pool: no worker here)
     r = c.post("/api/runs", json={"prompt": "Desk lamp", "source": "captions", "num_images": 10}, headers=AUTH)
     assert r.status_code == 202, r.text
-    fr = httpx.get(f"{api}/flow_runs/{r.json()['flow_run_id']}").json()
+    fr = _api("GET", f"{api}/flow_runs/{r.json()['flow_run_id']}").json()
     assert fr["deployment_id"] == _deployment(api, "mine-prompt/mine-prompt")["id"] and fr["work_queue_name"]
     assert fr["name"] == r.json()["name"] == f"desk-lamp-{datetime.now(UTC):%Y-%m-%d}"
     assert fr["parameters"]["source"] == "captions" and fr["state"]["type"] == "SCHEDULED"

@@ -174,6 +174,32 @@ def test_prefect_down_or_refusing_is_503(tmp_path: Path) -> None:
         assert r.status_code == 503 and "Prefect API" in r.json()["detail"] and "prefect.test" not in r.text
 
 
+def test_a_busy_prefect_is_asked_again(tmp_path: Path) -> None:
+    """Prefect's 503 while its database is locked (SQLite, its scheduler writing) is retried as its own client
+    retries it: the run is created on the third try, after waits of 0.25 and 0.5 s; a Prefect that stays busy
+    gets four tries, then the API answers 503 within the policy's seconds."""
+    from miner_core.acquire.retry import Clock
+
+    inner = fake_prefect([], {"mine-prompt/mine-prompt-chair": "dep-c"})
+    busy = {"left": 2}
+
+    def flaky(req: httpx.Request) -> httpx.Response:
+        if req.url.path.endswith("/create_flow_run") and busy["left"] > 0:
+            busy["left"] -= 1
+            return httpx.Response(503, json={"detail": "Service Unavailable"})
+        return inner.handle_request(req)
+
+    for left, status, tries in ((2, 202, 3), (99, 503, 4)):
+        busy["left"], slept = left, []
+        seen: list[httpx.Request] = []
+        c = prefect_app(tmp_path / str(left), httpx.MockTransport(lambda r: (seen.append(r), flaky(r))[1]))
+        c.app.state.ctx.launcher.clock = Clock(sleep=slept.append)  # type: ignore[attr-defined]
+        r = c.post("/api/runs", json={"prompt": "chair"}, headers=AUTH)
+        assert r.status_code == status, r.text
+        assert sum(q.url.path.endswith("/create_flow_run") for q in seen) == tries
+        assert slept == [0.25, 0.5, 1.0][: tries - 1]
+
+
 def test_launchers_by_name() -> None:
     assert LAUNCHERS.names() == ["prefect", "subprocess"]
     with pytest.raises(UnknownNameError, match="valid names: prefect, subprocess"):
