@@ -189,9 +189,10 @@ def test_a_busy_prefect_is_asked_again(tmp_path: Path) -> None:
             return httpx.Response(503, json={"detail": "Service Unavailable"})
         return inner.handle_request(req)
 
+    seen: list[httpx.Request] = []
     for left, status, tries in ((2, 202, 3), (99, 503, 4)):
         busy["left"], slept = left, []
-        seen: list[httpx.Request] = []
+        seen.clear()
         c = prefect_app(tmp_path / str(left), httpx.MockTransport(lambda r: (seen.append(r), flaky(r))[1]))
         c.app.state.ctx.launcher.clock = Clock(sleep=slept.append)  # type: ignore[attr-defined]
         r = c.post("/api/runs", json={"prompt": "chair"}, headers=AUTH)
