@@ -136,8 +136,7 @@ def prefect_home(tmp_path_factory: pytest.TempPathFactory, worker_id: str) -> Ca
             work.mkdir()
             env = {**os.environ, "PREFECT_HOME": str(work)}
             env.pop("PREFECT_API_URL", None)
-            prefect = str(Path(sys.executable).with_name("prefect"))
-            r = subprocess.run([prefect, "server", "database", "upgrade", "-y"], env=env, capture_output=True,
+            r = subprocess.run([PREFECT, "server", "database", "upgrade", "-y"], env=env, capture_output=True,
                                text=True, timeout=300)  # fmt: skip
             assert r.returncode == 0 and (work / "prefect.db").is_file(), r.stdout[-2000:] + r.stderr[-2000:]
             work.rename(template.parent)
@@ -148,6 +147,18 @@ def prefect_home(tmp_path_factory: pytest.TempPathFactory, worker_id: str) -> Ca
         return home
 
     return make
+
+
+PREFECT = str(Path(sys.executable).with_name("prefect"))  # the venv's Prefect command line
+
+
+def prefect_cli(*args: str, env: dict[str, str], cwd: Path | None = None, timeout: float = 180) -> str:
+    """``prefect --no-prompt <args>`` under ``env`` (its ``PREFECT_HOME`` or ``PREFECT_API_URL``); it must
+    succeed; its stdout."""
+    r = subprocess.run([PREFECT, "--no-prompt", *args], env=env, cwd=cwd, capture_output=True, text=True,
+                       timeout=timeout)  # fmt: skip
+    assert r.returncode == 0, f"prefect {' '.join(args)}:\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}"
+    return r.stdout
 
 
 def free_port() -> int:
@@ -167,9 +178,8 @@ def prefect_server(home: Path, log: Path) -> Iterator[str]:
     env = {**os.environ, "PREFECT_HOME": str(home), "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
            "PREFECT_SERVER_UI_ENABLED": "false"}  # fmt: skip
     env.pop("PREFECT_API_URL", None)
-    prefect = str(Path(sys.executable).with_name("prefect"))
     with log.open("wb") as out:
-        p = subprocess.Popen([prefect, "server", "start", "--host", "127.0.0.1", "--port", str(port)], env=env,
+        p = subprocess.Popen([PREFECT, "server", "start", "--host", "127.0.0.1", "--port", str(port)], env=env,
                              stdout=out, stderr=subprocess.STDOUT)  # fmt: skip
         url = f"http://127.0.0.1:{port}/api"
         try:

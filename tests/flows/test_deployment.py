@@ -14,7 +14,6 @@ import os
 import re
 import shlex
 import subprocess
-import sys
 import time
 from collections.abc import Callable, Iterator
 from datetime import UTC, datetime, timedelta
@@ -27,19 +26,11 @@ from fastapi.testclient import TestClient
 
 from miner_core.settings import Settings
 from miner_core.synthetic.world import SynthConfig, generate_world
-from tests.conftest import prefect_server
+from tests.conftest import PREFECT, prefect_cli, prefect_server
 from tests.service.conftest import TOKEN
 
 ROOT = Path(__file__).resolve().parents[2]
-PREFECT = str(Path(sys.executable).with_name("prefect"))
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
-
-
-def _prefect(*args: str, env: dict[str, str], cwd: Path = ROOT) -> str:
-    r = subprocess.run([PREFECT, "--no-prompt", *args], env=env, cwd=cwd, capture_output=True, text=True,
-                       timeout=180)  # fmt: skip
-    assert r.returncode == 0, f"prefect {' '.join(args)}:\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}"
-    return r.stdout
 
 
 def _api(method: str, url: str, **kwargs: Any) -> httpx.Response:
@@ -74,7 +65,7 @@ def deployed(tmp_path: Path, prefect_home: Callable[[Path], Path]) -> Iterator[t
             assert p.returncode == 0, f"prefect {command}:\n{out[-3000:]}"
         assert "directory: /opt/shapeminer\n" in shipped
         (tmp_path / "prefect.yaml").write_text(shipped.replace("directory: /opt/shapeminer\n", f"directory: {ROOT}\n"))
-        _prefect("deploy", "--all", "--prefect-file", str(tmp_path / "prefect.yaml"), env=env)
+        prefect_cli("deploy", "--all", "--prefect-file", str(tmp_path / "prefect.yaml"), env=env, cwd=ROOT)
         yield api, env
 
 

@@ -26,6 +26,7 @@ from miner_core.catalogue.models import Cluster, Image, Pose, Run, Shape
 from miner_core.service.app import create_app
 from miner_core.settings import Settings
 from miner_core.synthetic.world import SynthConfig, generate_world
+from tests.conftest import prefect_cli
 
 ROOT = Path(__file__).resolve().parents[2]
 TIMEOUT_S = 4.0
@@ -107,20 +108,13 @@ def _finished(log: str, task: str, state: str) -> int:
     return sum(1 for line in log.splitlines() if f"Task run '{task}-" in line and f"Finished in state {state}" in line)
 
 
-def _prefect(env: dict[str, str], *args: str) -> None:
-    """The ``prefect`` command with ``args`` against the run's Prefect home; it must succeed."""
-    r = subprocess.run([str(Path(sys.executable).with_name("prefect")), *args], env=env, capture_output=True,
-                       text=True, timeout=120)  # fmt: skip
-    assert r.returncode == 0, r.stdout + r.stderr
-
-
 @pytest.mark.slow
 def test_kill_9_then_rerun_resumes_from_the_cache(tmp_path: Path, prefect_home: Callable[[Path], Path]) -> None:
     world = tmp_path / "world"
     generate_world(SynthConfig(shapes=2, views=6, size=64, seed=3), world)  # two clusters: one cached, one redone
     env = _env(tmp_path / "crash", prefect_home)
     # one reconstruction at a time, as on a one-GPU worker: the tag limit the deployments document
-    _prefect(env, "concurrency-limit", "create", "gpu", "1")
+    prefect_cli("concurrency-limit", "create", "gpu", "1", env=env, timeout=120)
 
     p = _mine(env, world, tmp_path / "crash.log")
     deadline = time.monotonic() + 400
@@ -154,7 +148,7 @@ def test_kill_9_then_rerun_resumes_from_the_cache(tmp_path: Path, prefect_home: 
 
     # the kill may come while a reconstruction holds the gpu slot, whose lease died with the ephemeral server:
     # leave it so for certain (the database still counts it), and the rerun must free it rather than wait
-    _prefect(env, "global-concurrency-limit", "update", "tag:gpu", "--active-slots", "1")
+    prefect_cli("global-concurrency-limit", "update", "tag:gpu", "--active-slots", "1", env=env, timeout=120)
     p = _mine(env, world, tmp_path / "resume.log")
     assert p.wait(timeout=600) == 0, (tmp_path / "resume.log").read_text()[-3000:]
     log = (tmp_path / "resume.log").read_text()
