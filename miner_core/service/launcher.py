@@ -191,11 +191,11 @@ class PrefectLauncher:
         self.factory = ctx.factory
         self.clock: Clock | None = None  # the retries' clock (tests inject one that does not sleep)
 
-    def request(self, method: str, path: str, **kwargs: Any) -> httpx.Response:
+    def request(self, method: str, path: str, retry: bool = True, **kwargs: Any) -> httpx.Response:
         """``method`` ``path`` on the Prefect API, sent again while the answer is one of :data:`PREFECT_BUSY`,
-        under :data:`PREFECT_RETRY`; the last answer once it gives up. Other answers and transport errors (Prefect
-        down) come back at once."""
-        retrier = Retrier(PREFECT_RETRY, self.clock)
+        under :data:`PREFECT_RETRY` (once only without ``retry``); the last answer once it gives up. Other answers
+        and transport errors (Prefect down) come back at once."""
+        retrier = Retrier(PREFECT_RETRY if retry else RetryPolicy(attempts=1), self.clock)
         for attempt in retrier.attempts:
             r = self.client.request(method, path, **kwargs)
             if r.status_code not in PREFECT_BUSY:
@@ -236,7 +236,8 @@ class PrefectLauncher:
             return []
         body = {"flow_runs": {"id": {"any_": list(queued)}}, "limit": len(queued)}
         try:
-            r = self.request("POST", "flow_runs/filter", json=body)
+            # not retried: the sweep that calls it runs inside a read of the runs, and runs again in 30 s
+            r = self.request("POST", "flow_runs/filter", retry=False, json=body)
             r.raise_for_status()
             found = {str(fr["id"]): fr for fr in r.json()}
         except httpx.HTTPStatusError as e:

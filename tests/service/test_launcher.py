@@ -199,6 +199,17 @@ def test_a_busy_prefect_is_asked_again(tmp_path: Path) -> None:
         assert r.status_code == status, r.text
         assert sum(q.url.path.endswith("/create_flow_run") for q in seen) == tries
         assert slept == [0.25, 0.5, 1.0][: tries - 1]
+    # the reconciliation, inside a read of the runs, asks once: the next sweep asks again
+    from miner_core.catalogue.lifecycle import queue_run
+    from miner_core.service.launcher import LaunchError
+
+    c = prefect_app(tmp_path / "reads", fake_prefect([], {}, fail=503))
+    ctx, slept = c.app.state.ctx, []  # type: ignore[attr-defined]
+    ctx.launcher.clock = Clock(sleep=slept.append)
+    queue_run(ctx.factory, "waiting", "folder", flow_run_id="fr-9")
+    with pytest.raises(LaunchError, match="503"):
+        ctx.launcher.reconcile()
+    assert slept == [] and c.get("/api/runs/waiting").json()["status"] == "queued"
 
 
 def test_launchers_by_name() -> None:
