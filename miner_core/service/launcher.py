@@ -8,7 +8,7 @@
   pool runs it. A run still ``queued`` when its flow run is over (cancelled, crashed before its flow began,
   or completed while filing into another catalogue) is recorded ``failed`` with why
   (:meth:`PrefectLauncher.reconcile`, called by the service's sweep). An answer that says "busy, try
-  again" (429, 502, 503: a SQLite-backed server answers 503 while its scheduler holds the database) is
+  again" (429, 503: a SQLite-backed server answers 503 while its scheduler holds the database) is
   retried briefly, as Prefect's own client retries it (:meth:`PrefectLauncher.request`).
 * ``subprocess`` -- no Prefect server: ``python -m flows.cli mine ...`` in the background on this machine
   (the flow then runs on an ephemeral Prefect API). The run's row is created at once with status
@@ -164,7 +164,10 @@ RECONCILE_BATCH = 200  # queued runs looked up in Prefect per reconciliation (th
 PREFECT_RETRY = RetryPolicy(attempts=4, backoff=0.25, max_retry_after=5.0, deadline=5.0)
 """How the launcher retries a busy Prefect API: waits of 0.25, 0.5 and 1 s (or its ``Retry-After``, up to 5 s),
 never past 5 s in all, so that ``POST /api/runs`` still answers within seconds when Prefect stays busy."""
-PREFECT_BUSY = (429, 502, 503)  # the answers Prefect's client retries too
+PREFECT_BUSY = (429, 503)
+"""The answers that say the request was not processed: Too Many Requests, and Prefect's Service Unavailable (its
+transaction rolled back). A 502 is not among them: a gateway may have passed the request on, and a flow run
+created twice would mine the run twice."""
 
 
 def flow_parameters(req: RunRequest) -> dict[str, Any]:
