@@ -71,6 +71,7 @@ class ShapeRecord:
     timings: dict[str, Any] = field(default_factory=dict)
     metrics: dict[str, Any] | None = None
     poses: list[PoseRecord] = field(default_factory=list)
+    left_out: dict[str, str] = field(default_factory=dict)  # image sha256 -> why the reconstruction left it out
 
 
 @dataclass(frozen=True)
@@ -180,6 +181,10 @@ def file_cluster(factory: sessionmaker[Session], store: Store, run_id: int, rec:
             sh.views_disagreeing, sh.rejected_reason = rec.shape.views_disagreeing, rec.shape.rejected_reason
             sh.mirror_asymmetry = rec.shape.mirror_asymmetry
             sh.timings, sh.metrics = rec.shape.timings, rec.shape.metrics
+            unknown = sorted(set(rec.shape.left_out) - set(images))
+            if unknown:
+                raise InputError(f"cluster {rec.label}", f"left-out image that is not filed: {unknown[0]}")
+            sh.left_out = dict(rec.shape.left_out)
             s.flush()
             poses = {p.image_id: p for p in s.scalars(select(Pose).where(Pose.shape_id == sh.id))}
             for pr in rec.shape.poses:

@@ -135,6 +135,8 @@ class Shape(Base):
     field_backend: Mapped[str] = mapped_column(String(20))
     timings: Mapped[dict[str, Any]] = mapped_column(default=dict)
     metrics: Mapped[dict[str, Any] | None] = mapped_column(JSON)  # against ground truth, when known
+    # the cluster's images the reconstruction left out: sha256 -> why (None: filed before it was recorded)
+    left_out: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
 
     cluster: Mapped[Cluster] = relationship(back_populates="shape")

@@ -86,14 +86,15 @@ def list_shapes(
 
 
 def shape_detail(factory: sessionmaker[Session], shape_id: int) -> dict[str, Any]:
-    """Everything about one shape: its row, run, cluster, object keys, every pose with its image, and its
-    reviews, newest first (three queries in one session)."""
+    """Everything about one shape: its row, run, cluster, object keys, every pose with its image, the images of
+    its cluster the reconstruction left out with why, and its reviews, newest first (four queries in one
+    session)."""
     # Core column selects, not ORM entities: the service's hottest read, and the rows are only read
     with factory() as s:
         row = s.execute(
             select(Shape.id, Shape.reprojection_loss, Shape.one_minus_iou, Shape.accepted, Shape.views_disagreeing,
                    Shape.mirror_asymmetry, Shape.rejected_reason, Shape.field_backend, Shape.mesh_keys,
-                   Shape.thumbnail_keys, Shape.timings, Shape.metrics, Shape.created_at,
+                   Shape.thumbnail_keys, Shape.timings, Shape.metrics, Shape.created_at, Shape.left_out,
                    Cluster.id, Cluster.label, Cluster.threshold, Cluster.size, Run.name, Run.prompt)
             .join(Cluster, Shape.cluster_id == Cluster.id)
             .join(Run, Cluster.run_id == Run.id)
@@ -102,7 +103,7 @@ def shape_detail(factory: sessionmaker[Session], shape_id: int) -> dict[str, Any
         if row is None:
             raise InputError(f"shape {shape_id}", "no such shape in the catalogue")
         (sid, loss, miou, accepted, disagreeing, asymmetry, reason, backend, mesh_keys, thumbs, timings, metrics,
-         created, cl_id, cl_label, cl_threshold, cl_size, run_name, run_prompt) = row  # fmt: skip
+         created, left_out, cl_id, cl_label, cl_threshold, cl_size, run_name, run_prompt) = row  # fmt: skip
         poses = s.execute(
             select(Pose.R, Pose.t, Pose.K, Pose.reprojection_loss, Pose.one_minus_iou, Image.source, Image.id,
                    Image.store_key, Image.width, Image.height, Image.sha256, Image.caption, Image.licence,
@@ -111,6 +112,11 @@ def shape_detail(factory: sessionmaker[Session], shape_id: int) -> dict[str, Any
             .where(Pose.shape_id == shape_id)
             .order_by(Image.id)
         ).all()  # fmt: skip
+        left = s.execute(
+            select(Image.id, Image.source, Image.store_key, Image.sha256)
+            .where(Image.cluster_id == cl_id, Image.sha256.in_(list(left_out or {})))
+            .order_by(Image.id)
+        ).all() if left_out else []  # fmt: skip
         reviews = s.execute(
             select(Review.id, Review.shape_id, Review.decision, Review.note, Review.created_at)
             .where(Review.shape_id == shape_id)
@@ -139,6 +145,8 @@ def shape_detail(factory: sessionmaker[Session], shape_id: int) -> dict[str, Any
                  "attribution": attr}
                 for R, t, K, loss, miou, src, iid, key, w, h, sha, cap, lic, attr in poses
             ],
+            "left_out": [{"image": src, "image_id": iid, "image_key": key, "sha256": sha, "reason": left_out[sha]}
+                         for iid, src, key, sha in left],
             "reviews": [review_json(r) for r in reviews],
         }  # fmt: skip
 

@@ -344,6 +344,7 @@ def shape_record(
         thumbnails=turntable_pngs(mesh, 128, 4),
         timings=report.timings_s.model_dump(),
         poses=poses,
+        left_out={sha_of_stem[lo.file]: lo.reason for lo in report.init.left_out if lo.file in sha_of_stem},
     )
 
 

@@ -154,6 +154,9 @@ def shape_view(ctx: ServiceContext, shape_id: int) -> dict[str, Any]:
         "thumbnail_urls": [f"/api/shapes/{shape_id}/thumbnails/{k}.png" for k in range(len(d["thumbnail_keys"]))],
         "timings": d["timings"] or {}, "metrics": d["metrics"], "created_at": d["created_at"],
         "images": images, "review": reviews[0] if reviews else None, "reviews": reviews,
+        "left_out": [{"image_id": lo["image_id"], "file": public_source(lo["image"]), "reason": lo["reason"],
+                      "image_url": f"/api/images/{lo['image_id']}/content" if lo["image_key"] else None}
+                     for lo in d["left_out"]],
     }  # fmt: skip
 
 

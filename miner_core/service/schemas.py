@@ -98,6 +98,16 @@ class ImagePose(BaseModel):
     attribution: str | None = Field(None, description="Who to credit, as plain text (prompt runs).")
 
 
+class LeftOutImage(BaseModel):
+    """An image of the shape's cluster that the reconstruction left out, and why (too few co-part keypoints,
+    too few reconstructed point tracks)."""
+
+    image_id: int
+    file: str | None = Field(description="The image's file name or URL (never a server path).")
+    reason: str
+    image_url: str | None
+
+
 class ReviewOut(BaseModel):
     id: int
     shape_id: int
@@ -135,6 +145,9 @@ class ShapeDetail(BaseModel):
     images: list[ImagePose]
     review: ReviewOut | None = Field(description="The newest review, if any.")
     reviews: list[ReviewOut]
+    left_out: list[LeftOutImage] = Field(
+        default_factory=list, description="Images of the cluster the reconstruction left out, with why (no pose)."
+    )
 
 
 class ClusterImage(BaseModel):

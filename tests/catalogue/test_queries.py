@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 import trimesh
 
 from miner_core.catalogue.db import make_engine, open_catalogue, upgrade
@@ -121,3 +122,53 @@ def test_turntable_thumbnails_differ_by_azimuth() -> None:
     frames = turntable_pngs(trimesh.util.concatenate([a, b]), 48, 4)
     assert len(frames) == 4 and all(f.startswith(b"\x89PNG") for f in frames)
     assert len(set(frames)) == 4
+
+
+def test_left_out_images_are_shown_with_why(db_url: str, tmp_path: Path) -> None:  # noqa: F811
+    """The images of a cluster its reconstruction left out are filed with their reasons and come back in the
+    shape's detail, its API answer and its page, beside the posed ones; a reason for an image the run never
+    filed is refused, and nothing of that cluster is filed."""
+    from fastapi.testclient import TestClient
+
+    from miner_core.catalogue.queries import shape_detail
+    from miner_core.errors import InputError
+    from miner_core.service.app import create_app
+    from miner_core.settings import Settings
+
+    if not db_url.startswith("sqlite"):
+        upgrade(make_engine(db_url))
+    factory, store_url = open_catalogue(db_url), f"file://{tmp_path}/store"
+    rid = ensure_run(factory, "photos", "folder")
+    ims = [ImageRecord(f"/photos/dino{i:04d}.png", hashlib.sha256(str(i).encode()).hexdigest()) for i in range(4)]
+    file_images(factory, rid, ims)
+    mesh = trimesh.creation.icosphere(subdivisions=1, radius=0.3)
+    K = [[60.0, 0.0, 31.5], [0.0, 60.0, 31.5], [0.0, 0.0, 1.0]]
+    why = "sees 3 reconstructed point tracks (need 16)"
+    rec = ShapeRecord(meshes={"ply": encode_mesh(mesh, "ply")}, reprojection_loss=0.02, one_minus_iou=0.04,
+                      accepted=True, field_backend="grid",
+                      poses=[PoseRecord(im.sha256, np.eye(3).tolist(), [0.0, 0.0, 2.5], K) for im in ims[:3]],
+                      left_out={ims[3].sha256: why})  # fmt: skip
+    store = FileStore(store_url)
+    cid = file_cluster(factory, store, rid, ClusterRecord(0, 0.6, [im.sha256 for im in ims], rec))
+    bad = ShapeRecord(meshes={}, reprojection_loss=0.1, one_minus_iou=0.2, accepted=False, field_backend="grid",
+                      left_out={"f" * 64: why})  # fmt: skip
+    with pytest.raises(InputError, match="left-out image that is not filed"):
+        file_cluster(factory, store, rid, ClusterRecord(1, 0.6, [ims[0].sha256], bad))
+
+    from sqlalchemy import select
+
+    from miner_core.catalogue.models import Cluster, Shape
+
+    with factory() as s:
+        sid = s.scalar(select(Shape.id).where(Shape.cluster_id == cid))
+        assert s.scalar(select(Cluster.id).where(Cluster.run_id == rid, Cluster.label == 1)) is None
+    d = shape_detail(factory, sid)
+    assert [p["image"] for p in d["poses"]] == [im.source for im in ims[:3]]
+    assert d["left_out"] == [{"image": ims[3].source, "image_id": d["left_out"][0]["image_id"], "image_key": None,
+                              "sha256": ims[3].sha256, "reason": why}]  # fmt: skip
+    with TestClient(create_app(Settings(database_url=db_url, store_url=store_url, data_dir=tmp_path / "d"))) as c:
+        body = c.get(f"/api/shapes/{sid}").json()
+        assert body["left_out"] == [{"image_id": d["left_out"][0]["image_id"], "file": "dino0003.png",
+                                     "reason": why, "image_url": None}]  # fmt: skip
+        page = c.get(f"/shapes/{sid}").text
+        assert "Left out of the reconstruction" in page and why in page and "dino0003.png" in page

@@ -13,7 +13,7 @@ import trimesh
 from miner_core.io.meshes import save_mesh
 from miner_core.pipeline.mining import camera_sources, held_asymmetry, rejection_reason, shape_record
 from miner_core.pipeline.run_names import run_dir
-from miner_core.recon.report import ClusterReport, ClusterScore, ImageScore, InitReport, Timings
+from miner_core.recon.report import ClusterReport, ClusterScore, ImageScore, InitReport, LeftOut, Timings
 
 
 def test_a_shape_within_both_limits_is_accepted() -> None:
@@ -60,6 +60,18 @@ def test_only_co_part_cameras_are_held_to_the_symmetry_check(tmp_path: Path, sou
     assert rec.accepted is accepted and rec.mirror_asymmetry == 0.03
     assert (rec.rejected_reason or "").startswith("not mirror-symmetric") is not accepted
     assert held_asymmetry(0.03, source) == (None if accepted else 0.03)
+
+
+def test_the_images_the_reconstruction_left_out_go_to_the_catalogue_with_why(tmp_path: Path) -> None:
+    """The report's ``init.left_out`` (by file stem) becomes the shape row's ``left_out`` (by sha256)."""
+    save_mesh(trimesh.creation.box(extents=(1.0, 0.5, 0.3)), tmp_path / "mesh.ply")
+    cam = {"file": "a", "R": np.eye(3).tolist(), "t": [0.0, 0.0, 3.0], "K": np.eye(3).tolist()}
+    (tmp_path / "cameras.json").write_text(json.dumps({"images": [cam]}))
+    report = _report("points")
+    report.init.left_out = [LeftOut(file="b", reason="sees 3 reconstructed point tracks (need 16)")]
+    rec = shape_record(tmp_path, report, {"a": "0" * 64, "b": "1" * 64}, accept_max_loss=0.0677)
+    assert rec.left_out == {"1" * 64: "sees 3 reconstructed point tracks (need 16)"}
+    assert [p.image_sha256 for p in rec.poses] == ["0" * 64]
 
 
 def test_the_camera_source_of_each_reconstructed_cluster_is_read_from_its_report(tmp_path: Path) -> None:
