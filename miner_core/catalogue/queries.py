@@ -87,8 +87,8 @@ def list_shapes(
 
 def shape_detail(factory: sessionmaker[Session], shape_id: int) -> dict[str, Any]:
     """Everything about one shape: its row, run, cluster, object keys, every pose with its image, the images of
-    its cluster the reconstruction left out with why, and its reviews, newest first (four queries in one
-    session)."""
+    its cluster the reconstruction left out with why, and its reviews, newest first (three queries in one
+    session, a fourth when some image was left out)."""
     # Core column selects, not ORM entities: the service's hottest read, and the rows are only read
     with factory() as s:
         row = s.execute(
@@ -114,7 +114,7 @@ def shape_detail(factory: sessionmaker[Session], shape_id: int) -> dict[str, Any
         ).all()  # fmt: skip
         left = s.execute(
             select(Image.id, Image.source, Image.store_key, Image.sha256)
-            .where(Image.cluster_id == cl_id, Image.sha256.in_(list(left_out or {})))
+            .where(Image.cluster_id == cl_id, Image.sha256.in_(list(left_out)))
             .order_by(Image.id)
         ).all() if left_out else []  # fmt: skip
         reviews = s.execute(
