@@ -385,7 +385,8 @@ def fail_run(
 
 
 def export_manifest(database_url: str, store_url: str, run_name: str, out: Path) -> dict[str, Any]:
-    """The run as JSON (docs/design.md): images with cluster, pose and error; clusters with their shape, whose
+    """The run as JSON (docs/design.md): images with cluster, pose and error (or why the reconstruction left
+    them out); clusters with their shape, whose
     mesh is also written next to the manifest (``mesh_path``) and named by its store URI (``mesh_uri``)."""
     factory = open_catalogue(database_url)
     store = open_store(store_url)
@@ -403,6 +404,7 @@ def export_manifest(database_url: str, store_url: str, run_name: str, out: Path)
         poses = {
             p.image_id: p for p in s.scalars(select(Pose).where(Pose.shape_id.in_([sh.id for sh in shapes.values()])))
         }
+        left_out = {sha: why for sh in shapes.values() for sha, why in (sh.left_out or {}).items()}
         img_rows = []
         for im in images:
             p = poses.get(im.id)
@@ -418,6 +420,7 @@ def export_manifest(database_url: str, store_url: str, run_name: str, out: Path)
                     "cluster": label_of.get(im.cluster_id) if im.cluster_id is not None else None,
                     "pose": {"R": p.R, "t": p.t, "K": p.K} if p is not None else None,
                     "reprojection_error": p.reprojection_loss if p is not None else None,
+                    "left_out": left_out.get(im.sha256),  # why its cluster's reconstruction left it out
                 }
             )
         cl_rows = []

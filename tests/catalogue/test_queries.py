@@ -172,3 +172,9 @@ def test_left_out_images_are_shown_with_why(db_url: str, tmp_path: Path) -> None
                                      "reason": why, "image_url": None}]  # fmt: skip
         page = c.get(f"/shapes/{sid}").text
         assert "Left out of the reconstruction" in page and why in page and "dino0003.png" in page
+    from miner_core.pipeline.mining import export_manifest
+
+    rows = export_manifest(db_url, store_url, "photos", tmp_path / "manifest.json")["images"]
+    assert [(r["file"], r["pose"] is None, r["left_out"]) for r in rows] == [
+        ("dino0000.png", False, None), ("dino0001.png", False, None), ("dino0002.png", False, None),
+        ("dino0003.png", True, why)]  # fmt: skip
