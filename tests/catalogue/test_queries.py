@@ -9,6 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
+from fastapi.testclient import TestClient
+from sqlalchemy import select
 
 from miner_core.catalogue.db import make_engine, open_catalogue, upgrade
 from miner_core.catalogue.filing import (
@@ -20,8 +22,14 @@ from miner_core.catalogue.filing import (
     file_cluster,
     file_images,
 )
+from miner_core.catalogue.models import Cluster, Shape
+from miner_core.catalogue.queries import shape_detail
+from miner_core.errors import InputError
 from miner_core.io.meshes import decode_mesh, encode_mesh
+from miner_core.pipeline.mining import export_manifest
 from miner_core.render.figures import turntable_pngs
+from miner_core.service.app import create_app
+from miner_core.settings import Settings
 from miner_core.store.file import FileStore
 from tests.catalogue.test_catalogue import db_url  # noqa: F401  (the sqlite / postgres fixture)
 from tests.cli.runner import run
@@ -128,13 +136,6 @@ def test_left_out_images_are_shown_with_why(db_url: str, tmp_path: Path) -> None
     """The images of a cluster its reconstruction left out are filed with their reasons and come back in the
     shape's detail, its API answer and its page, beside the posed ones; a reason for an image the run never
     filed is refused, and nothing of that cluster is filed."""
-    from fastapi.testclient import TestClient
-
-    from miner_core.catalogue.queries import shape_detail
-    from miner_core.errors import InputError
-    from miner_core.service.app import create_app
-    from miner_core.settings import Settings
-
     if not db_url.startswith("sqlite"):
         upgrade(make_engine(db_url))
     factory, store_url = open_catalogue(db_url), f"file://{tmp_path}/store"
@@ -155,10 +156,6 @@ def test_left_out_images_are_shown_with_why(db_url: str, tmp_path: Path) -> None
     with pytest.raises(InputError, match="left-out image that is not filed"):
         file_cluster(factory, store, rid, ClusterRecord(1, 0.6, [ims[0].sha256], bad))
 
-    from sqlalchemy import select
-
-    from miner_core.catalogue.models import Cluster, Shape
-
     with factory() as s:
         sid = s.scalar(select(Shape.id).where(Shape.cluster_id == cid))
         assert s.scalar(select(Cluster.id).where(Cluster.run_id == rid, Cluster.label == 1)) is None
@@ -172,8 +169,6 @@ def test_left_out_images_are_shown_with_why(db_url: str, tmp_path: Path) -> None
                                      "reason": why, "image_url": None}]  # fmt: skip
         page = c.get(f"/shapes/{sid}").text
         assert "Left out of the reconstruction" in page and why in page and "dino0003.png" in page
-    from miner_core.pipeline.mining import export_manifest
-
     rows = export_manifest(db_url, store_url, "photos", tmp_path / "manifest.json")["images"]
     assert [(r["file"], r["pose"] is None, r["left_out"]) for r in rows] == [
         ("dino0000.png", False, None), ("dino0001.png", False, None), ("dino0002.png", False, None),
