@@ -100,8 +100,10 @@ def demo(
     seed: Annotated[int, typer.Option(help="Seed of the world (1: a typical one, see the README).")] = 1,
     iters: Annotated[int, typer.Option(min=1, max=100_000, help="Bundle-adjustment steps per cluster.")] = 800,
 ) -> None:
-    """Generate a synthetic world, mine it through the flow on the embedded defaults, score it against the
-    truth (NMI, F1 per shape) and draw the clusters, the error-vs-F1 filter and the mesh turntables."""
+    """Generate a synthetic world, mine it through the flow on the embedded defaults, score it against the truth.
+
+    The scores are the clustering's NMI and each shape's F1; the pictures are the clusters, the error-vs-F1
+    filter and the mesh turntables."""
     from flows.mining import mine_folder
     from miner_core.pipeline.demo import demo_report, demo_world
     from miner_core.pipeline.mining import export_manifest

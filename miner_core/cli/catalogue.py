@@ -128,8 +128,9 @@ def shapes_export(
 
 @runs_app.command("list")
 def runs_list(as_json: Annotated[bool, typer.Option("--json", help="Print a JSON list.")] = False) -> None:
-    """Runs, newest first, with their stage, duration and counts (runs whose heartbeat stopped are marked
-    crashed first, as the service does)."""
+    """Runs, newest first, with their stage, duration and counts.
+
+    Runs whose heartbeat stopped are marked crashed first, as the service does."""
     from miner_core.catalogue.lifecycle import sweep_crashed
     from miner_core.catalogue.queries import list_runs
 

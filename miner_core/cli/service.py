@@ -85,8 +85,9 @@ def bench(
     json_file: Annotated[Path | None, typer.Option("--json", help="Also write the JSON here.")] = None,
     out: Annotated[Path, typer.Option(help="Folder for <suite>.json and <suite>.md.")] = Path("benchmarks"),
 ) -> None:
-    """Run a benchmark suite and write its figures (JSON + Markdown, with the machine) to benchmarks/; the
-    suites' progress lines go to stderr."""
+    """Run a benchmark suite and write its figures (JSON + Markdown, with the machine) to benchmarks/.
+
+    The suites' progress lines go to stderr."""
     import logging
     import sys
 

@@ -122,7 +122,7 @@ def embed(
     masks: Annotated[Path | None, typer.Option(help="Folder of masks matched by file stem.")] = None,
     seed: Annotated[int, typer.Option(help="Seed of the augmentations.")] = 0,
 ) -> None:
-    """Embed a folder: z = [max, mean, min] of the CLS features of N augmentations of each image (paper Eq. 1)."""
+    r"""Embed a folder: z = \[max, mean, min] of the CLS features of N augmentations of each image (paper Eq. 1)."""
     from miner_core.features.backbones import resolve_backbone
     from miner_core.features.embed import embed_collection
     from miner_core.features.grouping import collection_for

@@ -2,13 +2,21 @@
 
 from __future__ import annotations
 
+import inspect
 import json
+import re
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 import trimesh
+import typer
+from typer.testing import CliRunner
 
+import flows.cli  # noqa: F401  (adds mine and demo to the app)
+from miner_core.cli.app import app
 from miner_core.io.meshes import save_mesh
 from tests.cli.runner import run
 
@@ -36,6 +44,34 @@ COMMANDS = [
 def test_help_on_every_command(cmd: str) -> None:
     r = run(cmd, "--help")
     assert r.returncode == 0 and "Usage" in r.stdout
+
+
+def _commands(cmd: Any, path: list[str]) -> Iterator[tuple[list[str], Any]]:
+    yield path, cmd
+    for name, sub in getattr(cmd, "commands", {}).items():
+        yield from _commands(sub, [*path, name])
+
+
+def _plain(text: str) -> str:
+    """Words only: whitespace and rich's box drawing collapsed to one space."""
+    return re.sub(r"[\s│╭╮╰╯─]+", " ", text).strip()
+
+
+def test_help_shows_every_summary_and_option_as_written() -> None:
+    """Each command's summary is one line (rich keeps a docstring's line breaks in the command list) and its
+    --help shows that summary and every option's help word for word: rich markup read `z = [max, mean, min]`
+    as a tag and printed `z =  of`."""
+    checked = 0
+    for path, cmd in _commands(typer.main.get_command(app), []):
+        summary = inspect.cleandoc(cmd.help or "").split("\n\n")[0]
+        assert summary and "\n" not in summary, (path, summary)
+        r = CliRunner().invoke(app, [*path, "--help"], env={"COLUMNS": "2000"})
+        assert r.exit_code == 0, (path, r.output)
+        shown = _plain(r.output)
+        for text in [summary] + [p.help for p in cmd.params if getattr(p, "help", None)]:
+            assert _plain(text.replace("\\[", "[")) in shown, (path, text)
+            checked += 1
+    assert checked > 100
 
 
 def test_bad_usage_exits_2() -> None:
