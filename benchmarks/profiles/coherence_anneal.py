@@ -22,7 +22,7 @@ import json
 import multiprocessing as mp
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -52,20 +52,34 @@ def turned(d: np.ndarray, u: np.ndarray, sigma_deg: float, rng: np.random.Genera
             return v
 
 
-def anneal(masks: list[np.ndarray], start: list[Camera], tol: int, rng: np.random.Generator) -> list[Camera]:
-    """The annealing of the module docstring from ``start`` (translations kept); the best set seen."""
+def anneal(
+    masks: list[np.ndarray],
+    start: list[Camera],
+    tol: int,
+    rng: np.random.Generator,
+    penalty: Callable[[list[Camera]], float] | None = None,
+    steps: int = STEPS,
+) -> list[Camera]:
+    """The annealing of the module docstring from ``start`` (translations kept); the best set seen. With
+    ``penalty``, the objective is the coherence minus ``penalty(cameras)`` (``photo_anneal.py``)."""
     u = estimate_up(np.stack([c.R for c in start]))
     coh = SilhouetteCoherence(masks, start, resolution=SEARCH_RESOLUTION, tolerance_px=tol)
     dirs = [c.R[2].copy() for c in start]
-    score = coh.score()
+
+    def objective(coherence: float, cams: list[Camera]) -> float:
+        return coherence - (penalty(cams) if penalty is not None else 0.0)
+
+    score = objective(coh.score(), list(coh.cameras))
     best = (score, list(coh.cameras))
-    for i in range(STEPS):
-        T = TEMPERATURE[0] * (TEMPERATURE[1] / TEMPERATURE[0]) ** (i / STEPS)
+    for i in range(steps):
+        T = TEMPERATURE[0] * (TEMPERATURE[1] / TEMPERATURE[0]) ** (i / steps)
         k = int(rng.integers(len(start)))
         d = turned(rng.normal(size=3), u, 180.0, rng) if rng.random() < 0.2 else turned(dirs[k], u, 15.0, rng)
         c = coh.cameras[k]
         cam = Camera(R=upright_rotation(d, u), t=c.t, K=c.K, width=c.width, height=c.height)
         s, view = coh.trial(k, cam)
+        if penalty is not None:
+            s = objective(s, [cam if j == k else x for j, x in enumerate(coh.cameras)])
         if s >= score or rng.random() < np.exp((s - score) / T):
             coh.set_camera(k, cam, view)
             dirs[k], score = d, s

@@ -10,8 +10,8 @@ the deviation being ``photo_consistency.photo_score`` at 32^3 (7 ms a set). A se
 no-texture level (0.15), so that a search cannot buy agreement by seeing little.
 
 Clusters: the per-instance (one texture in every view) true clusters of the ladder-configured worlds at
-96 px; each weight of :data:`WEIGHTS` from the same seeded start. Worlds 601 and 602 chose the weight; 701
-and 702 are reported on. Writes ``benchmarks/profiles/photo-anneal.md`` and ``.json``.
+96 px; each weight of :data:`WEIGHTS` from the same seeded start. Run on worlds 601 and 602 (2026-12-25):
+no weight brought a cluster within 15 degrees, so none was chosen and no held-out worlds were run. Writes ``benchmarks/profiles/photo-anneal.md`` and ``.json``.
 Run: ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/profiles/photo_anneal.py [seeds...]``.
 """
 
@@ -19,18 +19,18 @@ import json
 import multiprocessing as mp
 import sys
 import time
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import photo_consistency as pc
 import torch
-from coherence_anneal import TEMPERATURE, turned
+from coherence_anneal import anneal
 from silhouette_search import SEARCH_RESOLUTION, random_start, rotation_error
 
 from miner_core.bench.common import machine_info
 from miner_core.geometry.cameras import Camera
-from miner_core.geometry.upright import estimate_up, upright_rotation
 from miner_core.recon.coherence import SilhouetteCoherence, carving_tolerance_px
 
 STEPS = 4000
@@ -44,40 +44,9 @@ def deviation(images: list[np.ndarray], masks: list[np.ndarray], cams: list[Came
     return s["median_dev"] if s["coverage"] >= MIN_COVERAGE else NO_TEXTURE_DEV
 
 
-def anneal(
-    images: list[np.ndarray],
-    masks: list[np.ndarray],
-    start: list[Camera],
-    tol: int,
-    weight: float,
-    rng: np.random.Generator,
-) -> list[Camera]:
-    """Annealing of ``coherence - weight x deviation`` from ``start`` (translations kept); the best set seen."""
-    u = estimate_up(np.stack([c.R for c in start]))
-    coh = SilhouetteCoherence(masks, start, resolution=SEARCH_RESOLUTION, tolerance_px=tol)
-    dirs = [c.R[2].copy() for c in start]
-
-    def objective(s_coh: float, cams: list[Camera]) -> float:
-        return s_coh - (weight * deviation(images, masks, cams, tol) if weight else 0.0)
-
-    score = objective(coh.score(), list(coh.cameras))
-    best = (score, list(coh.cameras))
-    for i in range(STEPS):
-        T = TEMPERATURE[0] * (TEMPERATURE[1] / TEMPERATURE[0]) ** (i / STEPS)
-        k = int(rng.integers(len(start)))
-        d = turned(rng.normal(size=3), u, 180.0, rng) if rng.random() < 0.2 else turned(dirs[k], u, 15.0, rng)
-        c = coh.cameras[k]
-        cam = Camera(R=upright_rotation(d, u), t=c.t, K=c.K, width=c.width, height=c.height)
-        s_coh, view = coh.trial(k, cam)
-        cams = list(coh.cameras)
-        cams[k] = cam
-        s = objective(s_coh, cams)
-        if s >= score or rng.random() < np.exp((s - score) / T):
-            coh.set_camera(k, cam, view)
-            dirs[k], score = d, s
-            if s > best[0]:
-                best = (s, list(coh.cameras))
-    return best[1]
+def weighted_deviation(weight: float, images: list[np.ndarray], masks: list[np.ndarray], cams: list[Camera],
+                       tol: int) -> float:  # fmt: skip
+    return weight * deviation(images, masks, cams, tol)
 
 
 def world_rows(seed: int) -> list[dict[str, Any]]:
@@ -98,7 +67,8 @@ def world_rows(seed: int) -> list[dict[str, Any]]:
             "truth_dev": deviation(images, masks, truth, tol),
         }
         for w in WEIGHTS:
-            found = anneal(images, masks, start, tol, w, np.random.default_rng([seed, inst.id, 1]))
+            penalty = None if w == 0 else partial(weighted_deviation, w, images, masks, tol=tol)
+            found = anneal(masks, start, tol, np.random.default_rng([seed, inst.id, 1]), penalty, STEPS)
             row[f"weight {w:g}"] = {
                 "rotation_error_deg": rotation_error(found, truth),
                 "dev": deviation(images, masks, found, tol),
