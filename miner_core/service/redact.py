@@ -21,12 +21,19 @@ _ABS_PATH = re.compile(r"(?<![\w:/.~-])/(?:[^\s/'\"()<>,;:]+/)*([^\s/'\"()<>,;:]
 
 
 def public_source(source: str | None) -> str | None:
-    """The name a client sees for an image source: an http(s) URL without its query, else the file name."""
+    """The name a client sees for an image source: an http(s) URL without its credentials, query and fragment
+    (a signed URL's token) but with its host and port (an IPv6 host in brackets), else the file name."""
     if source is None:
         return None
     if source.startswith(("http://", "https://")):
         u = urlsplit(source)
-        return urlunsplit((u.scheme, u.hostname or "", u.path, "", ""))
+        host = u.hostname or ""
+        host = f"[{host}]" if ":" in host else host
+        try:
+            port = u.port
+        except ValueError:  # a port out of range: the host alone
+            port = None
+        return urlunsplit((u.scheme, host if port is None else f"{host}:{port}", u.path, "", ""))
     return source.replace("\\", "/").rstrip("/").rsplit("/", 1)[-1]
 
 
