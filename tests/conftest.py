@@ -224,3 +224,40 @@ def prefect_env(prefect_api: str) -> Callable[[Path], dict[str, str]]:
         return {"PREFECT_HOME": str(home), "PREFECT_API_URL": prefect_api}
 
     return make
+
+
+@contextlib.contextmanager
+def image_host(folder: Path) -> Iterator[str]:
+    """``folder``'s files served over HTTP on 127.0.0.1 (an image host the download guard must be told
+    about: ``SHAPEMINER_DOWNLOAD_ALLOW_HOSTS``); yields its base URL."""
+    import functools
+    from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
+    from threading import Thread
+
+    class Quiet(SimpleHTTPRequestHandler):
+        def log_message(self, *args: object) -> None:
+            pass
+
+    server = ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(Quiet, directory=str(folder)))
+    Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        yield f"http://127.0.0.1:{server.server_address[1]}"
+    finally:
+        server.shutdown()
+        server.server_close()
+
+
+def caption_index(dest: Path, base: str, files: list[str], caption: str, others: int = 0) -> Path:
+    """A caption index in the img2dataset input layout (``dest/part-00000.parquet``: url, caption, LICENSE):
+    each of ``files`` under ``base`` captioned ``"<caption>, photo <k>"`` (CC BY 4.0), then ``others`` rows of
+    missing images captioned as red cars (no licence). Returns ``dest``."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    rows = [{"url": f"{base}/{f}", "caption": f"{caption}, photo {k}", "LICENSE": "CC BY 4.0"}
+            for k, f in enumerate(files)]  # fmt: skip
+    rows += [{"url": f"{base}/missing-{k}.png", "caption": f"a red car on a road {k}", "LICENSE": None}
+             for k in range(others)]  # fmt: skip
+    dest.mkdir(parents=True)
+    pq.write_table(pa.Table.from_pylist(rows), dest / "part-00000.parquet")
+    return dest

@@ -1,6 +1,8 @@
 """The shipped deployments on a real Prefect server: ``deploy/prefect.yaml`` deployed as its header says, its
-schedules as Prefect plans them, and a run asked of the service (``POST /api/runs``, the ``prefect``
-launcher) mined by a process worker of the ``cpu`` pool into the service's own catalogue.
+schedules as Prefect plans them, and runs asked of the service (``POST /api/runs``, the ``prefect``
+launcher) mined by process workers into the service's own catalogue: a folder by a worker of the ``cpu``
+pool, and a prompt by one of the ``gpu`` pool (the prompt deployments' pool, scheduled ones included),
+which acquires the prompt's images from the caption index it is given (a loopback image host).
 
 The worker runs in another working directory than the service (as on a machine of its own; the deployment's
 pull step moves each flow run to the checkout), and both are given the data folder alone, as a user of the
@@ -9,6 +11,7 @@ embedded defaults gives it: the run the service queued must be the run the worke
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import os
 import re
@@ -26,7 +29,7 @@ from fastapi.testclient import TestClient
 
 from miner_core.settings import Settings
 from miner_core.synthetic.world import SynthConfig, generate_world
-from tests.conftest import PREFECT, prefect_cli, prefect_server
+from tests.conftest import PREFECT, caption_index, image_host, prefect_cli, prefect_server
 from tests.service.conftest import TOKEN
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -78,6 +81,32 @@ def _stop(worker: subprocess.Popen[bytes]) -> None:
     except subprocess.TimeoutExpired:
         worker.kill()
         worker.wait(timeout=30)
+
+
+@contextlib.contextmanager
+def _worker(
+    pool: str, env: dict[str, str], cwd: Path, log: Path
+) -> Iterator[Callable[[TestClient, str], dict[str, Any]]]:
+    """A Prefect worker of ``pool`` (one flow run at a time) in ``cwd``, stopped on exit; yields ``ended(client,
+    name)``, which waits up to 7 minutes for the run ``name`` to end in the service's catalogue and returns it
+    as ``GET /api/runs/{name}`` shows it, asserting that it succeeded (the worker's log's tail otherwise)."""
+    with log.open("wb") as out:
+        worker = subprocess.Popen([PREFECT, "worker", "start", "--pool", pool, "--limit", "1"], env=env, cwd=cwd,
+                                  stdout=out, stderr=subprocess.STDOUT)  # fmt: skip
+
+    def ended(c: TestClient, name: str) -> dict[str, Any]:
+        deadline = time.monotonic() + 420
+        while (run := c.get(f"/api/runs/{name}").json()).get("status") not in ("succeeded", "failed", "crashed"):
+            assert worker.poll() is None, log.read_text()[-3000:]
+            assert time.monotonic() < deadline, (run, log.read_text()[-3000:])
+            time.sleep(0.5)
+        assert run["status"] == "succeeded", (run, log.read_text()[-3000:])
+        return dict(run)
+
+    try:
+        yield ended
+    finally:
+        _stop(worker)
 
 
 def _flow_runs(api: str, **filters: Any) -> list[dict[str, Any]]:
@@ -137,22 +166,12 @@ def test_schedules_and_a_deployed_run_filed_where_the_service_queued_it(
                         "PREFECT_WORKER_QUERY_SECONDS": "1"}  # polls every second, not every 10  # fmt: skip
     elsewhere = tmp_path / "worker-cwd"
     elsewhere.mkdir()
-    with (tmp_path / "worker.log").open("wb") as log:
-        worker = subprocess.Popen([PREFECT, "worker", "start", "--pool", "cpu", "--limit", "1"], env=worker_env,
-                                  cwd=elsewhere, stdout=log, stderr=subprocess.STDOUT)  # fmt: skip
-    try:
+    with _worker("cpu", worker_env, elsewhere, tmp_path / "worker.log") as ended:
         r = c.post("/api/runs", json=body | {"name": "nightly-1"}, headers=AUTH)
         assert r.status_code == 202, r.text
         assert r.json()["launcher"] == "prefect" and r.json()["flow_run_name"] == "nightly-1"
         flow_run_id = r.json()["flow_run_id"]
-        deadline = time.monotonic() + 420
-        while (run := c.get("/api/runs/nightly-1").json())["status"] not in ("succeeded", "failed", "crashed"):
-            assert worker.poll() is None, (tmp_path / "worker.log").read_text()[-3000:]
-            assert time.monotonic() < deadline, (run, (tmp_path / "worker.log").read_text()[-3000:])
-            time.sleep(0.5)
-    finally:
-        _stop(worker)
-    assert run["status"] == "succeeded", (run, (tmp_path / "worker.log").read_text()[-3000:])
+        run = ended(c, "nightly-1")
     assert run["flow_run_id"] == flow_run_id and run["counts"]["images"] == 16
     assert [s["stage"] for s in run["stages"]] == ["masks", "group", "reconstruct", "file"]
     listed = c.get("/api/shapes", params={"run": "nightly-1"}).json()
@@ -160,13 +179,31 @@ def test_schedules_and_a_deployed_run_filed_where_the_service_queued_it(
     fr = _api("GET", f"{api}/flow_runs/{flow_run_id}").json()
     assert fr["state"]["type"] == "COMPLETED" and fr["name"] == "nightly-1"  # named after the run in Prefect too
     assert fr["parameters"]["path"] == str((world / "images").resolve()) and (data / "runs" / "nightly-1").is_dir()
-    # a prompt with no deployment of its own goes to the on-demand one (the gpu pool: no worker here)
-    r = c.post("/api/runs", json={"prompt": "Desk lamp", "source": "captions", "num_images": 10}, headers=AUTH)
+    # a prompt with no deployment of its own goes to the on-demand one, on the gpu pool, which no worker serves yet
+    prompt = {"prompt": "Desk lamp", "source": "captions", "num_images": 16, "min_size": 4, "iters": 30}
+    r = c.post("/api/runs", json=prompt, headers=AUTH)
     assert r.status_code == 202, r.text
+    lamps = r.json()["name"]
     fr = _api("GET", f"{api}/flow_runs/{r.json()['flow_run_id']}").json()
     assert fr["deployment_id"] == _deployment(api, "mine-prompt/mine-prompt")["id"] and fr["work_queue_name"]
-    assert fr["name"] == r.json()["name"] == f"desk-lamp-{datetime.now(UTC):%Y-%m-%d}"
+    assert fr["name"] == lamps == f"desk-lamp-{datetime.now(UTC):%Y-%m-%d}"
     assert fr["parameters"]["source"] == "captions" and fr["state"]["type"] == "SCHEDULED"
+    # a gpu worker takes it and mines the prompt from the caption index it is given, as a scheduled run is mined
+    with image_host(world / "images") as host:
+        files = sorted(p.name for p in (world / "images").iterdir())
+        gpu_env = worker_env | {"SHAPEMINER_CAPTION_INDEX": str(caption_index(tmp_path / "captions", host, files,
+                                                                              "a desk lamp")),
+                                "SHAPEMINER_DOWNLOAD_ALLOW_HOSTS": host.removeprefix("http://")}  # fmt: skip
+        with _worker("gpu", gpu_env, elsewhere, tmp_path / "gpu-worker.log") as ended:
+            run = ended(c, lamps)
+    assert run["source_kind"] == "prompt" and run["prompt"] == "Desk lamp" and run["counts"]["images"] == 16, run
+    assert run["acquisition"]["captions"]["ok"] == 16 and run["counts"]["shapes"] >= 1, run
+    shapes = c.get("/api/shapes", params={"run": lamps}).json()["items"]
+    assert len(shapes) == run["counts"]["shapes"]
+    detail = c.get(f"/api/shapes/{shapes[0]['id']}").json()
+    assert detail["images"] and all(im["file"].startswith(f"{host}/") for im in detail["images"]), detail["images"]
+    assert all("desk lamp" in im["caption"] and im["licence"] == "CC BY 4.0" for im in detail["images"])
+    assert _api("GET", f"{api}/flow_runs/{fr['id']}").json()["state"]["type"] == "COMPLETED"
     cancelled = c.get("/api/runs/cancelled-1").json()
     assert cancelled["status"] == "failed", cancelled
     assert cancelled["failure"]["reason"] == (

@@ -6,15 +6,10 @@ succeeded one with zero images."""
 
 from __future__ import annotations
 
-import functools
 import json
 from collections.abc import Callable, Iterator
-from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
-from threading import Thread
 
-import pyarrow as pa
-import pyarrow.parquet as pq
 import pytest
 from sqlalchemy import select
 
@@ -22,11 +17,7 @@ from miner_core.catalogue.db import open_catalogue
 from miner_core.catalogue.models import Image, Run
 from miner_core.synthetic.world import SynthConfig, generate_world
 from tests.cli.runner import run
-
-
-class _Quiet(SimpleHTTPRequestHandler):
-    def log_message(self, *args: object) -> None:
-        pass
+from tests.conftest import caption_index, image_host
 
 
 @pytest.fixture()
@@ -34,14 +25,8 @@ def photo_host(tmp_path: Path) -> Iterator[tuple[str, Path]]:
     """A world's images served over HTTP on 127.0.0.1 (an image host the guard must be told about)."""
     world = tmp_path / "world"
     generate_world(SynthConfig(shapes=2, views=8, size=64, seed=3), world)
-    handler = functools.partial(_Quiet, directory=str(world / "images"))
-    server = ThreadingHTTPServer(("127.0.0.1", 0), handler)
-    Thread(target=server.serve_forever, daemon=True).start()
-    try:
-        yield f"http://127.0.0.1:{server.server_address[1]}", world
-    finally:
-        server.shutdown()
-        server.server_close()
+    with image_host(world / "images") as base:
+        yield base, world
 
 
 @pytest.mark.slow
@@ -50,14 +35,7 @@ def test_a_prompt_mined_from_a_caption_parquet_files_shapes(
 ) -> None:
     base, world = photo_host
     files = sorted(p.name for p in (world / "images").iterdir())
-    rows = [{"url": f"{base}/{f}", "caption": f"a wooden chair, photo {k}", "LICENSE": "CC BY 4.0"}
-            for k, f in enumerate(files)]  # fmt: skip
-    rows += [
-        {"url": f"{base}/missing-{k}.png", "caption": f"a red car on a road {k}", "LICENSE": None} for k in range(50)
-    ]
-    parquet = tmp_path / "captions" / "part-00000.parquet"
-    parquet.parent.mkdir()
-    pq.write_table(pa.Table.from_pylist(rows), parquet)
+    index = caption_index(tmp_path / "captions", base, files, "a wooden chair", others=50)
     db = f"sqlite:///{tmp_path}/catalogue.db"
     env = {
         **prefect_env(tmp_path / "prefect"),
@@ -65,7 +43,7 @@ def test_a_prompt_mined_from_a_caption_parquet_files_shapes(
         "SHAPEMINER_DATABASE_URL": db,
         "SHAPEMINER_STORE_URL": f"file://{tmp_path}/store",
         "SHAPEMINER_BACKBONE": "silhouette",
-        "SHAPEMINER_CAPTION_INDEX": str(parquet.parent),
+        "SHAPEMINER_CAPTION_INDEX": str(index),
         "SHAPEMINER_PROMPT_SOURCE": "captions",
         "SHAPEMINER_DOWNLOAD_ALLOW_HOSTS": base.removeprefix("http://"),
     }
