@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import uuid
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -174,14 +175,45 @@ def check_sources(s: Settings) -> list[Check]:
     return [Check(f"source {st.name}", OK if st.ok else WARN, st.detail) for st in statuses]
 
 
-def run_checks(s: Settings) -> list[Check]:
-    """All checks, in report order."""
+def relative_paths(s: Settings) -> list[str]:
+    """The settings whose folders or files are relative (to each process's own working directory): the data
+    folder, a SQLite catalogue file and a local-folder store."""
+    out = [f"the data folder {s.data_dir}"] if not Path(s.data_dir).is_absolute() else []
+    if s.database_url.startswith("sqlite:///") and not s.database_url.startswith("sqlite:////"):
+        out.append(f"the catalogue {s.database_url}")
+    if s.store_url.startswith("file://") and not s.store_url.startswith("file:///"):
+        out.append(f"the store {s.store_url}")
+    return out
+
+
+def check_launcher(s: Settings, environ: Mapping[str, str]) -> Check:
+    """Where ``POST /api/runs`` and the ops page's runs go (``SHAPEMINER_RUN_LAUNCHER``; ``auto``: Prefect when
+    ``PREFECT_API_URL`` is set). With Prefect a worker runs each flow in its deployment's working directory, so
+    relative paths there name other folders than the service's: a warning names them."""
+    name = s.run_launcher
+    if name == "auto":
+        name = "prefect" if environ.get("PREFECT_API_URL") else "subprocess"
+    if name != "prefect":
+        return Check("runs", OK, f"{name}: runs start as background processes on this machine")
+    api = environ.get("PREFECT_API_URL") or "PREFECT_API_URL unset"
+    rel = relative_paths(s)
+    if rel:
+        return Check("runs", WARN, f"prefect ({api}): relative to this working directory: {', '.join(rel)}; a "
+                     "worker in another one files into another catalogue (give it and this process absolute "
+                     "paths)")  # fmt: skip
+    return Check("runs", OK, f"prefect ({api}): flow runs of its deployments; give their workers this catalogue "
+                 "and store")  # fmt: skip
+
+
+def run_checks(s: Settings, environ: Mapping[str, str] | None = None) -> list[Check]:
+    """All checks, in report order (``environ``: the environment the launcher reads; default this process's)."""
     return [
         check_database(s.database_url),
         check_store(s),
         check_device(s),
         check_weights(s),
         check_masks(s),
+        check_launcher(s, os.environ if environ is None else environ),
         *check_models(s),
         *check_sources(s),
     ]

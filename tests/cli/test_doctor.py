@@ -12,9 +12,11 @@ from miner_core.cli.doctor import (
     OK,
     WARN,
     check_database,
+    check_launcher,
     check_masks,
     check_store,
     check_weights,
+    relative_paths,
     run_checks,
     settings_source,
 )
@@ -149,7 +151,27 @@ def test_run_checks_order(tmp_path: Path) -> None:
 
     models = [f"model {n}" for n in MODELS.names()]
     sources = ["source captions", "source clip-retrieval"]
-    assert [c.name for c in run_checks(s)] == ["database", "store", "device", "backbone", "masks", *models, *sources]
+    names = ["database", "store", "device", "backbone", "masks", "runs", *models, *sources]
+    assert [c.name for c in run_checks(s, environ={})] == names
+
+
+def test_runs_through_prefect_warn_of_relative_paths(tmp_path: Path) -> None:
+    """A Prefect worker runs its flows in the deployment's working directory: the service's relative data
+    folder, SQLite file or store folder would be other ones there."""
+    api = {"PREFECT_API_URL": "http://127.0.0.1:4200/api"}
+    rel = Settings(data_dir=Path("shapeminer-data"), run_launcher="prefect")
+    c = check_launcher(rel, api)
+    assert c.status == WARN and "http://127.0.0.1:4200/api" in c.detail
+    assert "the data folder shapeminer-data" in c.detail and "sqlite:///shapeminer-data/catalogue.db" in c.detail
+    assert "file://shapeminer-data/store" in c.detail
+    assert relative_paths(Settings(data_dir=tmp_path)) == []  # the catalogue and the store follow it
+    mixed = Settings(data_dir=Path("rel"), database_url="postgresql+psycopg://h/db", store_url="s3://b/p")
+    assert relative_paths(mixed) == ["the data folder rel"]
+    assert check_launcher(Settings(data_dir=tmp_path, run_launcher="prefect"), api).status == OK
+    # auto: Prefect only when PREFECT_API_URL is set; a background process needs no shared paths
+    assert check_launcher(rel.model_copy(update={"run_launcher": "auto"}), api).status == WARN
+    local = check_launcher(rel.model_copy(update={"run_launcher": "auto"}), {})
+    assert local.status == OK and local.detail.startswith("subprocess")
 
 
 def test_each_configured_source_is_probed_and_says_why_not(tmp_path: Path) -> None:
