@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import uuid
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -179,7 +180,7 @@ def relative_paths(s: Settings) -> list[str]:
     """The settings whose folders or files are relative (to each process's own working directory): the data
     folder, a SQLite catalogue file and a local-folder store."""
     out = [f"the data folder {s.data_dir}"] if not Path(s.data_dir).is_absolute() else []
-    if s.database_url.startswith("sqlite:///") and not s.database_url.startswith("sqlite:////"):
+    if re.match(r"sqlite(\+\w+)?:///(?!/)", s.database_url):  # sqlite:///rel.db, not sqlite:////abs.db
         out.append(f"the catalogue {s.database_url}")
     if s.store_url.startswith("file://") and not s.store_url.startswith("file:///"):
         out.append(f"the store {s.store_url}")
