@@ -1,4 +1,4 @@
-"""Can the colours choose among camera sets that the silhouettes cannot tell apart? (issue 16)
+"""Can the colours, or the hull's symmetry, choose among camera sets that the silhouettes cannot tell apart? (issue 16)
 
 ``photo_anneal.py`` finds that a search driven by photo-consistency is gamed: on the loose hull of wrong
 cameras a few agreeing voxels score better than the truth. Here the search stays on the silhouettes and the
@@ -6,7 +6,9 @@ colours only choose. Per cluster, :data:`RUNS` independent silhouette anneals (`
 from its own random level start with the true translations, then its grid ascent) give camera sets that all
 explain the silhouettes about as well as the truth; among those within :data:`COHERENCE_MARGIN` of the most
 coherent, the pick is the one whose hull has the lowest chromaticity deviation (``photo_consistency.py``'s
-score at 48^3). Its median rotation error is set against the median over the runs (what a random choice
+score at 48^3); a second pick, among the same, is the one whose visual hull (96^3) is the most mirror-symmetric
+about a vertical plane (:func:`miner_core.recon.symmetry.mirror_asymmetry`; every family of the world is
+symmetric). Their median rotation errors are set against the median over the runs (what a random choice
 gives) and the most coherent run's (the silhouettes' choice).
 
 Clusters: the per-instance (one texture in every view) true clusters of the ladder-configured worlds at 96 px:
@@ -28,7 +30,10 @@ from coherence_anneal import anneal
 from silhouette_search import grid_ascent, random_start, rotation_error
 
 from miner_core.bench.common import machine_info
+from miner_core.evaluation.oracle import visual_hull
+from miner_core.geometry.cameras import Camera
 from miner_core.recon.coherence import SilhouetteCoherence, carving_tolerance_px
+from miner_core.recon.symmetry import cameras_up, mirror_asymmetry
 
 SEEDS = (601, 602, 701, 702)
 RUNS = 16
@@ -52,6 +57,7 @@ def world_rows(seed: int) -> list[dict[str, Any]]:
                     "rotation_error_deg": rotation_error(found, truth),
                     "coherence": round(SilhouetteCoherence(masks, found, tolerance_px=tol).score(), 4),
                     "dev": pc.photo_score(images, masks, found, tol)["median_dev"],
+                    "asymmetry": _hull_asymmetry(masks, found),
                 }
             )
         top = max(r["coherence"] for r in runs)
@@ -68,6 +74,7 @@ def world_rows(seed: int) -> list[dict[str, Any]]:
             "best_deg": min(r["rotation_error_deg"] for r in runs),
             "coherent_pick_deg": max(runs, key=lambda r: r["coherence"])["rotation_error_deg"],
             "photo_pick_deg": min(near, key=lambda r: r["dev"])["rotation_error_deg"],
+            "symmetry_pick_deg": min(near, key=lambda r: r["asymmetry"])["rotation_error_deg"],
             "candidates": len(near),
             "rank_corr_dev_error": round(
                 float(_spearman([r["dev"] for r in runs], [r["rotation_error_deg"] for r in runs])), 3
@@ -80,6 +87,12 @@ def world_rows(seed: int) -> list[dict[str, Any]]:
     return rows
 
 
+def _hull_asymmetry(masks: list[np.ndarray], cams: list[Camera]) -> float:
+    """The mirror asymmetry of the visual hull of ``masks`` under ``cams`` about its best vertical plane."""
+    hull = visual_hull(masks, cams).to_mesh()
+    return round(float(mirror_asymmetry(hull, cameras_up(np.stack([c.R for c in cams]))).asymmetry), 5)
+
+
 def _spearman(a: list[float], b: list[float]) -> float:
     ra, rb = np.argsort(np.argsort(a)), np.argsort(np.argsort(b))
     return float(np.corrcoef(ra, rb)[0, 1])
@@ -89,7 +102,7 @@ def main() -> None:
     t0 = time.perf_counter()
     with mp.get_context("spawn").Pool(2) as pool:
         rows = [r for rs in pool.map(world_rows, SEEDS) for r in rs]
-    keys = ["median_deg", "coherent_pick_deg", "photo_pick_deg", "best_deg"]
+    keys = ["median_deg", "coherent_pick_deg", "photo_pick_deg", "symmetry_pick_deg", "best_deg"]
     summary = {}
     for name, seeds in (("found on (601, 602)", (601, 602)), ("held out (701, 702)", (701, 702))):
         rs = [r for r in rows if r["seed"] in seeds]
@@ -119,15 +132,17 @@ def main() -> None:
         f"{RUNS} anneals per cluster, margin {COHERENCE_MARGIN}; {out['wall_seconds'] / 60:.0f} minutes).",
         "",
         "Median rotation error (degrees) of: the runs (a random choice), the most coherent run, the photo pick, "
-        "and the best run (an oracle); the rank correlation of the runs' deviation with their error.",
+        "the symmetry pick, and the best run (an oracle); the rank correlation of the runs' deviation with their "
+        "error.",
         "",
-        "| world | cluster | runs' median | most coherent | photo pick (of n) | best | rank corr |",
-        "| --- | --- | --- | --- | --- | --- | --- |",
+        "| world | cluster | runs' median | most coherent | photo pick (of n) | symmetry pick | best | rank corr |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in rows:
         lines.append(
             f"| {r['seed']} | {r['instance']} {r['family']} | {r['median_deg']:.0f} | {r['coherent_pick_deg']:.0f} | "
-            f"{r['photo_pick_deg']:.0f} ({r['candidates']}) | {r['best_deg']:.0f} | {r['rank_corr_dev_error']:.2f} |"
+            f"{r['photo_pick_deg']:.0f} ({r['candidates']}) | {r['symmetry_pick_deg']:.0f} | {r['best_deg']:.0f} | "
+            f"{r['rank_corr_dev_error']:.2f} |"
         )
     lines += [""] + [
         f"* {k}: " + ", ".join(f"{a.replace('_', ' ')} {b:g}" for a, b in v.items()) for k, v in summary.items()

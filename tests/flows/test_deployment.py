@@ -139,7 +139,7 @@ def _check_schedules(api: str) -> None:
 
 
 @pytest.mark.slow
-def test_schedules_and_a_deployed_run_filed_where_the_service_queued_it(
+def test_schedules_and_deployed_runs_filed_where_the_service_queued_them(
     tmp_path: Path, deployed: tuple[str, dict[str, str]]
 ) -> None:
     from miner_core.service.app import create_app
