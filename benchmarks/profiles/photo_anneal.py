@@ -31,7 +31,7 @@ from silhouette_search import SEARCH_RESOLUTION, random_start, rotation_error
 
 from miner_core.bench.common import machine_info
 from miner_core.geometry.cameras import Camera
-from miner_core.recon.coherence import SilhouetteCoherence, carving_tolerance_px
+from miner_core.recon.coherence import SilhouetteCoherence
 
 STEPS = 4000
 WEIGHTS = (0.0, 1.0, 3.0)
@@ -53,11 +53,8 @@ def world_rows(seed: int) -> list[dict[str, Any]]:
     torch.set_num_threads(1)
     pc.RESOLUTION = SEARCH_RESOLUTION
     rows = []
-    for inst, truth, masks, images in pc.true_clusters(seed, pc.SIZE):
-        if inst.texture_mode != "per-instance":
-            continue
+    for inst, truth, masks, images, tol in pc.per_instance_clusters(seed):
         t0 = time.perf_counter()
-        tol = carving_tolerance_px(masks, 0.03)
         start = random_start(truth, np.random.default_rng([seed, inst.id]))
         row: dict[str, Any] = {
             "seed": seed,

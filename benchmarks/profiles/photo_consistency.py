@@ -125,6 +125,16 @@ def true_clusters(seed: int, size: int) -> Iterator[tuple[Any, list[Camera], lis
             yield inst, [scene.camera(i) for i in ims], masks, [read_rgb(scene.root / i.file) for i in ims]
 
 
+def per_instance_clusters(
+    seed: int,
+) -> Iterator[tuple[Any, list[Camera], list[np.ndarray], list[np.ndarray], int]]:
+    """:func:`true_clusters` of world ``seed`` at :data:`SIZE` whose views all show one texture (per-instance),
+    each with its carving tolerance (the pose search's 3 %)."""
+    for inst, truth, masks, images in true_clusters(seed, SIZE):
+        if inst.texture_mode == "per-instance":
+            yield inst, truth, masks, images, carving_tolerance_px(masks, 0.03)
+
+
 def world_rows(seed: int) -> list[dict[str, Any]]:
     torch.set_num_threads(1)
     rng = np.random.default_rng(seed)

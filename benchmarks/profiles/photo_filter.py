@@ -28,6 +28,7 @@ from typing import Any
 import cv2
 import numpy as np
 import trimesh
+from photo_consistency import chromaticity
 
 from miner_core.bench.common import machine_info
 from miner_core.geometry.cameras import Camera
@@ -38,12 +39,6 @@ from miner_core.render.rasterize import rasterize
 SEEDS = (701, 702)
 SIZE = 96
 BASE = Path("/tmp/pf")
-
-
-def chromaticity(img: np.ndarray) -> np.ndarray:
-    """(H, W, 3) uint8 -> (H, W, 2) float (r, g) / (r + g + b)."""
-    f = img.astype(np.float64) + 1.0
-    return f[..., :2] / f.sum(axis=2, keepdims=True)
 
 
 def photo_ratio(

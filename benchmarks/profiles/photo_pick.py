@@ -32,7 +32,7 @@ from silhouette_search import grid_ascent, random_start, rotation_error
 from miner_core.bench.common import machine_info
 from miner_core.evaluation.oracle import visual_hull
 from miner_core.geometry.cameras import Camera
-from miner_core.recon.coherence import SilhouetteCoherence, carving_tolerance_px
+from miner_core.recon.coherence import SilhouetteCoherence
 from miner_core.recon.symmetry import cameras_up, mirror_asymmetry
 
 SEEDS = (601, 602, 701, 702)
@@ -43,11 +43,8 @@ COHERENCE_MARGIN = 0.01
 def world_rows(seed: int) -> list[dict[str, Any]]:
     torch.set_num_threads(1)
     rows = []
-    for inst, truth, masks, images in pc.true_clusters(seed, pc.SIZE):
-        if inst.texture_mode != "per-instance":
-            continue
+    for inst, truth, masks, images, tol in pc.per_instance_clusters(seed):
         t0 = time.perf_counter()
-        tol = carving_tolerance_px(masks, 0.03)
         runs = []
         for k in range(RUNS):
             rng = np.random.default_rng([seed, inst.id, k])
