@@ -11,7 +11,8 @@ no-texture level (0.15), so that a search cannot buy agreement by seeing little.
 
 Clusters: the per-instance (one texture in every view) true clusters of the ladder-configured worlds at
 96 px; each weight of :data:`WEIGHTS` from the same seeded start. Run on worlds 601 and 602 (2026-12-25):
-no weight brought a cluster within 15 degrees, so none was chosen and no held-out worlds were run. Writes ``benchmarks/profiles/photo-anneal.md`` and ``.json``.
+no weight brought a cluster within 15 degrees, so none was chosen and no held-out worlds were run.
+Writes ``benchmarks/profiles/photo-anneal.md`` and ``.json``.
 Run: ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/profiles/photo_anneal.py [seeds...]``.
 """
 
