@@ -191,9 +191,9 @@ def check_launcher(s: Settings, environ: Mapping[str, str]) -> Check:
     """Where ``POST /api/runs`` and the ops page's runs go (``SHAPEMINER_RUN_LAUNCHER``; ``auto``: Prefect when
     ``PREFECT_API_URL`` is set). With Prefect a worker runs each flow in its deployment's working directory, so
     relative paths there name other folders than the service's: a warning names them."""
-    name = s.run_launcher
-    if name == "auto":
-        name = "prefect" if environ.get("PREFECT_API_URL") else "subprocess"
+    from miner_core.service.launcher import launcher_name
+
+    name = launcher_name(s.run_launcher, environ)
     if name != "prefect":
         return Check("runs", OK, f"{name}: runs start as background processes on this machine")
     api = environ.get("PREFECT_API_URL") or "PREFECT_API_URL unset"

@@ -30,7 +30,7 @@ import os
 import subprocess
 import sys
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -399,9 +399,14 @@ def _subprocess(ctx: LaunchContext) -> Launcher:
     return SubprocessLauncher(ctx)
 
 
+def launcher_name(run_launcher: str, environ: Mapping[str, str]) -> str:
+    """The launcher ``SHAPEMINER_RUN_LAUNCHER`` names under ``environ`` (``auto``: prefect when PREFECT_API_URL
+    is set, else subprocess)."""
+    if run_launcher == "auto":
+        return "prefect" if environ.get("PREFECT_API_URL") else "subprocess"
+    return run_launcher
+
+
 def resolve_launcher(ctx: LaunchContext) -> Launcher:
-    """The launcher named by ``settings.run_launcher`` (``auto``: prefect when PREFECT_API_URL is set)."""
-    name = ctx.settings.run_launcher
-    if name == "auto":
-        name = "prefect" if ctx.environ.get("PREFECT_API_URL") else "subprocess"
-    return LAUNCHERS.get(name)(ctx)
+    """The launcher named by ``settings.run_launcher`` (:func:`launcher_name`)."""
+    return LAUNCHERS.get(launcher_name(ctx.settings.run_launcher, ctx.environ))(ctx)
