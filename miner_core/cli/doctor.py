@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import re
 import uuid
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -180,8 +179,16 @@ def relative_paths(s: Settings) -> list[str]:
     """The settings whose folders or files are relative (to each process's own working directory): the data
     folder, a SQLite catalogue file and a local-folder store."""
     out = [f"the data folder {s.data_dir}"] if not Path(s.data_dir).is_absolute() else []
-    if re.match(r"sqlite(\+\w+)?:///(?!/)", s.database_url):  # sqlite:///rel.db, not sqlite:////abs.db
-        out.append(f"the catalogue {s.database_url}")
+    from sqlalchemy.engine import make_url
+    from sqlalchemy.exc import ArgumentError
+
+    try:  # the catalogue's own parser (miner_core.catalogue.db); a bad URL is check_database's to report
+        u = make_url(s.database_url)
+    except ArgumentError:
+        u = None
+    if u is not None and u.get_backend_name() == "sqlite" and u.database not in (None, "", ":memory:"):
+        if not Path(u.database).is_absolute():  # sqlite:///rel.db, not sqlite:////abs.db
+            out.append(f"the catalogue {s.database_url}")
     if s.store_url.startswith("file://") and not s.store_url.startswith("file:///"):
         out.append(f"the store {s.store_url}")
     return out

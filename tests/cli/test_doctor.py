@@ -169,6 +169,7 @@ def test_runs_through_prefect_warn_of_relative_paths(tmp_path: Path) -> None:
     assert relative_paths(mixed) == ["the data folder rel"]
     driver = Settings(data_dir=tmp_path, database_url="sqlite+pysqlite:///c.db")
     assert relative_paths(driver) == ["the catalogue sqlite+pysqlite:///c.db"]
+    assert relative_paths(Settings(data_dir=tmp_path, database_url="sqlite://")) == []  # in memory: no file
     assert check_launcher(Settings(data_dir=tmp_path, run_launcher="prefect"), api).status == OK
     # auto: Prefect only when PREFECT_API_URL is set; a background process needs no shared paths
     assert check_launcher(rel.model_copy(update={"run_launcher": "auto"}), api).status == WARN
