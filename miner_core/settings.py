@@ -431,10 +431,44 @@ def is_placeholder(value: str) -> bool:
     return bool(_PLACEHOLDERS.search(value))
 
 
+def read_settings() -> Settings:
+    """The settings from the environment. A value that does not validate raises
+    :class:`~miner_core.errors.ConfigError` naming its variable (``SHAPEMINER_ACCEPT_MAX_LOSS='abc': Input
+    should be a valid number``), not pydantic's field name, with a secret's value left out and a URL's
+    credentials masked."""
+    from pydantic import ValidationError
+
+    from miner_core.errors import ConfigError
+
+    try:
+        return Settings()
+    except ValidationError as e:
+        raise ConfigError(describe_invalid(e)) from None
+
+
+def describe_invalid(error: Any) -> str:
+    """One line for a :class:`pydantic.ValidationError` of :class:`Settings`: each failing variable, the value
+    it was given (none for a secret) and why it failed, URL credentials masked in both."""
+    fields = Settings.model_fields
+    parts = []
+    for err in error.errors():
+        loc = err.get("loc") or ()
+        if not loc:  # a check across settings (the heartbeat's): its message names them
+            parts.append(str(err["msg"]).removeprefix("Value error, "))
+            continue
+        f = fields.get(str(loc[0]))
+        secret = f is not None and SecretStr in (f.annotation, *get_args(f.annotation))
+        given = err.get("input")
+        shown = "" if secret or not isinstance(given, str) else f"={mask_url_credentials(given)!r}"
+        why = mask_url_credentials(str(err["msg"]).removeprefix("Value error, "))  # a check may echo the value
+        parts.append(f"SHAPEMINER_{str(loc[0]).upper()}{shown}: {why}")
+    return "invalid settings: " + "; ".join(parts)
+
+
 @lru_cache(maxsize=1)
 def get_settings() -> Settings:
-    """The process-wide settings, read once from the environment."""
-    return Settings()
+    """The process-wide settings, read once from the environment (:func:`read_settings`)."""
+    return read_settings()
 
 
 def default_cache_dir() -> Path:

@@ -8,7 +8,7 @@ import pytest
 from pydantic import ValidationError
 
 from miner_core.errors import ConfigError
-from miner_core.settings import SECRETS_KEY, Settings, mask_url_credentials, url_has_credentials
+from miner_core.settings import SECRETS_KEY, Settings, mask_url_credentials, read_settings, url_has_credentials
 
 
 def test_defaults_are_embedded(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -80,6 +80,27 @@ def test_validation(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("SHAPEMINER_CAMERA_PRIOR", "tilted")
     with pytest.raises(ValidationError, match="valid: none, upright"):
         Settings()
+
+
+def test_an_invalid_value_is_named_by_its_variable(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A user sets ``SHAPEMINER_*`` variables, so the error names those (not pydantic's field names), with the
+    value given, every failing one at once, and a URL's credentials masked."""
+    monkeypatch.setenv("SHAPEMINER_ACCEPT_MAX_LOSS", "abc")
+    monkeypatch.setenv("SHAPEMINER_STORE_URL", "ftp://alice:hunter2@files.example/x")
+    with pytest.raises(ConfigError) as e:
+        read_settings()
+    msg = str(e.value)
+    assert msg.startswith("invalid settings: ")
+    assert "SHAPEMINER_ACCEPT_MAX_LOSS='abc': Input should be a valid number" in msg
+    assert "SHAPEMINER_STORE_URL='ftp://alice:***@files.example/x': " in msg and "hunter2" not in msg
+    assert "accept_max_loss" not in msg and "Value error" not in msg
+    monkeypatch.delenv("SHAPEMINER_ACCEPT_MAX_LOSS")
+    monkeypatch.delenv("SHAPEMINER_STORE_URL")
+    monkeypatch.setenv("SHAPEMINER_HEARTBEAT_S", "100")  # a check across two settings: its own message
+    with pytest.raises(ConfigError, match=r"^invalid settings: heartbeat_timeout_s \(90\) must be at least twice"):
+        read_settings()
+    monkeypatch.delenv("SHAPEMINER_HEARTBEAT_S")
+    assert read_settings().accept_max_loss == Settings().accept_max_loss
 
 
 def test_mask_url_credentials() -> None:

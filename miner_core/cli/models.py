@@ -9,7 +9,7 @@ import typer
 from rich.table import Table
 
 from miner_core.cli.app import app, console, err_console, load_settings
-from miner_core.settings import Settings
+from miner_core.settings import read_settings
 
 
 @app.command()
@@ -17,7 +17,7 @@ def doctor() -> None:
     """Print the resolved settings (secrets masked) and check each one; exit 1 if any check fails."""
     from miner_core.cli.doctor import FAIL, run_checks, settings_source
 
-    s = Settings()
+    s = read_settings()
     t = Table("setting", "value", "from", title="settings (env prefix SHAPEMINER_)")
     for k, v in s.masked().items():
         t.add_row(k, str(v), settings_source(k))

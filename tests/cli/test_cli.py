@@ -90,6 +90,11 @@ def test_failure_exits_1_with_one_line(tmp_path: Path) -> None:
     assert r.returncode == 1 and "truth.json: missing" in r.stderr
     r = run("synth", "--out", str(tmp_path / "w"), "--families", "chair,rocket")
     assert r.returncode == 1 and "unknown shape family 'rocket'" in r.stderr
+    for cmd in (("shapes", "list"), ("doctor",)):  # a setting that does not validate: named by its variable
+        r = run(*cmd, cwd=tmp_path, env={"SHAPEMINER_ACCEPT_MAX_LOSS": "abc"})
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 1 and len(lines) == 1, (cmd, r.stderr)
+        assert lines[0].startswith("error: invalid settings: SHAPEMINER_ACCEPT_MAX_LOSS='abc': "), cmd
 
 
 def test_evaluate_json(tmp_path: Path) -> None:
