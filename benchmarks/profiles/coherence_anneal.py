@@ -59,9 +59,13 @@ def anneal(
     rng: np.random.Generator,
     penalty: Callable[[list[Camera]], float] | None = None,
     steps: int = STEPS,
+    depth_step: float = 0.0,
 ) -> list[Camera]:
     """The annealing of the module docstring from ``start`` (translations kept); the best set seen. With
-    ``penalty``, the objective is the coherence minus ``penalty(cameras)`` (``photo_anneal.py``)."""
+    ``penalty``, the objective is the coherence minus ``penalty(cameras)`` (``photo_anneal.py``). With
+    ``depth_step``, three proposals in ten instead move one view's translation: its x and y by a normal step of
+    ``depth_step / 4`` of its depth (the object's centre to another pixel), then all of it scaled by
+    ``exp(N(0, depth_step))`` (the centre along its ray): ``consensus_anneal.py`` without the truth's."""
     u = estimate_up(np.stack([c.R for c in start]))
     coh = SilhouetteCoherence(masks, start, resolution=SEARCH_RESOLUTION, tolerance_px=tol)
     dirs = [c.R[2].copy() for c in start]
@@ -74,9 +78,15 @@ def anneal(
     for i in range(steps):
         T = TEMPERATURE[0] * (TEMPERATURE[1] / TEMPERATURE[0]) ** (i / steps)
         k = int(rng.integers(len(start)))
-        d = turned(rng.normal(size=3), u, 180.0, rng) if rng.random() < 0.2 else turned(dirs[k], u, 15.0, rng)
         c = coh.cameras[k]
-        cam = Camera(R=upright_rotation(d, u), t=c.t, K=c.K, width=c.width, height=c.height)
+        if depth_step and rng.random() < 0.3:
+            d = dirs[k]
+            shift = np.array([*(rng.normal(size=2) * depth_step / 4 * c.t[2]), 0.0])  # the centre's pixel
+            t = (c.t + shift) * np.exp(rng.normal() * depth_step)
+            cam = Camera(R=c.R, t=t, K=c.K, width=c.width, height=c.height)
+        else:
+            d = turned(rng.normal(size=3), u, 180.0, rng) if rng.random() < 0.2 else turned(dirs[k], u, 15.0, rng)
+            cam = Camera(R=upright_rotation(d, u), t=c.t, K=c.K, width=c.width, height=c.height)
         s, view = coh.trial(k, cam)
         if penalty is not None:
             s = objective(s, [cam if j == k else x for j, x in enumerate(coh.cameras)])
