@@ -236,8 +236,8 @@ class Settings(BaseSettings):
     def _check_heartbeat(self) -> Settings:
         if self.heartbeat_timeout_s < 2 * self.heartbeat_s:
             raise ValueError(
-                f"heartbeat_timeout_s ({self.heartbeat_timeout_s:g}) must be at least twice heartbeat_s "
-                f"({self.heartbeat_s:g}): one late beat must not mark a live run crashed"
+                f"SHAPEMINER_HEARTBEAT_TIMEOUT_S ({self.heartbeat_timeout_s:g}) must be at least twice "
+                f"SHAPEMINER_HEARTBEAT_S ({self.heartbeat_s:g}): one late beat must not mark a live run crashed"
             )
         return self
 
@@ -453,7 +453,7 @@ def describe_invalid(error: Any) -> str:
     parts = []
     for err in error.errors():
         loc = err.get("loc") or ()
-        if not loc:  # a check across settings (the heartbeat's): its message names them
+        if not loc:  # a check across settings (the heartbeat's): its message names their variables
             parts.append(str(err["msg"]).removeprefix("Value error, "))
             continue
         f = fields.get(str(loc[0]))

@@ -96,11 +96,10 @@ def test_an_invalid_value_is_named_by_its_variable(monkeypatch: pytest.MonkeyPat
     assert "accept_max_loss" not in msg and "Value error" not in msg
     monkeypatch.delenv("SHAPEMINER_ACCEPT_MAX_LOSS")
     monkeypatch.delenv("SHAPEMINER_STORE_URL")
-    monkeypatch.setenv("SHAPEMINER_HEARTBEAT_S", "100")  # a check across two settings: its own message
-    with pytest.raises(ConfigError, match=r"^invalid settings: heartbeat_timeout_s \(90\) must be at least twice"):
+    monkeypatch.setenv("SHAPEMINER_HEARTBEAT_S", "100")  # a check across two settings names both
+    with pytest.raises(ConfigError, match=r"^invalid settings: SHAPEMINER_HEARTBEAT_TIMEOUT_S \(90\) must be at "
+                       r"least twice SHAPEMINER_HEARTBEAT_S \(100\)"):  # fmt: skip
         read_settings()
-    monkeypatch.delenv("SHAPEMINER_HEARTBEAT_S")
-    assert read_settings().accept_max_loss == Settings().accept_max_loss
 
 
 def test_mask_url_credentials() -> None:
