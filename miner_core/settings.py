@@ -453,14 +453,14 @@ def describe_invalid(error: Any) -> str:
     parts = []
     for err in error.errors():
         loc = err.get("loc") or ()
+        why = mask_url_credentials(str(err["msg"]).removeprefix("Value error, "))  # a check may echo the value
         if not loc:  # a check across settings (the heartbeat's): its message names their variables
-            parts.append(str(err["msg"]).removeprefix("Value error, "))
+            parts.append(why)
             continue
         f = fields.get(str(loc[0]))
         secret = f is not None and SecretStr in (f.annotation, *get_args(f.annotation))
         given = err.get("input")
         shown = "" if secret or not isinstance(given, str) else f"={mask_url_credentials(given)!r}"
-        why = mask_url_credentials(str(err["msg"]).removeprefix("Value error, "))  # a check may echo the value
         parts.append(f"SHAPEMINER_{str(loc[0]).upper()}{shown}: {why}")
     return "invalid settings: " + "; ".join(parts)
 

@@ -33,6 +33,7 @@ import numpy as np
 import torch
 from coherence_anneal import anneal, true_clusters
 from pairwise_vote import project_so3
+from photo_pick import spearman
 from silhouette_search import grid_ascent, random_start, rotation_error
 
 from miner_core.bench.common import machine_info
@@ -135,7 +136,7 @@ def world_rows(seed: int) -> list[dict[str, Any]]:
             "consensus_deg": rotation_error(mean, truth),
             "consensus_polished_deg": rotation_error(polished, truth),
             "pair_distance_median_deg": round(float(np.median(D[np.triu_indices(RUNS, 1)])), 1),
-            "error_spread_rank_corr": round(float(_spearman(errors, spread)), 3),
+            "error_spread_rank_corr": round(float(spearman(errors, spread)), 3),
             "seconds": round(time.perf_counter() - t0, 1),
         }
         print(row, flush=True)
@@ -150,11 +151,6 @@ def _mirror_error(cams: list[Camera], truth: list[Camera]) -> float:
     """The rotation error where the mirror image of ``cams`` may be the one aligned (a symmetric object's twin)."""
     R = np.stack([c.R for c in cams])
     return round(float(rotation_errors(R, np.stack([c.R for c in truth]), robust=True).median_deg), 1)
-
-
-def _spearman(a: list[float], b: list[float]) -> float:
-    ra, rb = np.argsort(np.argsort(a)), np.argsort(np.argsort(b))
-    return float(np.corrcoef(ra, rb)[0, 1])
 
 
 KEYS = ("runs_median_deg", "coherent_pick_deg", "medoid_deg", "consensus_deg", "consensus_polished_deg", "best_deg")

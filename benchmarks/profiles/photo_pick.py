@@ -74,7 +74,7 @@ def world_rows(seed: int) -> list[dict[str, Any]]:
             "symmetry_pick_deg": min(near, key=lambda r: r["asymmetry"])["rotation_error_deg"],
             "candidates": len(near),
             "rank_corr_dev_error": round(
-                float(_spearman([r["dev"] for r in runs], [r["rotation_error_deg"] for r in runs])), 3
+                float(spearman([r["dev"] for r in runs], [r["rotation_error_deg"] for r in runs])), 3
             ),
             "runs": runs,
             "seconds": round(time.perf_counter() - t0, 1),
@@ -90,7 +90,7 @@ def _hull_asymmetry(masks: list[np.ndarray], cams: list[Camera]) -> float:
     return round(float(mirror_asymmetry(hull, cameras_up(np.stack([c.R for c in cams]))).asymmetry), 5)
 
 
-def _spearman(a: list[float], b: list[float]) -> float:
+def spearman(a: list[float], b: list[float]) -> float:
     ra, rb = np.argsort(np.argsort(a)), np.argsort(np.argsort(b))
     return float(np.corrcoef(ra, rb)[0, 1])
 
