@@ -52,20 +52,23 @@ def machine_info() -> dict[str, Any]:
     return info
 
 
-def write_profile(stem: str, res: dict[str, Any], title: str, method: str, body: list[str]) -> Path:
+def write_profile(stem: str, res: dict[str, Any], title: str, method: str, body: list[str],
+                  command: str | None = None) -> Path:
     """Write a profile's ``benchmarks/profiles/<stem>.json`` (``res``, with ``machine`` and ``seconds``) and its
     ``.md``: ``title``, a line with the date, the machine, the wall time, the command and ``method`` (how to
-    read it), then ``body``; returns the Markdown's path (relative to the working directory, the repo root)."""
+    read it), then ``body``; returns the Markdown's path (relative to the working directory, the repo root).
+    ``command`` replaces the one read from ``stem`` (``.venv/bin/python benchmarks/profiles/<stem>.py``) where
+    a variant chose its run by environment and ``stem`` carries a suffix the script's name does not."""
     import json
     import time
 
     out = Path("benchmarks/profiles")
     (out / f"{stem}.json").write_text(json.dumps(res, indent=1))
     m = res["machine"]
-    script = f"benchmarks/profiles/{stem.replace('-', '_')}.py"
+    command = command or f".venv/bin/python benchmarks/profiles/{stem.replace('-', '_')}.py"
     head = (f"{time.strftime('%Y-%m-%d')} on {m['cpu']} ({m['cpus']} CPUs), torch {m['torch']}, "
             f"GPU: {m.get('gpu') or 'none'}, {res['seconds']} s. "
-            f"Command: `.venv/bin/python {script}` ({method}).")  # fmt: skip
+            f"Command: `{command}` ({method}).")  # fmt: skip
     md = out / f"{stem}.md"
     md.write_text("\n".join([f"# {title}", "", head, "", *body]) + "\n")
     return md
