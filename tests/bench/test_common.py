@@ -38,3 +38,6 @@ def test_a_profile_is_written_as_json_and_markdown_with_its_machine_and_command(
     assert md == Path("benchmarks/profiles/view-order.md") and lines[0] == "# A title" and lines[-1] == "| 1 |"
     assert "on Test CPU (2 CPUs), torch 2.13.0+cpu, GPU: none, 7 s." in lines[2]
     assert "Command: `.venv/bin/python benchmarks/profiles/view_order.py` (how to read it)." in lines[2]
+    # a variant chosen by environment names its own command: its stem's suffix is not a script
+    md = write_profile("view-order-dinov2", res, "A title", "how", [], "BACKBONE=x .venv/bin/python a/view_order.py")
+    assert "Command: `BACKBONE=x .venv/bin/python a/view_order.py` (how)." in md.read_text().splitlines()[2]
