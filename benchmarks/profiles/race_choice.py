@@ -24,25 +24,17 @@ weights-free stand-in ``silhouette``; ``SEEDS``, default ``601,602``).
 import json
 import multiprocessing as mp
 import os
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 from scipy.stats import spearmanr
-from translation_rung import scored
+from translation_rung import scored, start_instance, world_rows
 
 from miner_core.bench.common import machine_info, write_profile
-from miner_core.bench.ladder import _cluster_folder, ladder_world
-from miner_core.errors import ShapeMinerError
-from miner_core.features.backbones import resolve_backbone
-from miner_core.io.meshes import load_mesh
-from miner_core.recon.cluster_reconstruction import ClusterSource, StartOptions, start_cluster
-from miner_core.recon.optimize import ReconConfig, reconstruct
+from miner_core.recon.optimize import reconstruct
 from miner_core.recon.pose_search import search_poses
-from miner_core.settings import get_settings
 
 SEEDS = tuple(int(s) for s in os.environ.get("SEEDS", "601,602").split(","))
 SIZE = 96
@@ -52,43 +44,23 @@ SUFFIX = "" if BACKBONE == "silhouette" else f"-{BACKBONE.split('_')[0]}"
 
 
 def instance_row(scene: Any, inst: Any, backbone: Any, tmp: Path) -> dict[str, Any]:
-    ims = scene.images_of(inst.id)
-    row: dict[str, Any] = {"instance": inst.id, "family": inst.family, "texture": inst.texture_mode}
-    images = _cluster_folder(scene, [Path(i.file).name for i in ims], tmp / f"c{inst.id}")
-    cfg = ReconConfig()
-    try:
-        inputs, frame, start, cfg = start_cluster(ClusterSource(images, images.parent / "masks", None, None),
-                                                  StartOptions(cfg, 5.0, "upright", True, 160), backbone,
-                                                  "copart", [])  # fmt: skip
-    except ShapeMinerError as e:
-        return {**row, "error": str(e)[:120]}
-    assert start.twins is not None and start.fact is not None and start.W is not None
-    truth_by = {Path(i.file).stem: scene.camera(i) for i in ims}
-    truth = [truth_by[s] for s in inputs.stems]
-    masks, gt = frame.masks, load_mesh(scene.path(inst.mesh))
-    row["views"] = len(truth)
-    found = search_poses(masks, start.twins, start.W, start.fact.inliers, cfg, names=inputs.stems)
+    row, c = start_instance(scene, inst, backbone, tmp)
+    if c is None:
+        return row
+    found = search_poses(c.masks, c.start.twins, c.start.W, c.start.fact.inliers, c.cfg, names=c.stems)
     row["chosen"] = found.best.chosen
-    row["pipeline"] = scored(found.best.result, masks, truth, gt, list(found.init.cameras))
+    row["pipeline"] = scored(found.best.result, c.masks, c.truth, c.gt, list(found.init.cameras))
     for name, cams in (("keypoints", list(found.init.cameras)), ("selected", list(found.selection.cameras))):
-        row[name] = scored(reconstruct(masks, cams, cfg), masks, truth, gt, cams)
+        row[name] = scored(reconstruct(c.masks, cams, c.cfg), c.masks, c.truth, c.gt, cams)
     return row
 
 
-def world_rows(seed: int) -> list[dict[str, Any]]:
-    torch.set_num_threads(1)
-    backbone = resolve_backbone(BACKBONE, None, get_settings().weights_dir, "cpu", strict=True).backbone
-    rows = []
-    with tempfile.TemporaryDirectory() as tmp:
-        scene = ladder_world(Path(tmp) / "w", seed, SIZE)
-        for inst in scene.truth.instances:
-            t0 = time.perf_counter()
-            row = {**instance_row(scene, inst, backbone, Path(tmp)), "seed": seed}
-            row["seconds"] = round(time.perf_counter() - t0, 1)
-            print({k: v for k, v in row.items() if k not in RUNS}, {n: row[n]["f1"] for n in RUNS if n in row},
-                  flush=True)  # fmt: skip
-            rows.append(row)
-    return rows
+def shown(row: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    return {k: v for k, v in row.items() if k not in RUNS}, {n: row[n]["f1"] for n in RUNS if n in row}
+
+
+def seed_rows(seed: int) -> list[dict[str, Any]]:
+    return world_rows(seed, BACKBONE, SIZE, instance_row, shown)
 
 
 def summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
@@ -110,7 +82,7 @@ def summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
 def main() -> None:
     t0 = time.perf_counter()
     with mp.get_context("spawn").Pool(2) as pool:
-        rows = [r for rs in pool.map(world_rows, SEEDS) for r in rs]
+        rows = [r for rs in pool.map(seed_rows, SEEDS) for r in rs]
     s = summary(rows)
     res = {"machine": machine_info(), "seconds": round(time.perf_counter() - t0), "backbone": BACKBONE,
            "seeds": SEEDS, "summary": s, "rows": rows}  # fmt: skip

@@ -35,6 +35,8 @@ import multiprocessing as mp
 import os
 import tempfile
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -111,26 +113,46 @@ def scored(res: Any, masks: list[np.ndarray], truth: list[Camera], gt: Any, star
     return row
 
 
-def instance_row(scene: Any, inst: Any, backbone: Any, tmp: Path) -> dict[str, Any]:
+@dataclass(frozen=True)
+class Started:
+    """A true cluster started as rung 4 starts it: its images' stems, masks, true cameras and mesh, and the
+    keypoint start (twins, keypoints, factorization) with the bundle-adjustment settings it chose."""
+
+    stems: list[str]
+    masks: list[np.ndarray]
+    truth: list[Camera]
+    gt: Any
+    start: Any
+    cfg: ReconConfig
+
+
+def start_instance(scene: Any, inst: Any, backbone: Any, tmp: Path) -> tuple[dict[str, Any], Started | None]:
+    """The row's head (instance, family, texture; ``error`` where the start fails) and the started cluster."""
     ims = scene.images_of(inst.id)
     row: dict[str, Any] = {"instance": inst.id, "family": inst.family, "texture": inst.texture_mode}
     images = _cluster_folder(scene, [Path(i.file).name for i in ims], tmp / f"c{inst.id}")
-    cfg = ReconConfig()
     try:
         inputs, frame, start, cfg = start_cluster(ClusterSource(images, images.parent / "masks", None, None),
-                                                  StartOptions(cfg, 5.0, "upright", True, 160), backbone,
-                                                  "copart", [])  # fmt: skip
+                                                  StartOptions(ReconConfig(), 5.0, "upright", True, 160),
+                                                  backbone, "copart", [])  # fmt: skip
     except ShapeMinerError as e:
-        return {**row, "error": str(e)[:120]}
+        return {**row, "error": str(e)[:120]}, None
     assert start.twins is not None and start.fact is not None and start.W is not None
     truth_by = {Path(i.file).stem: scene.camera(i) for i in ims}
     truth = [truth_by[s] for s in inputs.stems]
-    masks, gt = frame.masks, load_mesh(scene.path(inst.mesh))
     row["views"] = len(truth)
+    return row, Started(list(inputs.stems), list(frame.masks), truth, load_mesh(scene.path(inst.mesh)), start, cfg)
+
+
+def instance_row(scene: Any, inst: Any, backbone: Any, tmp: Path) -> dict[str, Any]:
+    row, c = start_instance(scene, inst, backbone, tmp)
+    if c is None:
+        return row
+    masks, truth, gt, start, cfg = c.masks, c.truth, c.gt, c.start, c.cfg
     row["silhouette_box_t"] = centre_errors(silhouette_translations(truth, masks), truth, masks)
     row["twins_t"] = {("reversed" if tw.reflected else "direct"): centre_errors(tw.cameras, truth, masks)
                       for tw in start.twins}  # fmt: skip
-    found = search_poses(masks, start.twins, start.W, start.fact.inliers, cfg, names=inputs.stems)
+    found = search_poses(masks, start.twins, start.W, start.fact.inliers, cfg, names=c.stems)
     row["pipeline"] = scored(found.best.result, masks, truth, gt, list(found.init.cameras))
     sel = list(found.selection.cameras)
     for name, cams in (("selected", sel), ("selected+true_t", with_truth(sel, truth, False)),
@@ -139,18 +161,25 @@ def instance_row(scene: Any, inst: Any, backbone: Any, tmp: Path) -> dict[str, A
     return row
 
 
-def world_rows(seed: int) -> list[dict[str, Any]]:
+def world_rows(
+    seed: int,
+    backbone_name: str = BACKBONE,
+    size: int = SIZE,
+    row_of: Callable[..., dict[str, Any]] = instance_row,
+    shown: Callable[[dict[str, Any]], Any] = lambda r: r,
+) -> list[dict[str, Any]]:
+    """``row_of(scene, instance, backbone, tmp)`` for every instance of the ladder world ``seed`` at ``size``
+    px, each printed as ``shown(row)`` when it is done."""
     torch.set_num_threads(1)
-    st = get_settings()
-    backbone = resolve_backbone(BACKBONE, None, st.weights_dir, "cpu", strict=True).backbone
+    backbone = resolve_backbone(backbone_name, None, get_settings().weights_dir, "cpu", strict=True).backbone
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        scene = ladder_world(Path(tmp) / "w", seed, SIZE)
+        scene = ladder_world(Path(tmp) / "w", seed, size)
         for inst in scene.truth.instances:
             t0 = time.perf_counter()
-            row = {**instance_row(scene, inst, backbone, Path(tmp)), "seed": seed}
+            row = {**row_of(scene, inst, backbone, Path(tmp)), "seed": seed}
             row["seconds"] = round(time.perf_counter() - t0, 1)
-            print(row, flush=True)
+            print(shown(row), flush=True)
             rows.append(row)
     return rows
 
@@ -214,9 +243,14 @@ def main() -> None:
              "Per shape, after each bundle adjustment: F1, median rotation error (degrees), the centre's median "
              "offset (share of the silhouette's box diagonal) and the median relative depth error (%).", "",
              *table(rows)]  # fmt: skip
-    write_profile(f"translation-rung{SUFFIX}", res, f"Rung 4 with the true translations put in ({BACKBONE}; "
-                  "issue 16)", "method in its docstring; worlds 501 and 502 at 96 px, the ladder's", body,
-                  f"BACKBONE={BACKBONE} OMP_NUM_THREADS=1 .venv/bin/python benchmarks/profiles/translation_rung.py")
+    write_profile(
+        f"translation-rung{SUFFIX}",
+        res,
+        f"Rung 4 with the true translations put in ({BACKBONE}; issue 16)",
+        "method in its docstring; worlds 501 and 502 at 96 px, the ladder's",
+        body,
+        f"BACKBONE={BACKBONE} OMP_NUM_THREADS=1 .venv/bin/python benchmarks/profiles/translation_rung.py",
+    )
     print(json.dumps(s, indent=1))
 
 
