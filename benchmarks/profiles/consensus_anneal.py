@@ -14,6 +14,8 @@ Per cluster :data:`RUNS` anneals of ``coherence_anneal.py`` (each from its own r
 translations, then the grid ascent). With ``TRANSLATIONS=silhouette`` none of the truth but its up direction
 is used: each view's translation starts from its silhouette (:func:`silhouette_translations`) and the anneal
 moves it too (``depth_step``); the consensus takes each view's median translation over the runs.
+``silhouette-centre`` and ``silhouette-depth`` take half of each, fixed, and ``silhouette-focal[-searched]``
+reads the depth with each view's focal (:func:`given_translations`).
 Every true cluster of the ladder-configured worlds at 96 px, the world's
 masks: 601 and 602 (where the anneals were studied) and 701 and 702 (held out). Nothing is tuned.
 Writes ``benchmarks/profiles/consensus-anneal[-silhouette].md`` and ``.json`` (with every run's rotations and
@@ -51,20 +53,57 @@ DEPTH_STEP = 0.1
 SUFFIX = "" if TRANSLATIONS == "true" else f"-{TRANSLATIONS}"
 
 
-def silhouette_translations(cams: list[Camera], masks: list[np.ndarray], z: float = 5.0) -> list[Camera]:
+def silhouette_translations(
+    cams: list[Camera], masks: list[np.ndarray], z: float = 5.0, focal: bool = False
+) -> list[Camera]:
     """``cams`` with translations read from the silhouettes alone: the object's centre on the ray through the
     centre of each silhouette's box, at a depth inversely proportional to the box's height (the median view
-    at depth ``z``; the world's scale is free)."""
+    at depth ``z``; the world's scale is free). With ``focal`` the depth is proportional to each camera's
+    focal over the box's height, as a pinhole images an object of one size; without it (as the profiles of
+    2026-12-25 before ``silhouette-focal`` ran) every view is taken to share one focal, which the worlds'
+    cameras do not (their fields of view range over 30-55 degrees)."""
     boxes = []
     for m in masks:
         ys, xs = np.nonzero(m)
         boxes.append(((xs.min() + xs.max() + 1) / 2, (ys.min() + ys.max() + 1) / 2, ys.max() - ys.min() + 1))
-    h0 = float(np.median([b[2] for b in boxes]))
+    if focal:
+        fh = np.array([c.K[0, 0] / b[2] for c, b in zip(cams, boxes, strict=True)])
+        depths = z * fh / float(np.median(fh))
+    else:
+        h0 = float(np.median([b[2] for b in boxes]))
+        depths = np.array([z * h0 / b[2] for b in boxes])
     out = []
-    for c, (u, v, h) in zip(cams, boxes, strict=True):
+    for c, (u, v, _), d in zip(cams, boxes, depths, strict=True):
         ray = np.linalg.solve(c.K, [u, v, 1.0])
-        out.append(Camera(R=c.R, t=ray / ray[2] * z * h0 / h, K=c.K, width=c.width, height=c.height))
+        out.append(Camera(R=c.R, t=ray / ray[2] * d, K=c.K, width=c.width, height=c.height))
     return out
+
+
+def given_translations(truth: list[Camera], masks: list[np.ndarray]) -> tuple[list[Camera], float]:
+    """The anneal's cameras before it (``truth``'s rotations, which the anneal replaces) and its ``depth_step``
+    for :data:`TRANSLATIONS`: ``true`` (the truth's, fixed), ``silhouette`` (:func:`silhouette_translations`,
+    searched), and the two halves of the latter, each fixed: ``silhouette-centre`` (the object's centre on the
+    silhouette box centre's ray, at the truth's depth) and ``silhouette-depth`` (on the truth's ray, at the
+    silhouette's depth, scaled to the truth's median depth); ``silhouette-focal`` (fixed) and
+    ``silhouette-focal-searched``: the depth from each camera's focal over the box's height."""
+    if TRANSLATIONS == "true":
+        return truth, 0.0
+    sil = silhouette_translations(truth, masks)
+    if TRANSLATIONS == "silhouette":
+        return sil, DEPTH_STEP
+    if TRANSLATIONS in ("silhouette-focal", "silhouette-focal-searched"):
+        return silhouette_translations(truth, masks, focal=True), DEPTH_STEP if "searched" in TRANSLATIONS else 0.0
+    if TRANSLATIONS not in ("silhouette-centre", "silhouette-depth"):
+        raise ValueError(
+            f"TRANSLATIONS={TRANSLATIONS!r}: true, silhouette, silhouette-centre, silhouette-depth, "
+            "silhouette-focal or silhouette-focal-searched"
+        )
+    scale = float(np.median([g.t[2] for g in truth]) / np.median([c.t[2] for c in sil]))
+    out = []
+    for c, g in zip(sil, truth, strict=True):
+        ray, z = (c.t, g.t[2]) if TRANSLATIONS == "silhouette-centre" else (g.t, scale * c.t[2])
+        out.append(Camera(R=g.R, t=ray / ray[2] * z, K=g.K, width=g.width, height=g.height))
+    return out, 0.0
 
 
 F = np.diag([-1.0, 1.0, 1.0])
@@ -104,8 +143,7 @@ def world_rows(seed: int) -> list[dict[str, Any]]:
         t0 = time.perf_counter()
         tol = carving_tolerance_px(masks, 0.03)
         found = []
-        given = truth if TRANSLATIONS == "true" else silhouette_translations(truth, masks)
-        depth = 0.0 if TRANSLATIONS == "true" else DEPTH_STEP
+        given, depth = given_translations(truth, masks)
         for k in range(RUNS):
             rng = np.random.default_rng([seed, inst.id, k])
             start = random_start(given, rng)  # the truth's up direction, none of its rotations

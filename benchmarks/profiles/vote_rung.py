@@ -8,13 +8,15 @@ its rungs (F1@0.05 after CPD alignment), so the figure stands beside ``benchmark
 Per cluster, with nothing of the truth but its up direction (which only fixes the world frame's up; the
 errors are taken after one global rotation) and, with ``TRANSLATIONS=true``, its translations (an upper
 bound: the pipeline has none). Each view's translation is the truth's or, with ``TRANSLATIONS=silhouette``,
-read from its silhouette (``consensus_anneal.silhouette_translations``) and searched. :data:`RUNS` anneals of
+read from its silhouette (``consensus_anneal.silhouette_translations``) and searched, or half of each
+(``silhouette-centre``, ``silhouette-depth``: ``consensus_anneal.given_translations``). :data:`RUNS` anneals of
 the rotations from random level starts (``coherence_anneal.anneal``, with ``depth_step`` where the
 translations are searched, then the grid ascent); the pairwise vote and spectral average of
 ``pairwise_vote.py``; each voted rotation made level about the voted set's up direction and given the runs'
 median translation. Then :func:`miner_core.recon.optimize.reconstruct` with the default configuration
 (rotations, translations and focal refined), the mesh and its reprojection loss, against the same from the
-first run alone (one anneal: what a single search gives). Nothing is tuned.
+first run alone (one anneal: what a single search gives; with ``RUNS=1`` the voted row is that run). Nothing is
+tuned.
 Writes ``benchmarks/profiles/vote-rung[-silhouette].md`` and ``.json``.
 Run: ``RUNS=8 TRANSLATIONS=true OMP_NUM_THREADS=1 .venv/bin/python benchmarks/profiles/vote_rung.py``
 (``RESUME_FROM=LOG`` keeps the rows an interrupted run printed to ``LOG``).
@@ -32,7 +34,7 @@ from typing import Any
 import numpy as np
 import torch
 from coherence_anneal import anneal
-from consensus_anneal import DEPTH_STEP, SUFFIX, TRANSLATIONS, silhouette_translations
+from consensus_anneal import SUFFIX, TRANSLATIONS, given_translations
 from pairwise_vote import spectral_average, vote
 from silhouette_search import grid_ascent, random_start, rotation_error
 
@@ -103,8 +105,7 @@ def world_rows(seed: int) -> list[dict[str, Any]]:
             masks = [read_mask(scene.path(i.mask)) for i in ims]
             gt = load_mesh(scene.path(inst.mesh))
             tol = carving_tolerance_px(masks, 0.03)
-            given = truth if TRANSLATIONS == "true" else silhouette_translations(truth, masks)
-            depth = 0.0 if TRANSLATIONS == "true" else DEPTH_STEP
+            given, depth = given_translations(truth, masks)
             runs = []
             for k in range(RUNS):
                 rng = np.random.default_rng([seed, inst.id, k])
@@ -116,10 +117,11 @@ def world_rows(seed: int) -> list[dict[str, Any]]:
                 "family": inst.family,
                 "texture": inst.texture_mode,
                 "runs_deg": [rotation_error(r, truth) for r in runs],
-                "voted": fitted(masks, voted_cameras(runs), truth, gt),
                 "one_run": fitted(masks, runs[0], truth, gt),
                 "seconds": round(time.perf_counter() - t0, 1),
             }
+            # one run votes for itself: its cameras, so its bundle adjustment is not run twice
+            row["voted"] = fitted(masks, voted_cameras(runs), truth, gt) if RUNS > 1 else row["one_run"]
             print(row, flush=True)
             rows.append(row)
     return rows
