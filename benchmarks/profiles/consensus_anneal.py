@@ -85,18 +85,27 @@ def given_translations(truth: list[Camera], masks: list[np.ndarray]) -> tuple[li
     searched), and the two halves of the latter, each fixed: ``silhouette-centre`` (the object's centre on the
     silhouette box centre's ray, at the truth's depth) and ``silhouette-depth`` (on the truth's ray, at the
     silhouette's depth, scaled to the truth's median depth); ``silhouette-focal`` (fixed) and
-    ``silhouette-focal-searched``: the depth from each camera's focal over the box's height."""
+    ``silhouette-focal-searched``: the depth from each camera's focal over the box's height;
+    ``silhouette-one-focal`` (fixed): every view given the truth's median focal (what a source of none per view
+    has), the depth from it over the box's height; ``silhouette-paper-focal``: the same at the pipeline's
+    default focal, the image size (none of the truth's intrinsics)."""
     if TRANSLATIONS == "true":
         return truth, 0.0
     sil = silhouette_translations(truth, masks)
     if TRANSLATIONS == "silhouette":
         return sil, DEPTH_STEP
+    if TRANSLATIONS in ("silhouette-one-focal", "silhouette-paper-focal"):  # one focal for all, as without EXIF
+        f = (float(np.median([g.K[0, 0] for g in truth])) if TRANSLATIONS == "silhouette-one-focal"
+             else float(max(truth[0].width, truth[0].height)))  # fmt: skip
+        one = [Camera(R=g.R, t=g.t, K=np.array([[f, 0, g.K[0, 2]], [0, f, g.K[1, 2]], [0, 0, 1.0]]), width=g.width,
+                      height=g.height) for g in truth]  # fmt: skip
+        return silhouette_translations(one, masks, focal=True), 0.0
     if TRANSLATIONS in ("silhouette-focal", "silhouette-focal-searched"):
         return silhouette_translations(truth, masks, focal=True), DEPTH_STEP if "searched" in TRANSLATIONS else 0.0
     if TRANSLATIONS not in ("silhouette-centre", "silhouette-depth"):
         raise ValueError(
             f"TRANSLATIONS={TRANSLATIONS!r}: true, silhouette, silhouette-centre, silhouette-depth, "
-            "silhouette-focal or silhouette-focal-searched"
+            "silhouette-focal, silhouette-focal-searched, silhouette-one-focal or silhouette-paper-focal"
         )
     scale = float(np.median([g.t[2] for g in truth]) / np.median([c.t[2] for c in sil]))
     out = []

@@ -17,7 +17,8 @@ median translation. Then :func:`miner_core.recon.optimize.reconstruct` with the 
 (rotations, translations and focal refined), the mesh and its reprojection loss, against the same from the
 first run alone (one anneal: what a single search gives; with ``RUNS=1`` the voted row is that run). Nothing is
 tuned.
-Writes ``benchmarks/profiles/vote-rung[-silhouette].md`` and ``.json``.
+Writes ``benchmarks/profiles/vote-rung[-<TRANSLATIONS>].md`` and ``.json``; ``SEEDS=a,b`` runs other worlds
+than the ladder's (``-a-b`` added to the name; they have no ladder rows, so no ratio to the oracle).
 Run: ``RUNS=8 TRANSLATIONS=true OMP_NUM_THREADS=1 .venv/bin/python benchmarks/profiles/vote_rung.py``
 (``RESUME_FROM=LOG`` keeps the rows an interrupted run printed to ``LOG``).
 """
@@ -49,7 +50,9 @@ from miner_core.recon.mesh import extract_mesh
 from miner_core.recon.optimize import ReconConfig, reconstruct
 from miner_core.recon.score import reprojection_error
 
-SEEDS = (501, 502)
+SEEDS = tuple(int(x) for x in os.environ.get("SEEDS", "501,502").split(","))
+# other worlds than the ladder's have no ladder rows (no oracle ratio) and write their own files
+OUT = f"vote-rung{SUFFIX}" + ("" if SEEDS == (501, 502) else "-" + "-".join(map(str, SEEDS)))
 SIZE = 96
 RUNS = int(os.environ.get("RUNS", "8"))
 RUNGS = ("voted", "one_run")
@@ -134,18 +137,20 @@ def main() -> None:
     ladder = {(r["seed"], r["instance"]): r for r in json.loads(Path("benchmarks/ladder.json").read_text())[
         "rungs_per_shape"] if r["px"] == SIZE}  # fmt: skip
     for r in rows:
-        lr = ladder[(r["seed"], r["instance"])]
+        lr = ladder.get((r["seed"], r["instance"]), {})
         r["ladder"] = {k: lr[k]["f1"] for k in lr if isinstance(lr[k], dict) and "f1" in lr[k]}
     summary: dict[str, Any] = {}
     for name in RUNGS:
         f1 = [r[name]["f1"] or 0.0 for r in rows]
-        ratio = [(r[name]["f1"] or 0.0) / r["ladder"]["oracle"] for r in rows]
+        ratio = [(r[name]["f1"] or 0.0) / r["ladder"]["oracle"] for r in rows if "oracle" in r["ladder"]]
         summary[name] = {"f1_mean": round(float(np.mean(f1)), 4),
-                         "ratio_to_oracle_mean": round(float(np.mean(ratio)), 4),
+                         "ratio_to_oracle_mean": round(float(np.mean(ratio)), 4) if ratio else None,
                          "start_deg_median": float(np.median([r[name]["start_deg"] for r in rows])),
                          "end_deg_median": float(np.median([r[name]["end_deg"] for r in rows]))}  # fmt: skip
     for k in ("oracle", "true_cameras", "copart:silhouette", "copart:dinov2_vits14_focus"):
         vals = [r["ladder"].get(k) for r in rows]
+        if all(v is None for v in vals):
+            continue
         summary[f"ladder {k}"] = {"f1_mean_scored": round(float(np.mean([v for v in vals if v is not None])), 4),
                                   "scored": sum(v is not None for v in vals)}  # fmt: skip
     kept = len(done_rows())
@@ -153,14 +158,16 @@ def main() -> None:
     info = machine_info()
     out = {"machine": info, "runs": RUNS, "translations": TRANSLATIONS, "resumed_rows": kept, "summary": summary,
            "wall_seconds": round(time.perf_counter() - t0, 1), "rows": rows}  # fmt: skip
-    Path(f"benchmarks/profiles/vote-rung{SUFFIX}.json").write_text(json.dumps(out, indent=1))
+    Path(f"benchmarks/profiles/{OUT}.json").write_text(json.dumps(out, indent=1))
+    whose = ", the ladder's" if SEEDS == (501, 502) else " (not the ladder's: no oracle ratio)"
     lines = [
         "# The voted silhouette cameras as a ladder rung (issue 16)",
         "",
         f"{time.strftime('%Y-%m-%d')} on {info['cpu']} ({info['cpus']} CPUs), torch {info['torch']}, two processes. "
-        f"Command: `RUNS={RUNS} TRANSLATIONS={TRANSLATIONS} OMP_NUM_THREADS=1 .venv/bin/python "
+        f"Command: `RUNS={RUNS} TRANSLATIONS={TRANSLATIONS} SEEDS={','.join(map(str, SEEDS))} OMP_NUM_THREADS=1 "
+        ".venv/bin/python "
         "benchmarks/profiles/vote_rung.py` (method in its "
-        f"docstring; worlds {SEEDS[0]} and {SEEDS[1]} at {SIZE} px, the ladder's; {out['wall_seconds'] / 60:.0f} "
+        f"docstring; worlds {SEEDS[0]} and {SEEDS[1]} at {SIZE} px{whose}; {out['wall_seconds'] / 60:.0f} "
         f"minutes{resumed}).",
         "",
         "Per shape: F1@0.05 after the bundle adjustment from the voted cameras and from one anneal (the start's and "
@@ -177,9 +184,13 @@ def main() -> None:
         lad = [r["ladder"].get(k) for k in ("oracle", "copart:silhouette", "copart:dinov2_vits14_focus")]
         lines.append(f"| {r['seed']} | {r['instance']} {r['family']} ({r['texture']}) | {cells[0]} | {cells[1]} | "
                      + " | ".join("-" if v is None else f"{v:.3f}" for v in lad) + " |")  # fmt: skip
-    lines += [""] + [f"* {k}: " + ", ".join(f"{a.replace('_', ' ')} {b:g}" for a, b in v.items())
+
+    def shown(x: Any) -> str:
+        return "-" if x is None else format(x, "g")
+
+    lines += [""] + [f"* {k}: " + ", ".join(f"{a.replace('_', ' ')} {shown(b)}" for a, b in v.items())
                      for k, v in summary.items()]  # fmt: skip
-    Path(f"benchmarks/profiles/vote-rung{SUFFIX}.md").write_text("\n".join(lines) + "\n")
+    Path(f"benchmarks/profiles/{OUT}.md").write_text("\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":
