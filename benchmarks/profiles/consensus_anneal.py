@@ -38,7 +38,7 @@ from pairwise_vote import project_so3
 from photo_pick import spearman
 from silhouette_search import grid_ascent, random_start, rotation_error
 
-from miner_core.bench.common import machine_info
+from miner_core.bench.common import machine_info, summary_bullets
 from miner_core.geometry.cameras import Camera
 from miner_core.metrics.cameras import rotation_errors
 from miner_core.recon.coherence import SilhouetteCoherence, carving_tolerance_px
@@ -245,9 +245,7 @@ def main() -> None:
             f"{r['consensus_polished_deg']:.0f} | {r['best_deg']:.0f} | {r['pair_distance_median_deg']:.0f} | "
             f"{r['error_spread_rank_corr']:.2f} |"
         )
-    lines += [""] + [
-        f"* {k}: " + ", ".join(f"{a.replace('_', ' ')} {b:g}" for a, b in v.items()) for k, v in summary.items()
-    ]
+    lines += ["", *summary_bullets(summary)]
     Path(f"benchmarks/profiles/consensus-anneal{SUFFIX}.md").write_text("\n".join(lines) + "\n")
 
 

@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from miner_core.bench.common import summary_bullets
 from miner_core.metrics.cameras import rotation_errors
 
 AGREE_DEG = 15.0
@@ -149,9 +150,7 @@ def main(source: str = "consensus-anneal.json") -> None:
             f"{r['medoid_deg']:.0f} | {r['voted_deg']:.0f} | {r['best_deg']:.0f} | {r['pairs_within_15_voted']:.2f} | "
             f"{r['pairs_within_15_run_median']:.2f} |"
         )
-    lines += [""] + [
-        f"* {k}: " + ", ".join(f"{a.replace('_', ' ')} {b:g}" for a, b in v.items()) for k, v in summary.items()
-    ]
+    lines += ["", *summary_bullets(summary)]
     Path(f"benchmarks/profiles/pairwise-vote{suffix}.md").write_text("\n".join(lines) + "\n")
 
 

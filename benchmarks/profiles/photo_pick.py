@@ -29,7 +29,7 @@ import torch
 from coherence_anneal import anneal
 from silhouette_search import grid_ascent, random_start, rotation_error
 
-from miner_core.bench.common import machine_info
+from miner_core.bench.common import machine_info, summary_bullets
 from miner_core.evaluation.oracle import visual_hull
 from miner_core.geometry.cameras import Camera
 from miner_core.recon.coherence import SilhouetteCoherence
@@ -141,9 +141,7 @@ def main() -> None:
             f"{r['photo_pick_deg']:.0f} ({r['candidates']}) | {r['symmetry_pick_deg']:.0f} | {r['best_deg']:.0f} | "
             f"{r['rank_corr_dev_error']:.2f} |"
         )
-    lines += [""] + [
-        f"* {k}: " + ", ".join(f"{a.replace('_', ' ')} {b:g}" for a, b in v.items()) for k, v in summary.items()
-    ]
+    lines += ["", *summary_bullets(summary)]
     Path("benchmarks/profiles/photo-pick.md").write_text("\n".join(lines) + "\n")
 
 

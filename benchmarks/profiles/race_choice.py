@@ -16,7 +16,8 @@ the search's silhouette-selected cameras scores more than the search (stand-in 0
 Each is meshed and scored as the ladder scores its rungs (F1@0.05 after CPD alignment), with its converged
 reprojection loss. The summary gives each policy's mean F1, how often the lowest loss of the three is the
 best F1, and the rank correlation of loss with F1 over the three runs of a cluster.
-Writes ``benchmarks/profiles/race-choice.md`` and ``.json`` (``race-choice-dinov2`` for DINOv2).
+Writes ``benchmarks/profiles/race-choice.md`` and ``.json`` (``race-choice-dinov2`` for DINOv2; other
+``SEEDS`` than 601 and 602 add ``-<seed>-<seed>``).
 Run: ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/profiles/race_choice.py`` (``BACKBONE`` env, default the
 weights-free stand-in ``silhouette``; ``SEEDS``, default ``601,602``).
 """
@@ -99,7 +100,8 @@ def main() -> None:
         cells = [f"{r[n]['f1'] or 0:.3f} ({r[n]['loss']:.4f}, {r[n]['end_deg']:.0f})" for n in RUNS]
         body.append(head + f"{r['views']} | {r['chosen']} | " + " | ".join(cells) + " |")
     seeds = ",".join(map(str, SEEDS))
-    write_profile(f"race-choice{SUFFIX}", res, f"The pose search's runs, and which to keep ({BACKBONE}; issue 16)",
+    stem = f"race-choice{SUFFIX}" + ("" if SEEDS == (601, 602) else "-" + "-".join(map(str, SEEDS)))
+    write_profile(stem, res, f"The pose search's runs, and which to keep ({BACKBONE}; issue 16)",
                   f"method in its docstring; worlds {seeds} at {SIZE} px", body,
                   f"BACKBONE={BACKBONE} SEEDS={seeds} OMP_NUM_THREADS=1 .venv/bin/python "
                   "benchmarks/profiles/race_choice.py")  # fmt: skip

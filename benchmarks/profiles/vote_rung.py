@@ -39,7 +39,7 @@ from consensus_anneal import SUFFIX, TRANSLATIONS, given_translations
 from pairwise_vote import spectral_average, vote
 from silhouette_search import grid_ascent, random_start, rotation_error
 
-from miner_core.bench.common import machine_info
+from miner_core.bench.common import machine_info, summary_bullets
 from miner_core.bench.ladder import _scored, ladder_world
 from miner_core.geometry.cameras import Camera
 from miner_core.geometry.upright import estimate_up, upright_rotation
@@ -184,12 +184,7 @@ def main() -> None:
         lad = [r["ladder"].get(k) for k in ("oracle", "copart:silhouette", "copart:dinov2_vits14_focus")]
         lines.append(f"| {r['seed']} | {r['instance']} {r['family']} ({r['texture']}) | {cells[0]} | {cells[1]} | "
                      + " | ".join("-" if v is None else f"{v:.3f}" for v in lad) + " |")  # fmt: skip
-
-    def shown(x: Any) -> str:
-        return "-" if x is None else format(x, "g")
-
-    lines += [""] + [f"* {k}: " + ", ".join(f"{a.replace('_', ' ')} {shown(b)}" for a, b in v.items())
-                     for k, v in summary.items()]  # fmt: skip
+    lines += ["", *summary_bullets(summary)]
     Path(f"benchmarks/profiles/{OUT}.md").write_text("\n".join(lines) + "\n")
 
 

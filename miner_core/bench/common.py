@@ -74,6 +74,13 @@ def write_profile(stem: str, res: dict[str, Any], title: str, method: str, body:
     return md
 
 
+def summary_bullets(summary: dict[str, dict[str, Any]]) -> list[str]:
+    """A profile's summary as Markdown bullets: ``* name: figure value, ...`` per entry (underscores in the
+    figures' names as spaces, numbers in ``g`` format, ``-`` for None)."""
+    return [f"* {k}: " + ", ".join(f"{a.replace('_', ' ')} {'-' if b is None else format(b, 'g')}"
+                                   for a, b in v.items()) for k, v in summary.items()]  # fmt: skip
+
+
 def peak_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 

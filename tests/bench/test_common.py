@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from miner_core.bench.common import search_inputs, write_profile
+from miner_core.bench.common import search_inputs, summary_bullets, write_profile
 from miner_core.synthetic.scene import load_scene
 from miner_core.synthetic.world import SynthConfig, generate_world
 
@@ -41,3 +41,8 @@ def test_a_profile_is_written_as_json_and_markdown_with_its_machine_and_command(
     # a variant chosen by environment names its own command: its stem's suffix is not a script
     md = write_profile("view-order-dinov2", res, "A title", "how", [], "BACKBONE=x .venv/bin/python a/view_order.py")
     assert "Command: `BACKBONE=x .venv/bin/python a/view_order.py` (how)." in md.read_text().splitlines()[2]
+
+
+def test_summary_bullets_name_each_figure_and_mark_a_missing_one() -> None:
+    bullets = summary_bullets({"one_run": {"f1_mean": 0.68041, "ratio_to_oracle_mean": None, "end_deg": 58.0}})
+    assert bullets == ["* one_run: f1 mean 0.68041, ratio to oracle mean -, end deg 58"]
