@@ -39,7 +39,7 @@ from photo_pick import spearman
 from silhouette_search import grid_ascent, random_start, rotation_error
 
 from miner_core.bench.common import machine_info, summary_bullets
-from miner_core.geometry.cameras import Camera
+from miner_core.geometry.cameras import Camera, intrinsics
 from miner_core.metrics.cameras import rotation_errors
 from miner_core.recon.coherence import SilhouetteCoherence, carving_tolerance_px
 
@@ -91,22 +91,22 @@ def given_translations(truth: list[Camera], masks: list[np.ndarray]) -> tuple[li
     default focal, the image size (none of the truth's intrinsics)."""
     if TRANSLATIONS == "true":
         return truth, 0.0
-    sil = silhouette_translations(truth, masks)
-    if TRANSLATIONS == "silhouette":
-        return sil, DEPTH_STEP
     if TRANSLATIONS in ("silhouette-one-focal", "silhouette-paper-focal"):  # one focal for all, as without EXIF
         f = (float(np.median([g.K[0, 0] for g in truth])) if TRANSLATIONS == "silhouette-one-focal"
              else float(max(truth[0].width, truth[0].height)))  # fmt: skip
-        one = [Camera(R=g.R, t=g.t, K=np.array([[f, 0, g.K[0, 2]], [0, f, g.K[1, 2]], [0, 0, 1.0]]), width=g.width,
-                      height=g.height) for g in truth]  # fmt: skip
+        one = [Camera(R=g.R, t=g.t, K=intrinsics(f, g.width, g.height), width=g.width, height=g.height)
+               for g in truth]  # fmt: skip
         return silhouette_translations(one, masks, focal=True), 0.0
     if TRANSLATIONS in ("silhouette-focal", "silhouette-focal-searched"):
         return silhouette_translations(truth, masks, focal=True), DEPTH_STEP if "searched" in TRANSLATIONS else 0.0
-    if TRANSLATIONS not in ("silhouette-centre", "silhouette-depth"):
+    if TRANSLATIONS not in ("silhouette", "silhouette-centre", "silhouette-depth"):
         raise ValueError(
             f"TRANSLATIONS={TRANSLATIONS!r}: true, silhouette, silhouette-centre, silhouette-depth, "
             "silhouette-focal, silhouette-focal-searched, silhouette-one-focal or silhouette-paper-focal"
         )
+    sil = silhouette_translations(truth, masks)
+    if TRANSLATIONS == "silhouette":
+        return sil, DEPTH_STEP
     scale = float(np.median([g.t[2] for g in truth]) / np.median([c.t[2] for c in sil]))
     out = []
     for c, g in zip(sil, truth, strict=True):
